@@ -1,0 +1,13 @@
+"""Displacements of the cable springs -> the external wrench at the tip and the tip's motion."""
+
+from estimators.mechanism import Mechanism, MechanismError, load_mechanism, packaged_mechanisms
+from estimators.estimator import Estimator, Estimate
+
+__all__ = [
+    "Estimate",
+    "Estimator",
+    "Mechanism",
+    "MechanismError",
+    "load_mechanism",
+    "packaged_mechanisms",
+]

@@ -1,0 +1,185 @@
+"""Mechanism files: TOML, in mm where a person writes them, SI once loaded.
+
+A file gives the geometry of the mobile part A and the fixed part B, the cables between them and
+their springs. At the nominal pose A's frame coincides with B's. The shared physics (a definition,
+not code) is: cable i's tension is ``preload + k_eq * (l - l_nominal)``, never below zero, where l is
+the anchor-to-exit distance; ``k_eq`` is spring and cable in series (assumption 3 of the paper).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+MODELS = ("MM1", "MM2", "MM3")
+MM = 1e-3
+N_PER_MM = 1e3
+
+
+class MechanismError(ValueError):
+    """A mechanism file that cannot be used; the message names the file, the key and the fault."""
+
+
+@dataclass(frozen=True)
+class Mechanism:
+    """A cable-driven mechanism in SI units (m, N, N/m, kg)."""
+
+    name: str
+    model: str
+    planar: bool
+    mass_kg: float
+    com: np.ndarray  # A frame
+    point_p: np.ndarray  # A frame, where the external load acts
+    gravity: np.ndarray  # B frame
+    cable_names: tuple[str, ...]
+    fixed: np.ndarray  # (n, d) exit points on B, B frame
+    mobile: np.ndarray  # (n, d) anchors on A, A frame
+    k_spring: np.ndarray  # (n,) N/m
+    k_cable: np.ndarray  # (n,) N/m, inf for an inextensible cable
+    preload: np.ndarray  # (n,) N
+    source: str = "<memory>"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def dim(self) -> int:
+        return 2 if self.planar else 3
+
+    @property
+    def dof(self) -> int:
+        return 3 if self.planar else 6
+
+    @property
+    def n_cables(self) -> int:
+        return len(self.cable_names)
+
+    @property
+    def k_eq(self) -> np.ndarray:
+        """Spring and cable in series: k_s k_c / (k_s + k_c); the spring alone when inextensible."""
+        ks, kc = self.k_spring, self.k_cable
+        with np.errstate(invalid="ignore"):
+            series = ks * kc / (ks + kc)
+        return np.where(np.isinf(kc), ks, series)
+
+    @property
+    def l_nominal(self) -> np.ndarray:
+        return np.linalg.norm(self.fixed - self.mobile, axis=1)
+
+
+def packaged_mechanisms() -> dict[str, Path]:
+    """Name -> path of every mechanism file shipped in ``estimators/mechanisms``."""
+    folder = resources.files("estimators") / "mechanisms"
+    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
+
+
+def load_mechanism(name_or_path: str | Path) -> Mechanism:
+    """Load a packaged mechanism by name, or any mechanism file by path."""
+    packaged = packaged_mechanisms()
+    key = str(name_or_path)
+    if key in packaged:
+        path = packaged[key]
+    else:
+        path = Path(key)
+        if not path.is_file():
+            known = ", ".join(sorted(packaged))
+            raise MechanismError(f"{key}: no such mechanism file, nor a packaged mechanism ({known})")
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise MechanismError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise MechanismError(f"{path}: cannot be read: {exc.strerror}") from exc
+    return parse_mechanism(doc, source=str(path))
+
+
+def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
+    """Validate a parsed mechanism document and convert it to SI."""
+    r = _Reader(doc, source)
+    name = r.string("name")
+    model = r.string("model")
+    if model not in MODELS:
+        r.fail("model", f"must be one of {', '.join(MODELS)}, got {model!r}")
+    planar = r.boolean("planar")
+    dim = 2 if planar else 3
+    mass = r.number("mass_kg", minimum=0.0)
+    com = r.vector("com_mm", dim) * MM
+    point_p = r.vector("point_p_mm", dim) * MM
+    gravity = r.vector("gravity", dim)
+    cables = doc.get("cable")
+    if not isinstance(cables, list) or not cables:
+        r.fail("cable", "missing: give at least one [[cable]] table")
+    names, fixed, mobile, ks, kc, pre = [], [], [], [], [], []
+    for i, table in enumerate(cables):
+        c = _Reader(table, source, prefix=f"cable[{i}].")
+        if not isinstance(table, dict):
+            c.fail("", "must be a table")
+        names.append(c.string("name"))
+        fixed.append(c.vector("fixed_mm", dim) * MM)
+        mobile.append(c.vector("mobile_mm", dim) * MM)
+        ks.append(c.number("k_spring_n_per_mm", positive=True) * N_PER_MM)
+        kc.append(c.number("k_cable_n_per_mm", positive=True) * N_PER_MM if "k_cable_n_per_mm" in table else math.inf)
+        pre.append(c.number("preload_n", minimum=0.0))
+        if np.linalg.norm(fixed[-1] - mobile[-1]) < 1e-9:
+            c.fail("mobile_mm", "coincides with fixed_mm: the cable has no length at the nominal pose")
+    if len(set(names)) != len(names):
+        r.fail("cable", f"cable names must be unique, got {names}")
+    dof = 3 if planar else 6
+    if len(names) <= dof:
+        r.fail("cable", f"{len(names)} cables cannot hold {dof} degrees of freedom in tension; give at least {dof + 1}")
+    extra = {k: v for k, v in doc.items() if k not in _KNOWN}
+    return Mechanism(
+        name=name, model=model, planar=planar, mass_kg=mass, com=com, point_p=point_p, gravity=gravity,
+        cable_names=tuple(names), fixed=np.array(fixed), mobile=np.array(mobile), k_spring=np.array(ks),
+        k_cable=np.array(kc), preload=np.array(pre), source=source, extra=extra,
+    )
+
+
+_KNOWN = {"name", "model", "planar", "mass_kg", "com_mm", "point_p_mm", "gravity", "cable"}
+
+
+class _Reader:
+    def __init__(self, doc: Any, source: str, prefix: str = "") -> None:
+        self.doc, self.source, self.prefix = doc, source, prefix
+
+    def fail(self, key: str, why: str):
+        raise MechanismError(f"{self.source}: key '{self.prefix}{key}': {why}")
+
+    def _get(self, key: str) -> Any:
+        if key not in self.doc:
+            self.fail(key, "missing")
+        return self.doc[key]
+
+    def string(self, key: str) -> str:
+        v = self._get(key)
+        if not isinstance(v, str) or not v:
+            self.fail(key, f"expected a non-empty string, got {v!r}")
+        return v
+
+    def boolean(self, key: str) -> bool:
+        v = self._get(key)
+        if not isinstance(v, bool):
+            self.fail(key, f"expected true or false, got {v!r}")
+        return v
+
+    def number(self, key: str, minimum: float | None = None, positive: bool = False) -> float:
+        v = self._get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(key, f"expected a finite number, got {v!r}")
+        if positive and v <= 0:
+            self.fail(key, f"must be positive, got {v}")
+        if minimum is not None and v < minimum:
+            self.fail(key, f"must be at least {minimum}, got {v}")
+        return float(v)
+
+    def vector(self, key: str, dim: int) -> np.ndarray:
+        v = self._get(key)
+        ok = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+        if not ok or len(v) != dim:
+            kind = "planar" if dim == 2 else "spatial"
+            self.fail(key, f"expected {dim} numbers for a {kind} mechanism, got {v!r}")
+        return np.array(v, dtype=float)

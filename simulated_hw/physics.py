@@ -1,0 +1,83 @@
+"""Statics of the simulated bench, written apart from ``estimators`` on purpose.
+
+The simulator and the estimator share the physics as a definition (the mechanism file's docstring),
+not as code, so that a round trip through both tests each against the other. Here the balance of A
+is found as the root of the net wrench on A about B's origin, with SciPy's rotations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from estimators.mechanism import Mechanism
+
+
+@dataclass(frozen=True)
+class Balance:
+    """The bench at rest under one load: pose, cable lengths, tensions, spring stretch, tip."""
+
+    position: np.ndarray  # A's origin in B, m (3)
+    rotation: np.ndarray  # 3x3, A to B
+    lengths: np.ndarray  # m
+    tensions: np.ndarray  # N
+    spring_stretch: np.ndarray  # m, from each spring's free length: T / k_spring
+    tip: np.ndarray  # P in B, m (3)
+
+
+def _to3(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return np.concatenate([v, np.zeros(v.shape[:-1] + (3 - v.shape[-1],))], -1)
+
+
+class BenchPhysics:
+    """Balance solver for one mechanism, in 3-D throughout (a planar one lives in z = 0)."""
+
+    def __init__(self, mech: Mechanism) -> None:
+        self.mech = mech
+        self.fixed = _to3(mech.fixed)
+        self.mobile = _to3(mech.mobile)
+        self.com = _to3(mech.com)
+        self.point_p = _to3(mech.point_p)
+        self.weight = mech.mass_kg * _to3(mech.gravity)
+        ks, kc = mech.k_spring, mech.k_cable
+        self.k_series = np.array([s if np.isinf(c) else 1.0 / (1.0 / s + 1.0 / c) for s, c in zip(ks, kc)])
+        self.rest = np.linalg.norm(self.fixed - self.mobile, axis=1)
+        self._last = np.zeros(3 if mech.planar else 6)
+        self.unloaded = self.balance(np.zeros(3))
+
+    def _pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
+        if self.mech.planar:
+            return np.array([x[0], x[1], 0.0]), Rotation.from_euler("z", x[2])
+        return x[:3], Rotation.from_rotvec(x[3:])
+
+    def _state(self, x: np.ndarray):
+        p, R = self._pose(x)
+        anchors = p + R.apply(self.mobile)
+        cables = self.fixed - anchors
+        lengths = np.linalg.norm(cables, axis=1)
+        tensions = np.maximum(self.mech.preload + self.k_series * (lengths - self.rest), 0.0)
+        return p, R, anchors, cables, lengths, tensions
+
+    def _net_wrench(self, x: np.ndarray, force: np.ndarray, moment: np.ndarray) -> np.ndarray:
+        p, R, anchors, cables, lengths, tensions = self._state(x)
+        pulls = cables * (tensions / lengths)[:, None]
+        com, tip = p + R.apply(self.com), p + R.apply(self.point_p)
+        f = pulls.sum(0) + self.weight + force
+        m = np.cross(anchors, pulls).sum(0) + np.cross(com, self.weight) + np.cross(tip, force) + moment
+        return np.array([f[0], f[1], m[2]]) if self.mech.planar else np.concatenate([f, m])
+
+    def balance(self, force: np.ndarray, moment: np.ndarray | None = None) -> Balance:
+        """The rest pose under a force at P (N, B frame) and a moment (N m); warm-started."""
+        force = _to3(force)
+        moment = np.zeros(3) if moment is None else _to3(moment)
+        sol = least_squares(self._net_wrench, self._last, args=(force, moment), method="lm",
+                            xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        if np.max(np.abs(sol.fun)) > 1e-9:
+            raise RuntimeError(f"{self.mech.name}: no balance under force {force} N")
+        self._last = sol.x
+        p, R, _, _, lengths, tensions = self._state(sol.x)
+        return Balance(p, R.as_matrix(), lengths, tensions, tensions / self.mech.k_spring, p + R.apply(self.point_p))
