@@ -1,0 +1,208 @@
+"""``daq-service``: run the service, serve the simulated bench, re-process files, list mechanisms."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from daq_service import __version__
+
+
+class CliError(Exception):
+    """A failure to report in one line, with a non-zero exit."""
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="run the acquisition service (the simulated MM2 bench by default)")
+    p.add_argument("--config", type=Path, help="TOML settings file")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--sim", action="store_true", help="the simulated bench in-process (the default driver)")
+    src.add_argument("--serial", metavar="PORT", help="a serial device path or pyserial URL")
+    p.add_argument("--mechanism", help="packaged mechanism name or a mechanism file")
+    p.add_argument("--model", choices=["exact", "paper"], help="wrench model")
+    p.add_argument("--rate", type=float, dest="rate_hz", help="sample rate of the simulated bench, Hz")
+    p.add_argument("--duration", type=float, dest="duration_s", help="stop after this many seconds")
+    p.add_argument("--schedule", choices=["bench_ii", "none"], help="load schedule of the simulated bench")
+    p.add_argument("--api-host")
+    p.add_argument("--api-port", type=int)
+    p.add_argument("--no-api", action="store_true", help="no REST server")
+    p.add_argument("--zenoh-listen", action="append", metavar="EP", help="zenoh listen endpoint (repeatable)")
+    p.add_argument("--zenoh-connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--zenoh-config", type=Path, help="zenoh configuration file (json5)")
+    p.add_argument("--no-zenoh", action="store_true", help="do not publish on zenoh")
+    p.add_argument("--device-id")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _add_sim(sub) -> None:
+    p = sub.add_parser("sim", help="the simulated bench as a device in its own process")
+    p.add_argument("--mechanism", default="mm2_bench_ii")
+    p.add_argument("--serial-link", action="store_true", required=True,
+                   help="open a pseudo-terminal and stream serial frames on it (its path is printed)")
+    p.add_argument("--rate", type=float, default=1000.0, help="Hz")
+    p.add_argument("--schedule", choices=["bench_ii", "none"], default="bench_ii")
+    p.add_argument("--noise", type=float, default=1e-6, help="sensor noise, m (1 sigma)")
+    p.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of frames with a corrupted byte")
+    p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of frames never sent")
+    p.add_argument("--duration", type=float, help="s")
+
+
+def _add_estimate(sub) -> None:
+    p = sub.add_parser("estimate", help="re-process a CSV of spring elongations (mm, from the tare)")
+    p.add_argument("--mechanism", required=True)
+    p.add_argument("--input", type=Path, required=True)
+    p.add_argument("--output", type=Path, required=True)
+    p.add_argument("--model", choices=["exact", "paper"], default="exact")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="daq-service", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    sub = ap.add_subparsers(dest="command", required=True)
+    _add_run(sub)
+    _add_sim(sub)
+    _add_estimate(sub)
+    sub.add_parser("mechanisms", help="list the packaged mechanism files")
+    b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
+    b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
+    return ap
+
+
+def _run_overrides(a: argparse.Namespace) -> dict:
+    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id") if (v := getattr(a, k)) is not None}
+    driver: dict = {}
+    if a.sim:
+        driver["type"] = "sim"
+    if a.serial:
+        driver.update(type="serial", port=a.serial)
+    if a.schedule:
+        driver["schedule"] = a.schedule
+    api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
+    if a.no_api:
+        api["enabled"] = False
+    zen = {k: v for k, v in (("listen", a.zenoh_listen), ("connect", a.zenoh_connect), ("config_file", a.zenoh_config)) if v}
+    if a.no_zenoh:
+        zen["enabled"] = False
+    for name, section in (("driver", driver), ("api", api), ("zenoh", zen)):
+        if section:
+            o[name] = section
+    if a.quiet:
+        o["status_line"] = False
+    return o
+
+
+def cmd_run(a: argparse.Namespace) -> int:
+    from daq_service.service import Service
+    from daq_service.settings import load_settings
+
+    settings = load_settings(a.config, **_run_overrides(a))
+    service = Service(settings)
+    service.start()
+    print(f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
+          f"device '{settings.device_id}'", file=sys.stderr)
+    if settings.zenoh.enabled:
+        print(f"zenoh: {settings.zenoh.mode}, listening on {', '.join(settings.zenoh.listen) or '-'}", file=sys.stderr)
+    if not settings.api.enabled:
+        stop = threading.Event()
+        try:
+            stop.wait(settings.duration_s)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            service.stop()
+        return 0
+    import uvicorn
+
+    from web.app import create_app
+
+    config = uvicorn.Config(create_app(settings, service), host=settings.api.host, port=settings.api.port,
+                            log_level="warning", lifespan="on")
+    server = uvicorn.Server(config)
+    if settings.duration_s:
+        timer = threading.Timer(settings.duration_s, lambda: setattr(server, "should_exit", True))
+        timer.daemon = True
+        timer.start()
+    print(f"REST: http://{settings.api.host}:{settings.api.port}/api/v1/health (OpenAPI at /docs)", file=sys.stderr)
+    try:
+        server.run()
+    finally:
+        service.stop()
+    return 0 if server.started else 1
+
+
+def cmd_sim(a: argparse.Namespace) -> int:
+    from estimators.mechanism import load_mechanism
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.schedule import make_schedule
+    from simulated_hw.serial_device import PtySerialDevice, SerialFaults
+
+    mech = load_mechanism(a.mechanism)
+    bench = SimulatedBench(mech, make_schedule(a.schedule, mech.planar), a.rate, a.noise)
+    device = PtySerialDevice(bench, SerialFaults(a.corrupt_rate, a.drop_rate))
+    print(f"serial device: {device.path}", flush=True)
+    try:
+        device.run(a.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        device.close()
+        print(f"sent {device.sent} frames, dropped {device.dropped}, corrupted {device.corrupted}", file=sys.stderr)
+    return 0
+
+
+def cmd_estimate(a: argparse.Namespace) -> int:
+    from daq_service.offline import estimate_file
+
+    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model)
+    print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
+    return 0
+
+
+def cmd_mechanisms(a: argparse.Namespace) -> int:
+    from estimators.mechanism import load_mechanism, packaged_mechanisms
+
+    for name, path in sorted(packaged_mechanisms().items()):
+        m = load_mechanism(path)
+        print(f"{name:16s} {m.model}  {'planar' if m.planar else 'spatial'}  {m.n_cables} cables  {path}")
+    return 0
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    from daq_service.bench import run_bench
+
+    run_bench(a.seconds)
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "mechanisms": cmd_mechanisms, "bench": cmd_bench}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from daq_service.settings import SettingsError
+    from drivers.base import DriverError
+    from estimators.mechanism import MechanismError
+
+    a = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return COMMANDS[a.command](a)
+    except (CliError, MechanismError, DriverError, SettingsError, ValueError, OSError) as exc:
+        if isinstance(exc, ValidationError):
+            exc = _settings_message(exc)
+        print(f"daq-service: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _settings_message(exc: ValidationError) -> str:
+    parts = [f"setting '{'.'.join(map(str, e['loc']))}': {e['msg']}" for e in exc.errors()]
+    return "; ".join(parts)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

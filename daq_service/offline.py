@@ -1,0 +1,61 @@
+"""Re-processing recorded runs: a CSV of spring elongations in, a CSV of estimates out."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+
+from estimators.estimator import Estimator
+from estimators.mechanism import MM, load_mechanism
+
+OUTPUT_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz", "tip_dx", "tip_dy", "tip_dz", "valid")
+
+
+class InputError(ValueError):
+    pass
+
+
+def read_elongations(path: Path, cable_names: tuple[str, ...]) -> tuple[pa.Table, np.ndarray]:
+    """The table and its cable columns as an (N, n) array in m (the file holds mm)."""
+    try:
+        table = pacsv.read_csv(path)
+    except (pa.ArrowInvalid, FileNotFoundError) as exc:
+        raise InputError(f"{path}: cannot be read as CSV: {exc}") from exc
+    missing = [c for c in cable_names if c not in table.column_names]
+    if missing:
+        raise InputError(f"{path}: missing cable column(s) {', '.join(missing)}; the mechanism's cables are {', '.join(cable_names)}")
+    cols = []
+    for name in cable_names:
+        col = table.column(name)
+        if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type)):
+            raise InputError(f"{path}: column '{name}' holds {col.type}, not numbers (elongations in mm)")
+        cols.append(col.to_numpy(zero_copy_only=False).astype(float))
+    return table, np.column_stack(cols) * MM if cols else np.zeros((table.num_rows, 0))
+
+
+def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact") -> tuple[int, float]:
+    """Estimate every row; returns (rows, seconds spent estimating, I/O excluded)."""
+    est = Estimator(load_mechanism(mechanism), model)
+    table, elong = read_elongations(src, est.mech.cable_names)
+    t0 = time.perf_counter()
+    b = est.estimate_batch(elong)
+    seconds = time.perf_counter() - t0
+    out = {}
+    if "t" in table.column_names:
+        out["t"] = table.column("t")
+    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"f{axis}"] = b.force[:, i]
+    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"m{axis}"] = b.torque[:, i]
+    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"tip_d{axis}"] = b.displacement[:, i]
+    out["valid"] = b.valid
+    out["slack"] = b.slack
+    out["residual_m"] = b.residual_m
+    out["iterations"] = b.iterations
+    pacsv.write_csv(pa.table(out), dst)
+    return len(elong), seconds

@@ -1,0 +1,173 @@
+"""The acquisition loop: driver -> tare offsets -> estimator -> sinks, on one thread of its own."""
+
+from __future__ import annotations
+
+import enum
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from daq_service.reading import Reading
+from daq_service.sinks.base import LatestValue, SinkRunner
+from drivers.base import Driver, DriverError, Sample, Status
+from estimators.estimator import Estimator
+
+log = logging.getLogger(__name__)
+
+STALL_S = 0.5  # no sample for this long: FAULT
+RECONNECT_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
+
+
+class OperatingState(str, enum.Enum):
+    """CRTK operating states."""
+
+    DISABLED = "DISABLED"
+    ENABLED = "ENABLED"
+    PAUSED = "PAUSED"
+    FAULT = "FAULT"
+
+
+@dataclass
+class Counters:
+    samples: int = 0
+    invalid_estimates: int = 0
+    unusable_samples: int = 0  # saturated or faulty channels reported by the device
+
+
+@dataclass
+class RateMeter:
+    """Samples per second over a sliding window of arrival times."""
+
+    window_s: float = 1.0
+    _times: deque = field(default_factory=deque)
+
+    def tick(self, t: float) -> None:
+        self._times.append(t)
+        while self._times and t - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def rate(self, now: float) -> float:
+        while self._times and now - self._times[0] > self.window_s:
+            self._times.popleft()
+        if len(self._times) < 2:
+            return 0.0
+        return (len(self._times) - 1) / max(self._times[-1] - self._times[0], 1e-9)
+
+
+class Pipeline:
+    """Owns the driver and the estimator; hands every reading to the latest value and the sinks."""
+
+    def __init__(self, driver: Driver, estimator: Estimator, sinks: list[SinkRunner] | None = None) -> None:
+        self.driver, self.estimator = driver, estimator
+        self.sinks = sinks or []
+        self.latest = LatestValue()
+        self.counters = Counters()
+        self.rate = RateMeter()
+        self.state = OperatingState.DISABLED
+        self.fault: str = ""
+        mech = estimator.mech
+        # The model's tare: the spring stretch of the unloaded balance under gravity.
+        self.offsets = estimator.T0 / mech.k_spring
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.driver.open()
+        self.state = OperatingState.ENABLED
+        self._thread = threading.Thread(target=self._run, name="acquisition", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+        for runner in self.sinks:
+            runner.close()
+        self.driver.close()
+        self.state = OperatingState.DISABLED
+
+    def process(self, sample: Sample) -> Reading:
+        """One sample through the estimator to every sink."""
+        if sample.status & Status.GAP_BEFORE:
+            self.estimator.reset()
+        estimate = self.estimator.update(sample.values - self.offsets)
+        valid, reason = estimate.valid, estimate.reason
+        if sample.status.unusable:
+            self.counters.unusable_samples += 1
+            valid, reason = False, f"device status {sample.status!r}"
+        elif not valid:
+            self.counters.invalid_estimates += 1
+        reading = Reading(sample, estimate, valid, reason)
+        self.counters.samples += 1
+        self.rate.tick(sample.t_mono)
+        self.latest.handle(reading)
+        for runner in self.sinks:
+            runner.offer(reading)
+        return reading
+
+    def _run(self) -> None:
+        last = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                sample = self.driver.read(timeout=0.1)
+            except DriverError as exc:
+                self._fault(str(exc))
+                self._reconnect()
+                continue
+            now = time.monotonic()
+            if sample is None:
+                if now - last > STALL_S:
+                    self._fault(f"no sample for {now - last:.1f} s")
+                continue
+            last = now
+            if self.state is OperatingState.FAULT:
+                log.warning("samples again: ENABLED")
+                self.state, self.fault = OperatingState.ENABLED, ""
+            self.process(sample)
+
+    def _fault(self, why: str) -> None:
+        if self.state is not OperatingState.FAULT:
+            log.error("FAULT: %s", why)
+        self.state, self.fault = OperatingState.FAULT, why
+
+    def _reconnect(self) -> None:
+        attempt = 0
+        while not self._stop.is_set():
+            if self._stop.wait(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)]):
+                return
+            attempt += 1
+            try:
+                self.driver.close()
+                self.driver.open()
+                self.driver.counters.reconnects += 1
+                return
+            except DriverError as exc:
+                self.fault = str(exc)
+
+    def health(self) -> dict:
+        return {
+            "operating_state": self.state.value,
+            "fault": self.fault,
+            "sample_rate_hz": self.rate.rate(time.monotonic()),
+            "counters": {
+                **vars(self.counters),
+                "bad_frames": self.driver.counters.bad_frames,
+                "gaps": self.driver.counters.gaps,
+                "frames": self.driver.counters.frames,
+                "reconnects": self.driver.counters.reconnects,
+                "dropped_by_sinks": {r.sink.name: r.dropped for r in self.sinks},
+            },
+        }
+
+
+def wait_for_samples(pipeline: Pipeline, count: int, timeout: float) -> bool:
+    """Block until ``count`` samples have been processed (for start-up checks and tests)."""
+    deadline = time.monotonic() + timeout
+    while pipeline.counters.samples < count:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+

@@ -1,0 +1,41 @@
+"""A reading: one sample's estimate with its timestamps, and the wire forms of it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from drivers.base import Sample
+from estimators.estimator import Estimate
+
+
+@dataclass(frozen=True, slots=True)
+class Reading:
+    sample: Sample
+    estimate: Estimate
+    valid: bool
+    reason: str
+
+    @property
+    def seq(self) -> int:
+        return self.sample.seq
+
+    def measured_cf(self) -> dict:
+        e = self.estimate
+        return {"t": self.sample.t_wall, "seq": self.seq, "force": e.force.tolist(), "torque": e.torque.tolist(),
+                "frame": "B", "valid": self.valid}
+
+    def measured_cp(self) -> dict:
+        e = self.estimate
+        return {"t": self.sample.t_wall, "seq": self.seq, "position": e.position.tolist(),
+                "orientation": e.orientation.tolist(), "valid": self.valid}
+
+    def as_dict(self) -> dict:
+        e, s = self.estimate, self.sample
+        return {
+            "t": s.t_wall, "t_device": s.t_device, "seq": s.seq, "frame": "B",
+            "force": e.force.tolist(), "torque": e.torque.tolist(),
+            "position": e.position.tolist(), "displacement": e.displacement.tolist(),
+            "orientation": e.orientation.tolist(),
+            "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
+            "residual_m": e.residual_m, "status": int(s.status), "valid": self.valid, "reason": self.reason,
+        }

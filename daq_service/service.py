@@ -1,0 +1,70 @@
+"""Assembles a running acquisition from Settings: driver, estimator, pipeline, zenoh, status line."""
+
+from __future__ import annotations
+
+import logging
+
+import zenoh
+
+from daq_service.pipeline import Pipeline
+from daq_service.settings import Settings
+from daq_service.sinks.base import SinkRunner
+from daq_service.sinks.zenoh_sink import ZenohSink, zenoh_config
+from daq_service.status import StatusLine
+from drivers.base import ChannelScale, Driver
+from drivers.registry import create_driver
+from estimators.estimator import Estimator
+from estimators.mechanism import Mechanism, load_mechanism
+
+log = logging.getLogger(__name__)
+
+
+def build_driver(settings: Settings, mech: Mechanism) -> Driver:
+    d = settings.driver
+    if d.type == "sim":
+        return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m)
+    if not d.port:
+        raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
+    scales = [ChannelScale(d.scale_m_per_count)] * mech.n_cables
+    return create_driver("serial", port=d.port, channel_names=mech.cable_names, scales=scales, baudrate=d.baudrate)
+
+
+class Service:
+    """Everything that runs while the service runs; started and stopped as one."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.mechanism = load_mechanism(settings.mechanism)
+        self.estimator = Estimator(self.mechanism, settings.model)
+        self.session: zenoh.Session | None = None
+        self.status: StatusLine | None = None
+        self.running = False
+        driver = build_driver(settings, self.mechanism)
+        sinks = []
+        if settings.zenoh.enabled:
+            z = settings.zenoh
+            self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file, z.mode))
+            sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id)))
+        self.pipeline = Pipeline(driver, self.estimator, sinks)
+
+    def start(self) -> None:
+        """Start acquisition; calling it again while running does nothing."""
+        if self.running:
+            return
+        self.running = True
+        self.pipeline.start()
+        if self.settings.status_line:
+            self.status = StatusLine(self.pipeline)
+            self.status.start()
+
+    def stop(self) -> None:
+        """Stop everything; calling it again does nothing."""
+        if not self.running:
+            return
+        self.running = False
+        if self.status is not None:
+            self.status.stop()
+        self.pipeline.stop()
+        if self.session is not None:
+            self.session.close()
+            self.session = None

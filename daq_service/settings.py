@@ -1,0 +1,79 @@
+"""One Settings object. Precedence: command-line flags > environment (DAQ_*) > TOML file > defaults.
+
+Nested keys in the environment use a double underscore: ``DAQ_API__PORT=8001``.
+"""
+
+from __future__ import annotations
+
+import contextvars
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
+
+_toml_file: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml_file", default=None)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DriverSettings(_Section):
+    type: Literal["sim", "serial"] = "sim"
+    port: str | None = Field(None, description="serial device path or pyserial URL")
+    baudrate: int = Field(921600, gt=0)
+    scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
+    noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")
+    schedule: Literal["bench_ii", "none"] = "bench_ii"
+
+
+class ApiSettings(_Section):
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+
+
+class ZenohSettings(_Section):
+    enabled: bool = True
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: list[str] = []
+    config_file: Path | None = None
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DAQ_", env_nested_delimiter="__", extra="forbid")
+
+    mechanism: str = "mm2_bench_ii"
+    model: Literal["exact", "paper"] = "exact"
+    rate_hz: float = Field(1000.0, gt=0, le=100_000)
+    duration_s: float | None = Field(None, gt=0)
+    device_id: str = Field("bench", pattern=r"^[A-Za-z0-9_\-]+$")
+    status_line: bool = True
+    driver: DriverSettings = DriverSettings()
+    api: ApiSettings = ApiSettings()
+    zenoh: ZenohSettings = ZenohSettings()
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings) -> tuple[PydanticBaseSettingsSource, ...]:
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if (path := _toml_file.get()) is not None:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=path, deep_merge=True))
+        return tuple(sources)
+
+
+class SettingsError(ValueError):
+    pass
+
+
+def load_settings(config_file: Path | None = None, **overrides) -> Settings:
+    """Settings from a TOML file (if given), the environment and explicit overrides (flags)."""
+    if config_file is not None and not Path(config_file).is_file():
+        raise SettingsError(f"{config_file}: no such configuration file")
+    token = _toml_file.set(Path(config_file) if config_file else None)
+    try:
+        return Settings(**overrides)
+    finally:
+        _toml_file.reset(token)

@@ -1,0 +1,1 @@
+"""Binary sample frames over any pyserial URL or device path."""

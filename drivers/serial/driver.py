@@ -1,0 +1,76 @@
+"""Serial driver: frames from a pyserial port (a device path or any pyserial URL)."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+import serial
+
+from drivers.base import ChannelScale, DeviceNotFound, DriverCounters, DriverError, Sample, Status, WIRE_STATUS_MASK
+from drivers.serial.codec import SEQ_MODULO, Frame, StreamDecoder
+
+
+class SerialDriver:
+    def __init__(self, port: str, channel_names: Sequence[str], scales: Sequence[ChannelScale] | None = None,
+                 baudrate: int = 921600) -> None:
+        self.port, self.baudrate = port, baudrate
+        self.channel_names = tuple(channel_names)
+        scales = list(scales) if scales else [ChannelScale()] * len(self.channel_names)
+        self._scale = np.array([s.scale for s in scales])
+        self._offset = np.array([s.offset for s in scales])
+        self.counters = DriverCounters()
+        self._serial: serial.SerialBase | None = None
+        self._decoder = StreamDecoder()
+        self._pending: deque[tuple[Frame, float, float]] = deque()
+        self._last_seq: int | None = None
+
+    def open(self) -> None:
+        try:
+            self._serial = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.02)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DeviceNotFound(f"serial device {self.port!r} cannot be opened: {exc}") from exc
+
+    def close(self) -> None:
+        if self._serial is not None:
+            self._serial.close()
+            self._serial = None
+
+    def read(self, timeout: float) -> Sample | None:
+        deadline = time.monotonic() + timeout
+        while True:
+            while self._pending:
+                sample = self._to_sample(*self._pending.popleft())
+                if sample is not None:
+                    return sample
+            if self._serial is None:
+                raise DriverError(f"serial device {self.port!r} is not open")
+            try:
+                data = self._serial.read(max(1, self._serial.in_waiting))
+            except (serial.SerialException, OSError) as exc:
+                raise DeviceNotFound(f"serial device {self.port!r} went away: {exc}") from exc
+            if data:
+                t_mono, t_wall = time.monotonic(), time.time()
+                before = self._decoder.bad_frames
+                for frame in self._decoder.feed(data):
+                    self._pending.append((frame, t_mono, t_wall))
+                self.counters.bad_frames += self._decoder.bad_frames - before
+            elif time.monotonic() >= deadline:
+                return None
+
+    def _to_sample(self, frame: Frame, t_mono: float, t_wall: float) -> Sample | None:
+        status = Status(frame.status & WIRE_STATUS_MASK)
+        if len(frame.counts) != len(self.channel_names):
+            self.counters.bad_frames += 1
+            return None
+        self.counters.frames += 1
+        if self._last_seq is not None:
+            missing = (frame.seq - self._last_seq - 1) % SEQ_MODULO
+            if missing:
+                self.counters.gaps += missing
+                status |= Status.GAP_BEFORE
+        self._last_seq = frame.seq
+        values = frame.counts * self._scale + self._offset
+        return Sample(frame.seq, t_mono, t_wall, frame.t_device_us * 1e-6, values, status)

@@ -1,0 +1,39 @@
+"""The simulated bench in-process, paced in real time like a device streaming at its rate."""
+
+from __future__ import annotations
+
+import time
+
+from drivers.base import DriverCounters, Sample, Status
+from estimators.mechanism import Mechanism
+from simulated_hw.bench import SimulatedBench
+from simulated_hw.schedule import make_schedule
+
+
+class SimDriver:
+    def __init__(self, mechanism: Mechanism, rate_hz: float = 1000.0, schedule: str = "bench_ii",
+                 noise_m: float = 1e-6, seed: int | None = 0) -> None:
+        self.bench = SimulatedBench(mechanism, make_schedule(schedule, mechanism.planar), rate_hz, noise_m, seed=seed)
+        self.channel_names = mechanism.cable_names
+        self.counters = DriverCounters()
+        self._t0: float | None = None
+
+    def open(self) -> None:
+        self._t0 = time.monotonic()
+
+    def close(self) -> None:
+        self._t0 = None
+
+    def read(self, timeout: float) -> Sample | None:
+        due = self._t0 + self.bench.seq / self.bench.rate_hz
+        wait = due - time.monotonic()
+        if wait > timeout:
+            time.sleep(timeout)
+            return None
+        if wait > 0:
+            time.sleep(wait)
+        frame = self.bench.tick()
+        self.counters.frames += 1
+        scale = self.bench.scale
+        values = frame.counts * scale.scale + scale.offset
+        return Sample(frame.seq, time.monotonic(), time.time(), frame.t_device_us * 1e-6, values, Status(frame.status))

@@ -1,0 +1,55 @@
+"""The simulated bench as a device: at each tick, the spring sensors' counts under the current load."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.base import ChannelScale, Status
+from drivers.serial.codec import Frame
+from estimators.mechanism import Mechanism
+from simulated_hw.physics import Balance, BenchPhysics
+from simulated_hw.schedule import LoadSchedule
+
+COUNT_LIMIT = 2**31 - 1
+
+
+class SimulatedBench:
+    """Spring-stretch sensors on every cable: noise (m, 1 sigma), then quantisation to counts.
+
+    A device clock ticks at ``rate_hz``; each tick is one frame. Balances are solved once per load
+    step, so a tick costs only the noise and the rounding.
+    """
+
+    def __init__(self, mech: Mechanism, schedule: LoadSchedule, rate_hz: float = 1000.0,
+                 noise_m: float = 1e-6, scale: ChannelScale = ChannelScale(), seed: int | None = 0) -> None:
+        self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
+        self.noise_m, self.scale = noise_m, scale
+        self.physics = BenchPhysics(mech)
+        self._rng = np.random.default_rng(seed)
+        self._balances: dict[int, Balance] = {}
+        for i, step in enumerate(schedule.steps):
+            self._balances[i] = self.physics.balance(step.force)
+        self.seq = 0
+        self.override: np.ndarray | None = None
+
+    def balance_at(self, t: float) -> Balance:
+        if self.override is not None:
+            return self.physics.balance(self.override)
+        return self._balances[self.schedule.index_at(t)]
+
+    def load_at(self, t: float) -> np.ndarray:
+        return self.override if self.override is not None else self.schedule.force_at(t)
+
+    def tick(self) -> Frame:
+        """The next frame of the device clock."""
+        t = self.seq / self.rate_hz
+        stretch = self.balance_at(t).spring_stretch
+        if self.noise_m:
+            stretch = stretch + self._rng.normal(0.0, self.noise_m, stretch.shape)
+        counts = np.rint((stretch - self.scale.offset) / self.scale.scale)
+        status = Status(0)
+        if np.any(np.abs(counts) > COUNT_LIMIT):
+            status |= Status.SATURATED
+        frame = Frame(self.seq, int(round(t * 1e6)), int(status), np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT).astype(np.int64))
+        self.seq += 1
+        return frame

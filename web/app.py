@@ -1,0 +1,32 @@
+"""The app and its lifespan: the hardware belongs to the app's lifetime, not to module import."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from daq_service import __version__
+from daq_service.service import Service
+from daq_service.settings import Settings
+from web.routes import health, readings
+
+
+def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
+    """An app that starts ``service`` (built from ``settings`` when not given) and stops it at exit."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        svc = service or Service(settings)
+        svc.start()
+        app.state.service = svc
+        try:
+            yield
+        finally:
+            svc.stop()
+
+    app = FastAPI(title="MIRI cable-driven sensing DAQ", version=__version__, lifespan=lifespan)
+    app.include_router(health.router, prefix="/api/v1")
+    app.include_router(readings.router, prefix="/api/v1")
+    return app

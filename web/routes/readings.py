@@ -1,0 +1,35 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException
+from pydantic import BaseModel, Field
+
+from web.deps import ServiceDep
+
+router = APIRouter(prefix="/readings", tags=["readings"])
+
+
+class ReadingOut(BaseModel):
+    t: float = Field(description="unix time the frame was received, s")
+    t_device: float = Field(description="device clock, s")
+    seq: int
+    frame: str = Field(description="frame of force, torque and positions")
+    force: list[float] = Field(description="N, at P")
+    torque: list[float] = Field(description="N m, about P")
+    position: list[float] = Field(description="tip P in B, m")
+    displacement: list[float] = Field(description="of P from the tare, m")
+    orientation: list[float] = Field(description="A in B, quaternion xyzw")
+    tensions: list[float] = Field(description="per cable, N")
+    elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
+    cables: list[str]
+    residual_m: float = Field(description="rms cable-length residual of forward kinematics, m")
+    status: int
+    valid: bool
+    reason: str
+
+
+@router.get("/latest", response_model=ReadingOut, summary="The latest reading")
+def latest(service: ServiceDep) -> ReadingOut:
+    reading = service.pipeline.latest.reading
+    if reading is None:
+        raise HTTPException(503, "no reading yet: the driver has delivered no sample")
+    return ReadingOut(cables=list(service.mechanism.cable_names), **reading.as_dict())
