@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import threading
 from pathlib import Path
@@ -110,6 +111,7 @@ def cmd_run(a: argparse.Namespace) -> int:
         print(f"zenoh: {settings.zenoh.mode}, listening on {', '.join(settings.zenoh.listen) or '-'}", file=sys.stderr)
     if not settings.api.enabled:
         stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
         try:
             stop.wait(settings.duration_s)
         except KeyboardInterrupt:

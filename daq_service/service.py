@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import zenoh
 
@@ -68,3 +69,6 @@ class Service:
         if self.session is not None:
             self.session.close()
             self.session = None
+        c = self.pipeline.health()["counters"]
+        print(f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
+              f"{c['bad_frames']} bad frames, {c['gaps']} missing frames", file=sys.stderr)

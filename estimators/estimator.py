@@ -6,18 +6,19 @@ Two wrench models, both always at hand:
   kinematics.
 The tensions follow from the sensors alone: a spring sensor reads dT / k_spring, so
 dT = k_spring * elongation, and the cable lengthens by dT / k_eq (spring and cable in series).
+The arithmetic is in ``kernels``; this module holds the state and the shapes.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from estimators.kinematics import forward_kinematics
+from estimators import kernels as K
 from estimators.mechanism import Mechanism
-from estimators.statics import Statics, solve_unloaded_balance
+from estimators.statics import Model, solve_unloaded_balance
 
 WrenchModel = Literal["exact", "paper"]
 WRENCH_MODELS: tuple[str, ...] = ("exact", "paper")
@@ -42,7 +43,7 @@ class Estimate:
 
 @dataclass
 class BatchEstimate:
-    """Many readings at once: arrays with one row per sample."""
+    """Many readings at once: one row per sample."""
 
     force: np.ndarray
     torque: np.ndarray
@@ -52,87 +53,67 @@ class BatchEstimate:
     tensions: np.ndarray
     residual_m: np.ndarray
     iterations: np.ndarray
-    valid: np.ndarray
-    slack: np.ndarray = field(repr=False)
+    converged: np.ndarray
+    slack: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.converged & ~self.slack
 
 
 class Estimator:
-    """The estimator of one mechanism; ``update`` warm-starts from the previous sample."""
+    """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
     def __init__(self, mech: Mechanism, model: WrenchModel = "exact") -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
-        self.st = Statics(mech)
-        self.p0, self.S0 = solve_unloaded_balance(self.st)
-        cs0 = self.st.cables(self.p0, self.S0)
-        self.l0 = cs0.length
-        self.T0 = self.st.tensions(cs0.length)
-        self.Q0 = self.st.structure(cs0)
-        self.tip0 = self.st.tip(self.p0, self.S0)
+        self.m = Model(mech)
+        self.p0, self.S0 = solve_unloaded_balance(self.m)
+        self.Q0, self.l0 = self.m.cables(self.p0, self.S0)
+        self.T0 = self.m.tensions(self.l0)
+        self.tip0 = self.m.tip(self.p0, self.S0)
+        self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0])
+        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0])
+        self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
+                      model == "paper")
+        self._names = np.array(mech.cable_names)
         self._p, self._S = self.p0.copy(), self.S0.copy()
+        self._row = np.empty(K.ROW)
+        self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
 
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""
-        self._p, self._S = self.p0.copy(), self.S0.copy()
-
-    def _wrench(self, sol, T1: np.ndarray, dT: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        st, geo = self.st, self.st.geo
-        if self.model == "paper":
-            U = -np.einsum("ij,...j->...i", self.Q0, dT)
-            S = np.broadcast_to(self.S0, sol.S.shape)
-        else:
-            U = -np.einsum("...ij,...j->...i", sol.Q, T1) - st.gravity_wrench(sol.S)
-            S = sol.S
-        d = geo.dim
-        force, moment_g = U[..., :d], U[..., d:]
-        moment_p = st.moment_about_p(S, force, moment_g)
-        return geo.lift(force), geo.lift_moment(moment_p)
+        self._p[:], self._S[:] = self.p0, self.S0
 
     def update(self, elongation: np.ndarray) -> Estimate:
         """One sample: elongations (n,) in m relative to the tare."""
-        elongation = np.asarray(elongation, dtype=float)
-        dT = self.mech.k_spring * elongation
-        T1 = self.T0 + dT
-        slack = T1 <= 0.0
-        sol = forward_kinematics(self.st, self.l0 + dT / self.st.k_eq, self._p, self._S)
-        force, torque = self._wrench(sol, T1, dT)
+        elongation = np.ascontiguousarray(elongation, dtype=float)
+        row = self._row
+        valid = K.estimate_one(*self._args, elongation, self._p, self._S, row)
+        tensions = self.T0 + self.mech.k_spring * elongation
         reason = ""
-        if slack.any():
-            reason = "slack cable: " + ", ".join(np.array(self.mech.cable_names)[slack])
-        elif not sol.converged:
-            reason = f"forward kinematics did not converge in {int(sol.iterations)} iterations"
-        valid = not reason
-        if valid:
-            self._p, self._S = sol.p, sol.S
-        else:
-            self.reset()
-        geo = self.st.geo
-        tip = self.st.tip(sol.p, sol.S)
+        if not valid:
+            if row[K.SLACK]:
+                reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
+            else:
+                reason = f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
         return Estimate(
-            force=force, torque=torque, position=geo.lift(tip), displacement=geo.lift(tip - self.tip0),
-            orientation=geo.quaternion(sol.S), tensions=T1, elongations=elongation,
-            residual_m=float(sol.residual_m), iterations=int(sol.iterations), valid=valid, reason=reason,
+            force=row[K.FORCE].copy(), torque=row[K.TORQUE].copy(), position=row[K.POSITION].copy(),
+            displacement=row[K.DISPLACEMENT].copy(), orientation=row[K.QUAT].copy(), tensions=tensions,
+            elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
+            valid=bool(valid), reason=reason,
         )
 
-    def estimate_batch(self, elongation: np.ndarray, chunk: int = 16384) -> BatchEstimate:
-        """Rows of elongations (N, n) in m relative to the tare, vectorised over rows."""
-        elongation = np.asarray(elongation, dtype=float)
-        parts = [self._batch(elongation[i : i + chunk]) for i in range(0, len(elongation), chunk)]
-        if not parts:
-            parts = [self._batch(np.zeros((0, self.mech.n_cables)))]
-        return BatchEstimate(**{k: np.concatenate([getattr(b, k) for b in parts]) for k in BatchEstimate.__dataclass_fields__})
-
-    def _batch(self, elongation: np.ndarray) -> BatchEstimate:
-        dT = self.mech.k_spring * elongation
-        T1 = self.T0 + dT
-        slack = np.any(T1 <= 0.0, -1)
-        sol = forward_kinematics(self.st, self.l0 + dT / self.st.k_eq, self.p0, self.S0)
-        force, torque = self._wrench(sol, T1, dT)
-        geo = self.st.geo
-        tip = self.st.tip(sol.p, sol.S)
+    def estimate_batch(self, elongation: np.ndarray, chunk: int = 4096) -> BatchEstimate:
+        """Rows of elongations (N, n) in m relative to the tare, in parallel chunks of rows."""
+        elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
+        out = np.empty((len(elongation), K.ROW))
+        K.estimate_rows(*self._args, elongation, chunk, out)
         return BatchEstimate(
-            force=force, torque=torque, position=geo.lift(tip), displacement=geo.lift(tip - self.tip0),
-            orientation=geo.quaternion(sol.S), tensions=T1, residual_m=sol.residual_m,
-            iterations=sol.iterations, valid=sol.converged & ~slack, slack=slack,
+            force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
+            displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
+            tensions=self.T0 + self.mech.k_spring * elongation, residual_m=out[:, K.RESIDUAL],
+            iterations=out[:, K.ITERATIONS].astype(np.int64), converged=out[:, K.CONVERGED] > 0,
+            slack=out[:, K.SLACK] > 0,
         )

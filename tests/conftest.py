@@ -1,0 +1,75 @@
+"""Shared test helpers: free ports, and service processes that are always cleaned up."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """Compile the estimator's kernels once, into numba's cache, before any service process needs them."""
+    from estimators import Estimator, load_mechanism
+
+    Estimator(load_mechanism("mm2_bench_ii")).estimate_batch(np.zeros((2, 8)))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def daq_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "daq_service.cli", *args]
+
+
+class Processes:
+    """Processes a test starts; all are ended when the test ends, whatever happened."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str, **kw) -> subprocess.Popen:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}
+        p = subprocess.Popen(daq_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **kw)
+        self.procs.append(p)
+        return p
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+
+@pytest.fixture
+def procs() -> Iterator[Processes]:
+    ps = Processes()
+    try:
+        yield ps
+    finally:
+        ps.close()
+
+
+def wait_until(predicate, timeout: float, interval: float = 0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if (value := predicate()):
+            return value
+        time.sleep(interval)
+    raise TimeoutError(f"condition not met within {timeout} s")

@@ -1,0 +1,92 @@
+"""The acquisition loop with the in-process simulator: sinks that lag, samples that are bad."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from daq_service.pipeline import OperatingState, Pipeline, wait_for_samples
+from daq_service.sinks.base import SinkRunner
+from drivers.base import DriverCounters, Sample, Status
+from drivers.sim import SimDriver
+from estimators import Estimator, load_mechanism
+
+
+class SlowSink:
+    name = "slow"
+
+    def __init__(self, delay):
+        self.delay, self.seen, self.closed = delay, [], False
+
+    def handle(self, reading):
+        time.sleep(self.delay)
+        self.seen.append(reading.seq)
+
+    def close(self):
+        self.closed = True
+
+
+def test_a_slow_sink_loses_its_own_readings_and_never_slows_acquisition():
+    mech = load_mechanism("mm2_bench_ii")
+    slow = SlowSink(0.01)  # 100 readings/s against a 1 kHz stream
+    runner = SinkRunner(slow, capacity=64)
+    pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech), [runner])
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 100, 20)
+        t0, n0 = time.monotonic(), pipe.counters.samples
+        time.sleep(2.0)
+        rate = (pipe.counters.samples - n0) / (time.monotonic() - t0)
+    finally:
+        pipe.stop()
+    assert rate > 900, f"acquisition slowed to {rate:.0f} Hz by a slow sink"
+    assert runner.dropped > 1000 and slow.closed
+    assert slow.seen == sorted(slow.seen)
+    assert pipe.health()["counters"]["dropped_by_sinks"] == {"slow": runner.dropped}
+
+
+class ScriptedDriver:
+    """Replays given samples (used only to reach states a simulator does not produce on its own)."""
+
+    def __init__(self, names, samples):
+        self.channel_names, self.counters = names, DriverCounters()
+        self._samples = list(samples)
+
+    def open(self):
+        pass
+
+    def close(self):
+        pass
+
+    def read(self, timeout):
+        if self._samples:
+            return self._samples.pop(0)
+        time.sleep(timeout)
+        return None
+
+
+def test_saturated_samples_and_stalls_are_never_valid():
+    mech = load_mechanism("mm2_bench_ii")
+    est = Estimator(mech)
+    tare = est.T0 / mech.k_spring
+    now = time.monotonic()
+    samples = [Sample(i, now, time.time(), i * 1e-3, tare.copy(), Status(0)) for i in range(3)]
+    samples[1] = Sample(1, now, time.time(), 1e-3, tare.copy(), Status.SATURATED)
+    pipe = Pipeline(ScriptedDriver(mech.cable_names, samples), est)
+    seen = []
+    pipe.latest.handle = lambda r, orig=pipe.latest.handle: (seen.append(r), orig(r))
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 3, 5)
+        deadline = time.monotonic() + 3
+        while pipe.state is not OperatingState.FAULT and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert pipe.state is OperatingState.FAULT and "no sample" in pipe.fault
+    finally:
+        pipe.stop()
+    assert [r.valid for r in seen] == [True, False, True]
+    assert "SATURATED" in seen[1].reason
+    assert np.allclose(seen[0].estimate.force, 0, atol=1e-9)
+    assert pipe.counters.unusable_samples == 1

@@ -1,0 +1,33 @@
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from daq_service.settings import SettingsError, load_settings
+
+
+def test_flags_over_environment_over_file_over_defaults(tmp_path, monkeypatch):
+    cfg = tmp_path / "daq.toml"
+    cfg.write_text('rate_hz = 500\ndevice_id = "from_file"\n[api]\nport = 8100\nhost = "127.0.0.2"\n[zenoh]\nlisten = ["tcp/127.0.0.1:7500"]\n')
+    monkeypatch.setenv("DAQ_API__PORT", "8200")
+    monkeypatch.setenv("DAQ_DEVICE_ID", "from_env")
+    s = load_settings(cfg, device_id="from_flag")
+    assert s.rate_hz == 500 and s.api.host == "127.0.0.2"  # file
+    assert s.api.port == 8200  # environment over file
+    assert s.device_id == "from_flag"  # flag over environment
+    assert s.zenoh.listen == ["tcp/127.0.0.1:7500"] and s.mechanism == "mm2_bench_ii"
+
+
+def test_defaults_are_the_simulated_bench_on_loopback(monkeypatch):
+    for var in ("DAQ_API__PORT", "DAQ_DEVICE_ID"):
+        monkeypatch.delenv(var, raising=False)
+    s = load_settings()
+    assert (s.driver.type, s.rate_hz, s.api.host, s.api.port) == ("sim", 1000.0, "127.0.0.1", 8000)
+    assert s.zenoh.listen == ["tcp/127.0.0.1:7447"] and s.zenoh.mode == "peer"
+
+
+def test_bad_values_name_the_setting(tmp_path):
+    with pytest.raises(ValidationError, match="device_id"):
+        load_settings(device_id="has space")
+    with pytest.raises(SettingsError, match="no such configuration file"):
+        load_settings(tmp_path / "nope.toml")

@@ -1,0 +1,61 @@
+"""The REST endpoints on a running service (a real uvicorn in another process)."""
+
+from __future__ import annotations
+
+import httpx
+import numpy as np
+import pytest
+
+from ..conftest import free_port, wait_until
+
+pytestmark = pytest.mark.hil
+
+
+def get(url):
+    try:
+        r = httpx.get(url, timeout=2)
+        return r if r.status_code == 200 else None
+    except httpx.TransportError:
+        return None
+
+
+def test_health_latest_and_docs(procs):
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    svc = procs.start("run", "--sim", "--rate", "500", "--duration", "30", "--api-port", str(port), "--no-zenoh",
+                      "--schedule", "none", "--quiet")
+    wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
+    h1 = httpx.get(f"{base}/api/v1/health").json()
+    wait_until(lambda: httpx.get(f"{base}/api/v1/health").json()["sample_rate_hz"] > 400, timeout=10)
+    h = httpx.get(f"{base}/api/v1/health").json()
+    assert h["operating_state"] == "ENABLED" and h["mechanism"] == "mm2_bench_ii" and h["device_id"] == "bench"
+    assert 450 < h["sample_rate_hz"] < 550
+    assert h["counters"]["samples"] > h1["counters"]["samples"]
+    assert h["counters"]["bad_frames"] == 0 and h["counters"]["invalid_estimates"] == 0
+    r = httpx.get(f"{base}/api/v1/readings/latest").json()
+    assert r["valid"] and r["frame"] == "B" and len(r["tensions"]) == 8 and len(r["cables"]) == 8
+    assert np.linalg.norm(r["force"]) < 0.05  # unloaded: zero within the sensors' noise
+    assert np.linalg.norm(r["displacement"]) < 1e-4
+    assert all(t > 5 for t in r["tensions"])  # the 6 N preload, less A's weight on the upper ring
+    spec = httpx.get(f"{base}/openapi.json").json()
+    assert {"/api/v1/health", "/api/v1/readings/latest"} <= set(spec["paths"])
+    assert httpx.get(f"{base}/docs").status_code == 200
+    svc.terminate()  # SIGTERM, as a process manager stops it: a clean shutdown, then exit
+    svc.wait(10)
+    assert "stopped:" in svc.stderr.read()
+
+
+def test_service_over_the_serial_link_of_a_simulator_process(procs):
+    dev = procs.start("sim", "--serial-link", "--schedule", "bench_ii", "--corrupt-rate", "0.01")
+    path = dev.stdout.readline().split(": ", 1)[1].strip()
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    procs.start("run", "--serial", path, "--api-port", str(port), "--no-zenoh", "--quiet", "--duration", "30")
+    wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
+    wait_until(lambda: httpx.get(f"{base}/api/v1/health").json()["counters"]["bad_frames"] > 0, timeout=10)
+    # The schedule's first load (3.25 N) arrives 2 s after the device started.
+    reading = wait_until(lambda: (r := httpx.get(f"{base}/api/v1/readings/latest").json())["valid"]
+                         and np.linalg.norm(r["force"]) > 3.0 and r, timeout=15)
+    assert np.linalg.norm(reading["force"]) == pytest.approx(3.25, rel=0.01)
+    h = httpx.get(f"{base}/api/v1/health").json()
+    assert h["operating_state"] == "ENABLED" and h["counters"]["gaps"] > 0
