@@ -21,9 +21,9 @@ class SimulatedBench:
     """
 
     def __init__(self, mech: Mechanism, schedule: LoadSchedule, rate_hz: float = 1000.0,
-                 noise_m: float = 1e-6, scale: ChannelScale = ChannelScale(), seed: int | None = 0) -> None:
+                 noise_m: float = 1e-6, scale: ChannelScale | None = None, seed: int | None = 0) -> None:
         self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
-        self.noise_m, self.scale = noise_m, scale
+        self.noise_m, self.scale = noise_m, scale or ChannelScale()
         self.physics = BenchPhysics(mech)
         self._rng = np.random.default_rng(seed)
         self._balances: dict[int, Balance] = {}
@@ -50,6 +50,6 @@ class SimulatedBench:
         status = Status(0)
         if np.any(np.abs(counts) > COUNT_LIMIT):
             status |= Status.SATURATED
-        frame = Frame(self.seq, int(round(t * 1e6)), int(status), np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT).astype(np.int64))
+        frame = Frame(self.seq, round(t * 1e6), int(status), np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT).astype(np.int64))
         self.seq += 1
         return frame

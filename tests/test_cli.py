@@ -10,7 +10,7 @@ from .conftest import daq_command, free_port
 
 
 def run(*args, timeout=60):
-    return subprocess.run(daq_command(*args), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(daq_command(*args), check=False, capture_output=True, text=True, timeout=timeout)
 
 
 def test_unknown_flag():

@@ -40,8 +40,8 @@ class ZenohSink:
     def __init__(self, session: zenoh.Session, device_id: str) -> None:
         # Reliable and blocking: a stalled network holds this sink's thread, never the acquisition
         # loop, whose queue in front of the sink drops (and counts) what cannot be sent.
-        opts = dict(encoding=zenoh.Encoding.APPLICATION_JSON, congestion_control=zenoh.CongestionControl.BLOCK,
-                    reliability=zenoh.Reliability.RELIABLE, express=True)
+        opts = {"encoding": zenoh.Encoding.APPLICATION_JSON, "congestion_control": zenoh.CongestionControl.BLOCK,
+                "reliability": zenoh.Reliability.RELIABLE, "express": True}
         self._cf = session.declare_publisher(key(device_id, "measured_cf"), priority=zenoh.Priority.REAL_TIME, **opts)
         self._cp = session.declare_publisher(key(device_id, "measured_cp"), **opts)
 

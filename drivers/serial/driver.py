@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import numpy as np
 import serial
 
-from drivers.base import ChannelScale, DeviceNotFound, DriverCounters, DriverError, Sample, Status, WIRE_STATUS_MASK
+from drivers.base import WIRE_STATUS_MASK, ChannelScale, DeviceNotFound, DriverCounters, DriverError, Sample, Status
 from drivers.serial.codec import SEQ_MODULO, Frame, StreamDecoder
 
 

@@ -25,7 +25,7 @@ def bench_ii():
 
 
 def test_exact_estimate_recovers_every_bench_ii_load(bench_ii):
-    mech, physics, exact, _ = bench_ii
+    _, physics, exact, _ = bench_ii
     tare = physics.unloaded
     worst_force = worst_tip = 0.0
     for direction in directions():
@@ -45,7 +45,7 @@ def test_exact_estimate_recovers_every_bench_ii_load(bench_ii):
 def test_paper_form_is_eq5_at_the_tare_and_departs_under_preload(bench_ii):
     """eq. 5, U_P = -Q_0 dT, with Q_0 built here from the simulator's tare geometry; under 6 N of
     preload it misses bench II's loads by far, as REFERENCE.md predicts (the (Q_1 - Q_0) T_1 term)."""
-    mech, physics, exact, paper = bench_ii
+    mech, physics, _, paper = bench_ii
     tare = physics.unloaded
     anchors = tare.position + mech.mobile @ tare.rotation.T
     r = (mech.fixed - anchors) / np.linalg.norm(mech.fixed - anchors, axis=1)[:, None]
@@ -58,7 +58,7 @@ def test_paper_form_is_eq5_at_the_tare_and_departs_under_preload(bench_ii):
 
 
 def test_batch_matches_streaming(bench_ii):
-    mech, physics, exact, _ = bench_ii
+    _, physics, exact, _ = bench_ii
     tare = physics.unloaded.spring_stretch
     rows = np.array([physics.balance(m * d).spring_stretch - tare for d in directions((10, 30), 4) for m in (1.0, 9.57)])
     batch = exact.estimate_batch(rows)
@@ -69,7 +69,7 @@ def test_batch_matches_streaming(bench_ii):
 
 
 def test_slack_cable_and_garbage_are_invalid_not_wrong(bench_ii):
-    mech, _, exact, _ = bench_ii
+    _, _, exact, _ = bench_ii
     slack = np.zeros(8)
     slack[0] = -0.02  # 20 mm shorter spring: tension far below zero
     e = exact.update(slack)
@@ -90,7 +90,7 @@ def test_planar_mechanism_round_trip(tmp_path):
 
 
 def test_quantised_noisy_sensors_give_a_residual_and_a_close_force(bench_ii):
-    mech, physics, exact, _ = bench_ii
+    _, physics, exact, _ = bench_ii
     rng = np.random.default_rng(3)
     load = np.array([1.0, -1.0, -5.0])
     stretch = physics.balance(load).spring_stretch - physics.unloaded.spring_stretch
