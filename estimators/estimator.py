@@ -6,6 +6,9 @@ Two wrench models, both always at hand:
   kinematics.
 The tensions follow from the sensors alone: a spring sensor reads dT / k_spring, so
 dT = k_spring * elongation, and the cable lengthens by dT / k_eq (spring and cable in series).
+With the paper's model, a mechanism's amplification values scale the results: CF = VF x F and
+CD = VD x displacement (Fig. 15). MM3 is read from the moment balance about its joint (``mm3``).
+Every estimate carries a 1-sigma per axis from the sensors' noise (``kernels.wrench_sigma``).
 The arithmetic is in ``kernels``; this module holds the state and the shapes.
 """
 
@@ -18,6 +21,7 @@ import numpy as np
 
 from estimators import kernels as K
 from estimators.mechanism import Mechanism
+from estimators.mm3 import mm3_from_moment
 from estimators.statics import Model, solve_unloaded_balance
 
 WrenchModel = Literal["exact", "paper"]
@@ -39,6 +43,8 @@ class Estimate:
     iterations: int
     valid: bool
     reason: str = ""
+    sigma_force: np.ndarray | None = None
+    sigma_torque: np.ndarray | None = None
 
 
 @dataclass
@@ -55,6 +61,8 @@ class BatchEstimate:
     iterations: np.ndarray
     converged: np.ndarray
     slack: np.ndarray
+    sigma_force: np.ndarray
+    sigma_torque: np.ndarray
 
     @property
     def valid(self) -> np.ndarray:
@@ -64,7 +72,8 @@ class BatchEstimate:
 class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
-    def __init__(self, mech: Mechanism, model: WrenchModel = "exact") -> None:
+    def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float = 1e-6,
+                 resolution_m: float = 1e-7) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
@@ -74,7 +83,9 @@ class Estimator:
         self.T0 = self.m.tensions(self.l0)
         self.tip0 = self.m.tip(self.p0, self.S0)
         self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0])
-        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0])
+        # Quantisation adds the variance of a uniform error over one count.
+        noise = np.full(mech.n_cables, np.sqrt(sensor_noise_m**2 + resolution_m**2 / 12.0))
+        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, noise])
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
         self._names = np.array(mech.cable_names)
@@ -98,22 +109,39 @@ class Estimator:
                 reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
             else:
                 reason = f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
+        out = self._finish(row[None, :])
         return Estimate(
-            force=row[K.FORCE].copy(), torque=row[K.TORQUE].copy(), position=row[K.POSITION].copy(),
-            displacement=row[K.DISPLACEMENT].copy(), orientation=row[K.QUAT].copy(), tensions=tensions,
+            force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
+            displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
             elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
-            valid=bool(valid), reason=reason,
+            valid=bool(valid), reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
         )
+
+    def _finish(self, rows: np.ndarray) -> np.ndarray:
+        """The model-specific last step on kernel rows (a copy): MM3's moment balance, VF and VD."""
+        out = rows.copy()
+        if self.mech.model == "MM3":
+            mm3_from_moment(out, self.mech.load_direction)
+        if self.model == "paper":
+            if self.mech.vf is not None:
+                out[:, K.FORCE] *= self.mech.vf
+                out[:, K.TORQUE] *= self.mech.vf
+                out[:, K.SIGMA_FORCE] *= self.mech.vf
+                out[:, K.SIGMA_TORQUE] *= self.mech.vf
+            if self.mech.vd is not None:
+                out[:, K.DISPLACEMENT] *= self.mech.vd
+        return out
 
     def estimate_batch(self, elongation: np.ndarray, chunk: int = 4096) -> BatchEstimate:
         """Rows of elongations (N, n) in m relative to the tare, in parallel chunks of rows."""
         elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
         out = np.empty((len(elongation), K.ROW))
         K.estimate_rows(*self._args, elongation, chunk, out)
+        out = self._finish(out)
         return BatchEstimate(
             force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
             displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
             tensions=self.T0 + self.mech.k_spring * elongation, residual_m=out[:, K.RESIDUAL],
             iterations=out[:, K.ITERATIONS].astype(np.int64), converged=out[:, K.CONVERGED] > 0,
-            slack=out[:, K.SLACK] > 0,
+            slack=out[:, K.SLACK] > 0, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
         )

@@ -21,7 +21,9 @@ from numba import njit, prange
 # Columns of one estimate row.
 FORCE, TORQUE, POSITION, DISPLACEMENT, QUAT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 16)
 RESIDUAL, ITERATIONS, CONVERGED, SLACK = 16, 17, 18, 19
-ROW = 20
+SIGMA_FORCE, SIGMA_TORQUE, SIGMA_U = slice(20, 23), slice(23, 26), slice(26, 32)
+ROW = 32
+FD_STEP = 1e-7  # m and rad: central differences of the balance for the noise model
 
 MAX_ITERATIONS = 30
 # Gauss-Newton converges quadratically here: after a step of 1 nm the pose is off by ~1e-16 m.
@@ -165,17 +167,76 @@ def quaternion_xyzw(S, out):
 
 
 @njit(cache=True)
+def balance_jacobian(fixed, mobile, com, weight, p, S, T, dofs):
+    """G = d(Q T + U_G)/d twist at fixed tensions (6, len(dofs)): how the cables' and gravity's
+    wrench turns with the pose (the geometric part of the stiffness), by central differences."""
+    n = fixed.shape[0]
+    G = np.empty((6, dofs.shape[0]))
+    Q = np.empty((6, n))
+    length = np.empty(n)
+    arm = np.empty(3)
+    m = np.empty(3)
+    twist = np.zeros(6)
+    for a in range(dofs.shape[0]):
+        for sign in (1.0, -1.0):
+            twist[:] = 0.0
+            twist[dofs[a]] = sign * FD_STEP
+            pp = p + twist[:3]
+            Sp = rotate_by(twist[3:], S)
+            cables(fixed, mobile, pp, Sp, Q, length)
+            arm[:] = Sp @ com
+            cross(arm, weight, m)
+            for k in range(6):
+                w = np.sum(Q[k] * T) + (weight[k] if k < 3 else m[k - 3])
+                if sign > 0:
+                    G[k, a] = w
+                else:
+                    G[k, a] = (G[k, a] - w) / (2.0 * FD_STEP)
+    return G
+
+
+@njit(cache=True)
+def wrench_sigma(J, sigma, arm_p, out):
+    """Propagates independent sensor noise (sigma per channel, m) through U = J elongation: the
+    1-sigma of U (about G) and of the force and the torque about P."""
+    C = (J * sigma**2) @ J.T
+    L = np.eye(6)
+    L[3, 1], L[3, 2] = arm_p[2], -arm_p[1]
+    L[4, 0], L[4, 2] = -arm_p[2], arm_p[0]
+    L[5, 0], L[5, 1] = arm_p[1], -arm_p[0]
+    Cp = L @ C @ L.T
+    for k in range(6):
+        out[SIGMA_U][k] = math.sqrt(max(C[k, k], 0.0))
+    for k in range(3):
+        out[SIGMA_FORCE][k] = math.sqrt(max(Cp[k, k], 0.0))
+        out[SIGMA_TORQUE][k] = math.sqrt(max(Cp[3 + k, 3 + k], 0.0))
+
+
+@njit(cache=True)
+def noise_jacobian(Q, G, dofs, k_spring, k_eq):
+    """dU/d elongation for the exact model: U = -Q T - U_G with T = T_0 + k_s d and the pose moving
+    by dx = -(Q_d Q_d^T)^-1 Q_d dl, dl = k_s d / k_eq, so J = [-Q + G (Q_d Q_d^T)^-1 Q_d / k_eq] k_s."""
+    nd, n = dofs.shape[0], Q.shape[1]
+    Qd = np.empty((nd, n))
+    for a in range(nd):
+        Qd[a] = Q[dofs[a]]
+    X = np.linalg.solve(Qd @ Qd.T, Qd) / k_eq
+    return (-Q + G @ X) * k_spring
+
+
+@njit(cache=True)
 def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongation, p, S, out):
     """One sample, warm-started from (p, S) (updated in place when the estimate is valid).
 
-    vectors rows: com, point_p, weight (m g), tip0, p0; springs rows: k_spring, k_eq, T0, l0.
+    vectors rows: com, point_p, weight (m g), tip0, p0; springs rows: k_spring, k_eq, T0, l0,
+    sensor noise (m, 1 sigma).
     Tensions: T_1 = T_0 + dT with dT = k_spring * elongation; lengths l = l_0 + dT / k_eq.
     Wrench, paper (eq. 5): U_P = -Q_0 dT; exact: U_P = -Q_1 T_1 - U_G(pose_1). Moments are about
     A's origin G, and the torque reported is about P.
     """
     n = fixed.shape[0]
     com, point_p, weight, tip0 = vectors[0], vectors[1], vectors[2], vectors[3]
-    k_spring, k_eq, T0, l0 = springs[0], springs[1], springs[2], springs[3]
+    k_spring, k_eq, T0, l0, noise = springs[0], springs[1], springs[2], springs[3], springs[4]
     dT = k_spring * elongation
     T1 = T0 + dT
     target = l0 + dT / k_eq
@@ -210,6 +271,13 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
     q = np.empty(4)
     quaternion_xyzw(Sw, q)
     out[QUAT] = q
+    if paper:
+        J = -Q0 * k_spring
+    elif converged:
+        J = noise_jacobian(Q, balance_jacobian(fixed, mobile, com, weight, pw, Sw, T1, dofs), dofs, k_spring, k_eq)
+    else:
+        J = np.full((6, n), np.nan)
+    wrench_sigma(J, noise, arm_p, out)
     out[RESIDUAL] = math.sqrt(np.mean((length - target) ** 2))
     out[ITERATIONS] = iterations
     slack = np.any(T1 <= 0.0)

@@ -4,6 +4,13 @@ A file gives the geometry of the mobile part A and the fixed part B, the cables 
 their springs. At the nominal pose A's frame coincides with B's. The shared physics (a definition,
 not code) is: cable i's tension is ``preload + k_eq * (l - l_nominal)``, never below zero, where l is
 the anchor-to-exit distance; ``k_eq`` is spring and cable in series (assumption 3 of the paper).
+
+Degrees of freedom: MM1 and MM2 move freely, 3 in the plane and 6 in space. MM3 ([12]) turns about a
+revolute joint at O, which is A's and B's origin: one degree of freedom, the rotation about z. Its
+optional ``load_direction`` (B frame) is the direction of the load at P, when the bench fixes it.
+
+Optional: ``[amplification] vf, vd``, the paper's force and displacement amplification values
+(Fig. 15), applied by the paper's estimator only.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ class Mechanism:
     k_cable: np.ndarray  # (n,) N/m, inf for an inextensible cable
     preload: np.ndarray  # (n,) N
     source: str = "<memory>"
+    vf: float | None = None
+    vd: float | None = None
+    load_direction: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -52,7 +62,14 @@ class Mechanism:
 
     @property
     def dof(self) -> int:
-        return 3 if self.planar else 6
+        return len(self.dofs)
+
+    @property
+    def dofs(self) -> tuple[int, ...]:
+        """Which of the twist's components (vx vy vz wx wy wz) move: MM3 turns about z at O only."""
+        if self.model == "MM3":
+            return (5,)
+        return (0, 1, 5) if self.planar else (0, 1, 2, 3, 4, 5)
 
     @property
     def n_cables(self) -> int:
@@ -128,18 +145,38 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
             c.fail("mobile_mm", "coincides with fixed_mm: the cable has no length at the nominal pose")
     if len(set(names)) != len(names):
         r.fail("cable", f"cable names must be unique, got {names}")
-    dof = 3 if planar else 6
+    if model == "MM3" and not planar:
+        r.fail("planar", "MM3 is planar (a revolute joint at O and two cables); set planar = true")
+    dof = 1 if model == "MM3" else (3 if planar else 6)
     if len(names) <= dof:
         r.fail("cable", f"{len(names)} cables cannot hold {dof} degrees of freedom in tension; give at least {dof + 1}")
+    vf = vd = None
+    if "amplification" in doc:
+        amp = doc["amplification"]
+        a = _Reader(amp, source, prefix="amplification.")
+        if not isinstance(amp, dict):
+            r.fail("amplification", "must be a table with vf and vd")
+        vf = a.number("vf", positive=True) if "vf" in amp else None
+        vd = a.number("vd", positive=True) if "vd" in amp else None
+    load_direction = None
+    if "load_direction" in doc:
+        if model != "MM3":
+            r.fail("load_direction", "only MM3 takes a load direction (its cables sense one moment)")
+        load_direction = r.vector("load_direction", dim)
+        if not np.linalg.norm(load_direction) > 0:
+            r.fail("load_direction", "must not be zero")
+        load_direction = load_direction / np.linalg.norm(load_direction)
     extra = {k: v for k, v in doc.items() if k not in _KNOWN}
     return Mechanism(
         name=name, model=model, planar=planar, mass_kg=mass, com=com, point_p=point_p, gravity=gravity,
         cable_names=tuple(names), fixed=np.array(fixed), mobile=np.array(mobile), k_spring=np.array(ks),
-        k_cable=np.array(kc), preload=np.array(pre), source=source, extra=extra,
+        k_cable=np.array(kc), preload=np.array(pre), source=source, vf=vf, vd=vd,
+        load_direction=load_direction, extra=extra,
     )
 
 
-_KNOWN = {"name", "model", "planar", "mass_kg", "com_mm", "point_p_mm", "gravity", "cable"}
+_KNOWN = {"name", "model", "planar", "mass_kg", "com_mm", "point_p_mm", "gravity", "cable", "amplification",
+          "load_direction"}
 
 
 class _Reader:

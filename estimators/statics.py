@@ -8,9 +8,6 @@ from scipy.optimize import least_squares
 from estimators import kernels
 from estimators.mechanism import Mechanism
 
-PLANAR_DOFS = np.array([0, 1, 5])
-SPATIAL_DOFS = np.arange(6)
-
 
 def to3(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
@@ -27,7 +24,7 @@ class Model:
         self.weight = mech.mass_kg * to3(mech.gravity)
         self.k_spring, self.k_eq, self.preload = mech.k_spring, mech.k_eq, mech.preload
         self.l_nominal = mech.l_nominal
-        self.dofs = PLANAR_DOFS if mech.planar else SPATIAL_DOFS
+        self.dofs = np.array(mech.dofs)
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A pose from its coordinates over the mechanism's degrees of freedom, from the nominal."""

@@ -46,10 +46,14 @@ class BenchPhysics:
         ks, kc = mech.k_spring, mech.k_cable
         self.k_series = np.array([s if np.isinf(c) else 1.0 / (1.0 / s + 1.0 / c) for s, c in zip(ks, kc)])
         self.rest = np.linalg.norm(self.fixed - self.mobile, axis=1)
-        self._last = np.zeros(3 if mech.planar else 6)
+        # MM3 turns about its revolute joint at O (A's and B's origin); the joint takes the forces.
+        self.joint = mech.model == "MM3"
+        self._last = np.zeros(1 if self.joint else 3 if mech.planar else 6)
         self.unloaded = self.balance(np.zeros(3))
 
     def _pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
+        if self.joint:
+            return np.zeros(3), Rotation.from_euler("z", x[0])
         if self.mech.planar:
             return np.array([x[0], x[1], 0.0]), Rotation.from_euler("z", x[2])
         return x[:3], Rotation.from_rotvec(x[3:])
@@ -68,6 +72,8 @@ class BenchPhysics:
         com, tip = p + R.apply(self.com), p + R.apply(self.point_p)
         f = pulls.sum(0) + self.weight + force
         m = np.cross(anchors, pulls).sum(0) + np.cross(com, self.weight) + np.cross(tip, force) + moment
+        if self.joint:
+            return m[2:]
         return np.array([f[0], f[1], m[2]]) if self.mech.planar else np.concatenate([f, m])
 
     def balance(self, force: np.ndarray, moment: np.ndarray | None = None) -> Balance:
