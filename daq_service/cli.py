@@ -70,6 +70,10 @@ def parser() -> argparse.ArgumentParser:
     _add_sim(sub)
     _add_estimate(sub)
     sub.add_parser("mechanisms", help="list the packaged mechanism files")
+    an = sub.add_parser("analyze", help="stability of a mechanism's balance: stiffness, eigenvalues, Q's conditioning")
+    an.add_argument("--mechanism", required=True)
+    an.add_argument("--load", type=float, nargs="+", metavar="F", help="force at P, N, B frame (2 or 3 numbers)")
+    an.add_argument("--json", action="store_true", help="print JSON")
     b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
     b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
     return ap
@@ -175,6 +179,20 @@ def cmd_mechanisms(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_analyze(a: argparse.Namespace) -> int:
+    import json
+
+    from estimators.mechanism import load_mechanism
+    from estimators.stability import analyze, format_report
+
+    mech = load_mechanism(a.mechanism)
+    if a.load is not None and len(a.load) != mech.dim:
+        raise CliError(f"--load takes {mech.dim} numbers for {mech.name}, got {len(a.load)}")
+    st = analyze(mech, a.load)
+    print(json.dumps(st.as_dict(), indent=2) if a.json else format_report(st))
+    return 0
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     from daq_service.bench import run_bench
 
@@ -182,7 +200,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "mechanisms": cmd_mechanisms, "bench": cmd_bench}
+COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
+            "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

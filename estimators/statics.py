@@ -53,14 +53,21 @@ class Model:
 
 def solve_unloaded_balance(model: Model) -> tuple[np.ndarray, np.ndarray]:
     """The starting balance under gravity with no external load (the model's tare), as (p, S)."""
+    return solve_balance(model, np.zeros(3))
+
+
+def solve_balance(model: Model, force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The balance under gravity and a force at P (N, B frame), as (p, S): eq. 3 solved for the pose."""
+    force = to3(force)
 
     def residual(x):
         p, S = model.pose(x)
         Q, length = model.cables(p, S)
-        return (Q @ model.tensions(length) + model.gravity_wrench(S))[model.dofs]
+        load = np.concatenate([force, np.cross(S @ model.point_p, force)])
+        return (Q @ model.tensions(length) + model.gravity_wrench(S) + load)[model.dofs]
 
     sol = least_squares(residual, np.zeros(len(model.dofs)), xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
     worst = float(np.max(np.abs(sol.fun)))
     if worst > 1e-9:
-        raise ValueError(f"{model.mech.source}: no balance under gravity found (residual {worst:.3g} N)")
+        raise ValueError(f"{model.mech.source}: no balance found under {force} N (residual {worst:.3g} N)")
     return model.pose(sol.x)
