@@ -74,6 +74,9 @@ def parser() -> argparse.ArgumentParser:
     an.add_argument("--mechanism", required=True)
     an.add_argument("--load", type=float, nargs="+", metavar="F", help="force at P, N, B frame (2 or 3 numbers)")
     an.add_argument("--json", action="store_true", help="print JSON")
+    rp = sub.add_parser("reproduce", help="the paper's multibody scenarios (Fig. 17-21): tables, plots, summary.json")
+    rp.add_argument("--out", type=Path, required=True)
+    rp.add_argument("--workers", type=int, default=2)
     b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
     b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
     return ap
@@ -193,6 +196,14 @@ def cmd_analyze(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(a: argparse.Namespace) -> int:
+    from daq_service.reproduce import reproduce
+
+    summary = reproduce(a.out, a.workers)
+    print(f"{len(summary['rows'])} rows in {summary['seconds']:.0f} s -> {a.out}/README.md", file=sys.stderr)
+    return 0
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     from daq_service.bench import run_bench
 
@@ -201,7 +212,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
-            "bench": cmd_bench}
+            "reproduce": cmd_reproduce, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,6 +26,7 @@ class Balance:
     tensions: np.ndarray  # N
     spring_stretch: np.ndarray  # m, from each spring's free length: T / k_spring
     tip: np.ndarray  # P in B, m (3)
+    coords: np.ndarray  # the solver's coordinates: p and rotation vector (planar x, y, angle; MM3 angle)
 
 
 def _to3(v: np.ndarray) -> np.ndarray:
@@ -48,33 +49,38 @@ class BenchPhysics:
         self.rest = np.linalg.norm(self.fixed - self.mobile, axis=1)
         # MM3 turns about its revolute joint at O (A's and B's origin); the joint takes the forces.
         self.joint = mech.model == "MM3"
-        self._last = np.zeros(1 if self.joint else 3 if mech.planar else 6)
+        self.n_coords = 1 if self.joint else 3 if mech.planar else 6
+        self._last = np.zeros(self.n_coords)
         self.unloaded = self.balance(np.zeros(3))
 
-    def _pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
+    def pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
         if self.joint:
             return np.zeros(3), Rotation.from_euler("z", x[0])
         if self.mech.planar:
             return np.array([x[0], x[1], 0.0]), Rotation.from_euler("z", x[2])
         return x[:3], Rotation.from_rotvec(x[3:])
 
-    def _state(self, x: np.ndarray):
-        p, R = self._pose(x)
+    def state(self, x: np.ndarray):
+        p, R = self.pose(x)
         anchors = p + R.apply(self.mobile)
         cables = self.fixed - anchors
         lengths = np.linalg.norm(cables, axis=1)
         tensions = np.maximum(self.mech.preload + self.k_series * (lengths - self.rest), 0.0)
         return p, R, anchors, cables, lengths, tensions
 
+    def reduce(self, f: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """A force and a moment (3-D) as the components over this mechanism's coordinates."""
+        if self.joint:
+            return m[2:]
+        return np.array([f[0], f[1], m[2]]) if self.mech.planar else np.concatenate([f, m])
+
     def _net_wrench(self, x: np.ndarray, force: np.ndarray, moment: np.ndarray) -> np.ndarray:
-        p, R, anchors, cables, lengths, tensions = self._state(x)
+        p, R, anchors, cables, lengths, tensions = self.state(x)
         pulls = cables * (tensions / lengths)[:, None]
         com, tip = p + R.apply(self.com), p + R.apply(self.point_p)
         f = pulls.sum(0) + self.weight + force
         m = np.cross(anchors, pulls).sum(0) + np.cross(com, self.weight) + np.cross(tip, force) + moment
-        if self.joint:
-            return m[2:]
-        return np.array([f[0], f[1], m[2]]) if self.mech.planar else np.concatenate([f, m])
+        return self.reduce(f, m)
 
     def balance(self, force: np.ndarray, moment: np.ndarray | None = None) -> Balance:
         """The rest pose under a force at P (N, B frame) and a moment (N m); warm-started."""
@@ -85,5 +91,10 @@ class BenchPhysics:
         if np.max(np.abs(sol.fun)) > 1e-9:
             raise RuntimeError(f"{self.mech.name}: no balance under force {force} N")
         self._last = sol.x
-        p, R, _, _, lengths, tensions = self._state(sol.x)
-        return Balance(p, R.as_matrix(), lengths, tensions, tensions / self.mech.k_spring, p + R.apply(self.point_p))
+        return self.balance_at(sol.x)
+
+    def balance_at(self, x: np.ndarray) -> Balance:
+        """The bench's state at coordinates x (p and rotation vector; MM3: the angle)."""
+        p, R, _, _, lengths, tensions = self.state(x)
+        return Balance(p, R.as_matrix(), lengths, tensions, tensions / self.mech.k_spring, p + R.apply(self.point_p),
+                       np.array(x, dtype=float))

@@ -1,0 +1,238 @@
+"""``daq-service reproduce --out DIR``: the paper's multibody scenarios (Fig. 17-21) and stability.
+
+Each scenario runs the damped dynamics of ``simulated_hw.dynamics`` from the unloaded balance under
+a load step at P, with the paper's motor-joint stiffness k and damping c; the spring sensors are
+read every step and both estimators (paper and exact) turn them into CF and CD, beside the applied
+MF and the simulated MD. The result: a CSV table and a PNG plot per figure, ``summary.json`` and a
+``README.md`` that says where our results differ from the paper's.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from daq_service import __version__
+from estimators import Estimator, load_mechanism
+from estimators.stability import analyze
+from simulated_hw.dynamics import Dynamics, motor_joint_mechanism, motor_pulley_radius, per_cable
+from simulated_hw.schedule import BENCH_I_LOADS_N
+
+K_REDUCED = 0.0033  # N mm/deg, Fig. 17-19
+K_BENCH_I = 0.1416  # N mm/deg, Fig. 20-21
+C_SWEEP = (0.2, 0.5, 1.0, 2.0, 3.0)  # N mm s/deg
+K_SWEEP = (0.0033, 0.033, 0.33, 3.3, 33.0, 330.0)  # N mm/deg
+LOADS_REDUCED = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+DOWN = (0.0, -1.0)
+WINDOW_S = 60.0
+DT_S = 0.01
+SETTLE_PCT = 2.0
+MISALIGNMENT_RAD = 1e-6
+PLOT_POINTS = 300
+RUNAWAY_M = 0.05  # A is 5 cm from its balance: it has left the mechanism
+
+
+@dataclass(frozen=True)
+class Scenario:
+    figure: str
+    mechanism: str
+    sweep: str  # "c", "k" or "load"
+    k: float  # N mm/deg
+    c: float  # N mm s/deg
+    load_n: float
+    direction: tuple[float, float] = DOWN
+
+    @property
+    def name(self) -> str:
+        return f"{self.figure}_{self.mechanism}_{self.sweep}_k{self.k:g}_c{self.c:g}_F{self.load_n:g}"
+
+
+def scenarios() -> list[Scenario]:
+    out = []
+    for fig, mech in (("fig17", "mm1_reduced"), ("fig18", "mm2_reduced")):
+        out += [Scenario(fig, mech, "c", K_REDUCED, c, 1.0) for c in C_SWEEP]
+        out += [Scenario(fig, mech, "k", k, 1.0, 1.0) for k in K_SWEEP]
+    out += [Scenario("fig17", "mm1_reduced", "load", K_REDUCED, 1.0, f) for f in LOADS_REDUCED]
+    out += [Scenario("fig19", "mm2_reduced", "load", K_REDUCED, 1.0, f) for f in LOADS_REDUCED]
+    out += [Scenario("fig20", "mm2_bench_i", "c", K_BENCH_I, c, 6.46) for c in C_SWEEP]
+    out += [Scenario("fig21", "mm2_bench_i", "load", K_BENCH_I, 1.0, f) for f in BENCH_I_LOADS_N]
+    return out
+
+
+def run_scenario(s: Scenario) -> dict:
+    base = load_mechanism(s.mechanism)
+    mech = motor_joint_mechanism(base, s.k)
+    dyn = Dynamics(mech, per_cable(s.c, motor_pulley_radius(base)))
+    # A micro-radian of misalignment, as on any real bench: a perfectly symmetric start would never
+    # excite an unstable antisymmetric mode.
+    dyn.state.x[-1] += MISALIGNMENT_RAD
+    tare_stretch = dyn.physics.unloaded.spring_stretch
+    tare_tip = dyn.physics.unloaded.tip
+    load = s.load_n * np.array(s.direction)
+    steps = int(round(WINDOW_S / DT_S))
+    stretch, tips = np.empty((steps, mech.n_cables)), np.empty((steps, 3))
+    diverged_at = None
+    with np.errstate(all="ignore"):
+        for i in range(steps):
+            stretch[i], tips[i] = dyn.step(DT_S, load)
+            if not np.isfinite(tips[i]).all() or np.linalg.norm(tips[i] - tare_tip) > RUNAWAY_M:
+                diverged_at = (i + 1) * DT_S
+                steps = i + 1
+                stretch, tips = stretch[:steps], tips[:steps]
+                break
+    t = (np.arange(steps) + 1) * DT_S
+    mf, md = np.concatenate([load, [0.0]]), tips - tare_tip
+    shown = np.unique(np.geomspace(1, steps, PLOT_POINTS).astype(int)) - 1  # even on the plots' log time axis
+    result = {"scenario": asdict(s) | {"name": s.name}, "t": t[shown].tolist(), "models": {}}
+    for model in ("exact", "paper"):
+        with np.errstate(all="ignore"):
+            b = Estimator(mech, model).estimate_batch(np.nan_to_num(stretch - tare_stretch, nan=0.0, posinf=0.0, neginf=0.0))
+        err = np.linalg.norm(b.force - mf, axis=1) / s.load_n * 100
+        within = err < SETTLE_PCT
+        settled_from = None
+        if within[-1] and diverged_at is None:
+            outside = np.flatnonzero(~within)
+            settled_from = float(t[outside[-1] + 1]) if len(outside) else float(t[0])
+        result["models"][model] = {
+            "cf_along_load_n": (b.force[:, :2] @ np.array(s.direction))[shown].tolist(),
+            "applied_force_n": s.load_n,
+            "calculated_force_n": float(np.linalg.norm(b.force[-1])),
+            "error_pct": float(err[-1]),
+            "measured_displacement_mm": float(np.linalg.norm(md[-1]) * 1e3),
+            "calculated_displacement_mm": float(np.linalg.norm(b.displacement[-1]) * 1e3),
+            "displacement_error_mm": float(np.linalg.norm(b.displacement[-1] - md[-1]) * 1e3),
+            "settle_time_s": settled_from,
+            "valid": bool(b.valid[-1]) and diverged_at is None,
+            "diverged_after_s": diverged_at,
+            "min_tension_n": float(np.min(b.tensions[-1])),
+        }
+    return result
+
+
+FIGURES = {
+    "fig17": "MM1 reduced (Fig. 12): c sweep at k = 0.0033, k sweep at c = 1, loads 1-6 N; VD = 0.074, VF = 0.137",
+    "fig18": "MM2 reduced (Fig. 13): c sweep at k = 0.0033, k sweep at c = 1, 1 N; VD = 0.5, VF = 0.83",
+    "fig19": "MM2 reduced: loads 1-6 N at k = 0.0033, c = 1",
+    "fig20": "MM2 bench I (Fig. 14): 6.46 N, c sweep at k = 0.1416; VD = 0.25, VF = 1.9",
+    "fig21": "MM2 bench I: bench I's loads at k = 0.1416, c = 1",
+}
+
+
+def _plot(fig: str, results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweeps = sorted({r["scenario"]["sweep"] for r in results})
+    f, axes = plt.subplots(1, len(sweeps), figsize=(6 * len(sweeps), 4), squeeze=False)
+    for ax, sweep in zip(axes[0], sweeps):
+        for r in (r for r in results if r["scenario"]["sweep"] == sweep):
+            sc = r["scenario"]
+            label = {"c": f"c = {sc['c']:g}", "k": f"k = {sc['k']:g}", "load": f"MF = {sc['load_n']:g} N"}[sweep]
+            line, = ax.plot(r["t"], np.abs(r["models"]["exact"]["cf_along_load_n"]), label=label)
+            ax.axhline(sc["load_n"], color=line.get_color(), lw=0.6, ls=":")
+        ax.set_xscale("log")
+        ax.set_xlabel("time after the load step, s")
+        ax.set_ylabel("CF along the load, N (exact model); MF dotted")
+        ax.set_title(f"{fig}: {sweep} sweep")
+        ax.legend(fontsize=7)
+    f.tight_layout()
+    f.savefig(path, dpi=90)
+    plt.close(f)
+
+
+def _write_table(results: list[dict], path: Path) -> list[dict]:
+    rows = []
+    for r in results:
+        sc = r["scenario"]
+        for model, m in r["models"].items():
+            rows.append({"mechanism": sc["mechanism"], "model": model, "scenario": sc["name"], "figure": sc["figure"],
+                         "sweep": sc["sweep"], "k_n_mm_per_deg": sc["k"], "c_n_mm_s_per_deg": sc["c"],
+                         **{k: v for k, v in m.items() if k != "cf_along_load_n"}})
+    with path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return rows
+
+
+def reproduce(out: Path, workers: int = 2) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers) as pool:
+        results = list(pool.map(run_scenario, scenarios()))
+    rows = []
+    for fig in FIGURES:
+        mine = [r for r in results if r["scenario"]["figure"] == fig]
+        rows += _write_table(mine, out / f"{fig}.csv")
+        _plot(fig, mine, out / f"{fig}.png")
+    stability = [analyze(load_mechanism(n)).as_dict() for n in
+                 ("mm1_reduced", "mm2_reduced", "mm2_bench_i", "mm2_bench_ii", "mm3_planar")]
+    for st in stability:
+        st.pop("stiffness_n_per_m")
+    summary = {"software_version": __version__, "window_s": WINDOW_S, "dt_s": DT_S, "rows": rows,
+               "stability": stability, "seconds": time.perf_counter() - t0}
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out / "README.md").write_text(report_text(summary))
+    return summary
+
+
+def report_text(summary: dict) -> str:
+    rows = summary["rows"]
+
+    def table(fig):
+        lines = ["| scenario | model | MF (N) | CF (N) | error % | MD (mm) | CD (mm) | error (mm) | settled after (s) |",
+                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for r in (r for r in rows if r["figure"] == fig):
+            if r["diverged_after_s"] is not None:
+                settle = f"diverged after {r['diverged_after_s']:.2f}"
+            else:
+                settle = "not in the window" if r["settle_time_s"] is None else f"{r['settle_time_s']:.2f}"
+            if r["diverged_after_s"] is not None:
+                numbers = "- | - | - | - | -"
+            else:
+                numbers = (f"{r['calculated_force_n']:.3f} | {r['error_pct']:.2f} | {r['measured_displacement_mm']:.3f} | "
+                           f"{r['calculated_displacement_mm']:.3f} | {r['displacement_error_mm']:.3f}")
+            lines.append(f"| {r['sweep']} k={r['k_n_mm_per_deg']:g} c={r['c_n_mm_s_per_deg']:g} | {r['model']} | "
+                         f"{r['applied_force_n']:.2f} | {numbers} | {settle} |")
+        return "\n".join(lines)
+
+    stab = "\n".join(f"| {s['mechanism']} | {s['min_eigenvalue']:.4g} | {'yes' if s['stable'] else 'no'} | "
+                     f"{s['condition_q']:.3g} |" for s in summary["stability"])
+    bench_i = [r for r in rows if r["figure"] == "fig21" and r["model"] == "exact"]
+    worst_bench_i = max(r["error_pct"] for r in bench_i)
+    parts = [
+        "# Reproduction of the paper's multibody results",
+        f"Generated by `daq-service reproduce` (version {summary['software_version']}) in "
+        f"{summary['seconds']:.0f} s. Each scenario applies a load step at P and integrates the damped "
+        f"dynamics for {summary['window_s']:g} s at {summary['dt_s'] * 1e3:g} ms steps; MF is the applied force, "
+        "CF the estimate at the end of the window, MD and CD the tip's simulated and estimated displacement. "
+        "`paper` is eq. 5 times VF (displacement times VD); `exact` is the exact estimator. Plots show the exact "
+        "CF over time (log scale) beside MF.",
+        "## Where our results differ from the paper's",
+        "- The paper's damping values make these mechanisms strongly overdamped: with c = 1 N mm s/deg a "
+        "cable's damping is thousands of N s/m against a few thousand N/m of stiffness, so a stable "
+        "mechanism (MM2) settles in seconds to minutes, and more damping settles it *later*, not sooner.",
+        "- MM1 with its cable lines crossing near the centre of rotation has a negative-stiffness mode at its "
+        "starting balance (the preload's geometric term, `daq-service analyze`): its balance is not stable, "
+        "as section 2.4 says. In the dynamics, from a micro-radian of misalignment, it turns away and leaves "
+        "the mechanism; damping only slows this, so with the highest damping it still looks settled at the end "
+        "of the window. That is the sense in which we reproduce 'MM1 needs high damping to converge'; with "
+        "stiff joints (k of 3.3 N mm/deg and more) the elastic term wins and MM1 is stable.",
+        "- The paper's amplification values VF and VD belong to its own formulation and dimensions, which the "
+        "text does not give; applied to eq. 5 on our assumed geometries they do not make the paper's model "
+        "accurate. The exact model needs no amplification values.",
+        f"- MM2 bench I, exact model, bench I's loads: worst error {worst_bench_i:.3f} % (the issue asks for under 1 %).",
+        "## Stability at the unloaded balance (`daq-service analyze`)",
+        "| mechanism | smallest eigenvalue of K (N/m) | stable | cond(Q) |\n| --- | --- | --- | --- |\n" + stab,
+    ]
+    for fig, title in FIGURES.items():
+        parts += [f"## {fig}: {title}", f"![{fig}]({fig}.png)", table(fig)]
+    return "\n\n".join(parts) + "\n"
