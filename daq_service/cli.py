@@ -29,6 +29,8 @@ def _add_run(sub) -> None:
     p.add_argument("--rate", type=float, dest="rate_hz", help="sample rate of the simulated bench, Hz")
     p.add_argument("--duration", type=float, dest="duration_s", help="stop after this many seconds")
     p.add_argument("--schedule", choices=["bench_ii", "none"], help="load schedule of the simulated bench")
+    p.add_argument("--sim-damping", type=float, metavar="N_S_PER_M",
+                   help="simulate the bench's dynamics, with this damping per cable (N s/m)")
     p.add_argument("--api-host")
     p.add_argument("--api-port", type=int)
     p.add_argument("--no-api", action="store_true", help="no REST server")
@@ -48,6 +50,7 @@ def _add_sim(sub) -> None:
     p.add_argument("--rate", type=float, default=1000.0, help="Hz")
     p.add_argument("--schedule", choices=["bench_ii", "none"], default="bench_ii")
     p.add_argument("--noise", type=float, default=1e-6, help="sensor noise, m (1 sigma)")
+    p.add_argument("--damping", type=float, metavar="N_S_PER_M", help="simulate dynamics with this cable damping")
     p.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of frames with a corrupted byte")
     p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of frames never sent")
     p.add_argument("--duration", type=float, help="s")
@@ -91,6 +94,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver.update(type="serial", port=a.serial)
     if a.schedule:
         driver["schedule"] = a.schedule
+    if a.sim_damping is not None:
+        driver["damping_n_s_per_m"] = a.sim_damping
     api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
     if a.no_api:
         api["enabled"] = False
@@ -152,7 +157,7 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from simulated_hw.serial_device import PtySerialDevice, SerialFaults
 
     mech = load_mechanism(a.mechanism)
-    bench = SimulatedBench(mech, make_schedule(a.schedule, mech.planar), a.rate, a.noise)
+    bench = SimulatedBench(mech, make_schedule(a.schedule, mech.planar), a.rate, a.noise, damping_n_s_per_m=a.damping)
     device = PtySerialDevice(bench, SerialFaults(a.corrupt_rate, a.drop_rate))
     print(f"serial device: {device.path}", flush=True)
     try:

@@ -26,6 +26,7 @@ class DriverSettings(_Section):
     scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
     noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")
     schedule: Literal["bench_ii", "none"] = "bench_ii"
+    damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
 
 
 class ApiSettings(_Section):

@@ -7,6 +7,7 @@ import numpy as np
 from drivers.base import ChannelScale, Status
 from drivers.serial.codec import Frame
 from estimators.mechanism import Mechanism
+from simulated_hw.dynamics import Dynamics
 from simulated_hw.physics import Balance, BenchPhysics
 from simulated_hw.schedule import LoadSchedule
 
@@ -16,12 +17,14 @@ COUNT_LIMIT = 2**31 - 1
 class SimulatedBench:
     """Spring-stretch sensors on every cable: noise (m, 1 sigma), then quantisation to counts.
 
-    A device clock ticks at ``rate_hz``; each tick is one frame. Balances are solved once per load
-    step, so a tick costs only the noise and the rounding.
+    A device clock ticks at ``rate_hz``; each tick is one frame. Statically, balances are solved once
+    per load step, so a tick costs only the noise and the rounding; with ``damping_n_s_per_m`` the
+    bench moves instead (``dynamics``), one integration step per tick, and load steps ring or creep.
     """
 
     def __init__(self, mech: Mechanism, schedule: LoadSchedule, rate_hz: float = 1000.0,
-                 noise_m: float = 1e-6, scale: ChannelScale | None = None, seed: int | None = 0) -> None:
+                 noise_m: float = 1e-6, scale: ChannelScale | None = None, seed: int | None = 0,
+                 damping_n_s_per_m: float | None = None) -> None:
         self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
         self.noise_m, self.scale = noise_m, scale or ChannelScale()
         self.physics = BenchPhysics(mech)
@@ -31,6 +34,7 @@ class SimulatedBench:
             self._balances[i] = self.physics.balance(step.force)
         self.seq = 0
         self.override: np.ndarray | None = None
+        self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
 
     def balance_at(self, t: float) -> Balance:
         if self.override is not None:
@@ -43,7 +47,10 @@ class SimulatedBench:
     def tick(self) -> Frame:
         """The next frame of the device clock."""
         t = self.seq / self.rate_hz
-        stretch = self.balance_at(t).spring_stretch
+        if self.dynamics is not None:
+            stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self.mech.dim])
+        else:
+            stretch = self.balance_at(t).spring_stretch
         if self.noise_m:
             stretch = stretch + self._rng.normal(0.0, self.noise_m, stretch.shape)
         counts = np.rint((stretch - self.scale.offset) / self.scale.scale)

@@ -85,8 +85,12 @@ class Dynamics:
             c, s = math.cos(a), math.sin(a)
             p = np.zeros(3) if ph.joint else np.array([x[0], x[1], 0.0])
             return p, np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        p, R = ph.pose(x)
-        return np.asarray(p, float), R.as_matrix()
+        w = x[3:]
+        t = math.sqrt(float(w @ w))
+        k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        if t < 1e-8:
+            return x[:3], np.eye(3) + k + 0.5 * k @ k
+        return x[:3], np.eye(3) + math.sin(t) / t * k + (1.0 - math.cos(t)) / (t * t) * (k @ k)
 
     def mass_matrix(self, x: np.ndarray) -> np.ndarray:
         ph, m = self.physics, self.mech.mass_kg
@@ -138,18 +142,23 @@ class Dynamics:
     def step(self, dt: float, load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Advance by dt under ``load`` at P; returns (spring stretch, tip) after the step.
 
-        K and C change slowly with the pose; they are refreshed every ``refresh_every`` steps,
-        which keeps the step implicit in the stiff springs at a tenth of the cost."""
+        K, C and M change slowly with the pose; they are refreshed every ``refresh_every`` steps,
+        which keeps the step implicit in the stiff springs at a fraction of the cost."""
         s = self.state
         load = np.asarray(load, float)
         if self._KC is None or self._steps % self.refresh_every == 0:
-            self._KC = self.jacobians(s.x, s.v, load)
-        K, C = self._KC
+            self._KC = (*self.jacobians(s.x, s.v, load), self.mass_matrix(s.x))
+        K, C, M = self._KC
         f0, _, _ = self.forces(s.x, s.v, load)
-        M = self.mass_matrix(s.x)
         v1 = np.linalg.solve(M + dt * C + dt * dt * K, M @ s.v + dt * (f0 + C @ s.v))
         self.state = DynamicState(s.t + dt, s.x + dt * v1, v1)
         self._steps += 1
-        p, R = self._rotation(self.state.x)
-        _, _, elastic = self.forces(self.state.x, np.zeros_like(v1), np.zeros(3))
-        return elastic / self.mech.k_spring, p + R @ self.physics.point_p
+        return self.sensors(self.state.x)
+
+    def sensors(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(spring stretch, tip) at x: what the spring sensors read, and where P is."""
+        ph = self.physics
+        p, R = self._rotation(x)
+        lengths = np.linalg.norm(ph.fixed - p - ph.mobile @ R.T, axis=1)
+        elastic = np.maximum(self.mech.preload + ph.k_series * (lengths - ph.rest), 0.0)
+        return elastic / self.mech.k_spring, p + R @ ph.point_p

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 
 from daq_service.pipeline import OperatingState, Pipeline, wait_for_samples
 from daq_service.sinks.base import SinkRunner
@@ -89,3 +90,17 @@ def test_saturated_samples_and_stalls_are_never_valid():
     assert "SATURATED" in seen[1].reason
     assert np.allclose(seen[0].estimate.force, 0, atol=1e-9)
     assert pipe.counters.unusable_samples == 1
+
+
+def test_the_bench_in_motion_runs_in_real_time_and_settles_on_the_load():
+    mech = load_mechanism("mm2_bench_ii")
+    pipe = Pipeline(SimDriver(mech, 1000.0, "bench_ii", damping_n_s_per_m=5.0), Estimator(mech))
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 3600, 20)  # the first load (3.25 N) comes on at 2 s
+        rate = pipe.health()["sample_rate_hz"]
+        reading = pipe.latest.reading
+    finally:
+        pipe.stop()
+    assert rate > 950
+    assert reading.valid and np.linalg.norm(reading.estimate.force) == pytest.approx(3.25, rel=0.02)
