@@ -6,8 +6,10 @@ Two wrench models, both always at hand:
   kinematics.
 The tensions follow from the sensors alone: a spring sensor reads dT / k_spring, so
 dT = k_spring * elongation, and the cable lengthens by dT / k_eq (spring and cable in series).
-With the paper's model, a mechanism's amplification values scale the results: CF = VF x F and
-CD = VD x displacement (Fig. 15). MM3 is read from the moment balance about its joint (``mm3``).
+The paper's model of an MM1 mechanism is its closed form, eq. 20-22 (``mm1``), for the force; its
+torque stays eq. 5's. With the paper's model, a mechanism's amplification values scale the results:
+CF = VF x F and CD = VD x displacement (Fig. 15). MM3 is read from the moment balance about its
+joint (``mm3``).
 Every estimate carries a 1-sigma per axis from the sensors' noise (``kernels.wrench_sigma``).
 The arithmetic is in ``kernels``; this module holds the state and the shapes.
 """
@@ -21,6 +23,7 @@ import numpy as np
 
 from estimators import kernels as K
 from estimators.mechanism import Mechanism
+from estimators.mm1 import MM1ClosedForm
 from estimators.mm3 import mm3_from_moment
 from estimators.statics import Model, solve_unloaded_balance
 
@@ -89,6 +92,7 @@ class Estimator:
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
         self._names = np.array(mech.cable_names)
+        self._closed_form = MM1ClosedForm(mech, self.l0) if mech.model == "MM1" and model == "paper" else None
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
@@ -109,7 +113,7 @@ class Estimator:
                 reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
             else:
                 reason = f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
-        out = self._finish(row[None, :])
+        out = self._finish(row[None, :], elongation[None, :])
         return Estimate(
             force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
@@ -117,9 +121,12 @@ class Estimator:
             valid=bool(valid), reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
         )
 
-    def _finish(self, rows: np.ndarray) -> np.ndarray:
-        """The model-specific last step on kernel rows (a copy): MM3's moment balance, VF and VD."""
+    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> np.ndarray:
+        """The model-specific last step on kernel rows (a copy): MM1's closed form, MM3's moment
+        balance, VF and VD."""
         out = rows.copy()
+        if self._closed_form is not None:
+            out[:, K.FORCE] = self._closed_form.force(elongation)
         if self.mech.model == "MM3":
             mm3_from_moment(out, self.mech.load_direction)
         if self.model == "paper":
@@ -137,7 +144,7 @@ class Estimator:
         elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
         out = np.empty((len(elongation), K.ROW))
         K.estimate_rows(*self._args, elongation, chunk, out)
-        out = self._finish(out)
+        out = self._finish(out, elongation)
         return BatchEstimate(
             force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
             displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
