@@ -23,7 +23,6 @@ FORCE, TORQUE, POSITION, DISPLACEMENT, QUAT = slice(0, 3), slice(3, 6), slice(6,
 RESIDUAL, ITERATIONS, CONVERGED, SLACK = 16, 17, 18, 19
 SIGMA_FORCE, SIGMA_TORQUE, SIGMA_U = slice(20, 23), slice(23, 26), slice(26, 32)
 ROW = 32
-FD_STEP = 1e-7  # m and rad: central differences of the balance for the noise model
 
 MAX_ITERATIONS = 30
 # Gauss-Newton converges quadratically here: after a step of 1 nm the pose is off by ~1e-16 m.
@@ -80,10 +79,10 @@ def cables(fixed, mobile, p, S, Q, length):
 
 
 @njit(cache=True)
-def solve_spd(A, b, x):
-    """x with A x = b for symmetric positive-definite A, by Cholesky in place of A's lower
-    triangle; False (x untouched) when A is singular."""
-    n = b.shape[0]
+def cholesky_in_place(A):
+    """A = L L^T for symmetric positive-definite A, L written over A's lower triangle; False when
+    A is singular."""
+    n = A.shape[0]
     scale = 1e-300
     for j in range(n):
         scale = max(scale, abs(A[j, j]))
@@ -100,16 +99,31 @@ def solve_spd(A, b, x):
             for k in range(j):
                 v -= A[i, k] * A[j, k]
             A[i, j] = v / d
+    return True
+
+
+@njit(cache=True)
+def cholesky_solve(L, b, x):
+    """x with L L^T x = b, L from ``cholesky_in_place``."""
+    n = b.shape[0]
     for i in range(n):
         v = b[i]
         for k in range(i):
-            v -= A[i, k] * x[k]
-        x[i] = v / A[i, i]
+            v -= L[i, k] * x[k]
+        x[i] = v / L[i, i]
     for i in range(n - 1, -1, -1):
         v = x[i]
         for k in range(i + 1, n):
-            v -= A[k, i] * x[k]
-        x[i] = v / A[i, i]
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+
+
+@njit(cache=True)
+def solve_spd(A, b, x):
+    """x with A x = b (A overwritten); False (x untouched) when A is singular."""
+    if not cholesky_in_place(A):
+        return False
+    cholesky_solve(A, b, x)
     return True
 
 
@@ -167,49 +181,102 @@ def quaternion_xyzw(S, out):
 
 
 @njit(cache=True)
+def _skew(v, out):
+    out[0, 0], out[0, 1], out[0, 2] = 0.0, -v[2], v[1]
+    out[1, 0], out[1, 1], out[1, 2] = v[2], 0.0, -v[0]
+    out[2, 0], out[2, 1], out[2, 2] = -v[1], v[0], 0.0
+
+
+@njit(cache=True)
+def _matmul3(A, B, out):
+    for k in range(3):
+        for j in range(3):
+            out[k, j] = A[k, 0] * B[0, j] + A[k, 1] * B[1, j] + A[k, 2] * B[2, j]
+
+
+@njit(cache=True)
 def balance_jacobian(fixed, mobile, com, weight, p, S, T, dofs):
-    """G = d(Q T + U_G)/d twist at fixed tensions (6, len(dofs)): how the cables' and gravity's
-    wrench turns with the pose (the geometric part of the stiffness), by central differences."""
+    """G = d(Q T + U_G)/d twist at fixed tensions, (6, len(dofs)): how the cables' and gravity's
+    wrench turns with the pose (the geometric part of the stiffness).
+
+    Per cable, with P = I - r r^T and [a] the cross-product matrix of the lever a = S p_A:
+    dr = -(P / l)(dp - [a] w), d(a x r) = [a] dr + [r][a] w; for gravity, d((S p_com) x m g) =
+    [m g][S p_com] w."""
     n = fixed.shape[0]
+    full = np.zeros((6, 6))
+    a = np.empty(3)
+    r = np.empty(3)
+    P = np.empty((3, 3))
+    Ax = np.empty((3, 3))
+    Rx = np.empty((3, 3))
+    PA, AP, APA, RA = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    for i in range(n):
+        for k in range(3):
+            a[k] = S[k, 0] * mobile[i, 0] + S[k, 1] * mobile[i, 1] + S[k, 2] * mobile[i, 2]
+        for k in range(3):
+            r[k] = fixed[i, k] - p[k] - a[k]
+        li = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        r /= li
+        for k in range(3):
+            for j in range(3):
+                P[k, j] = (1.0 if k == j else 0.0) - r[k] * r[j]
+        _skew(a, Ax)
+        _skew(r, Rx)
+        _matmul3(P, Ax, PA)
+        _matmul3(Ax, P, AP)
+        _matmul3(AP, Ax, APA)
+        _matmul3(Rx, Ax, RA)
+        t = T[i] / li
+        for k in range(3):
+            for j in range(3):
+                full[k, j] -= t * P[k, j]
+                full[k, 3 + j] += t * PA[k, j]
+                full[3 + k, j] -= t * AP[k, j]
+                full[3 + k, 3 + j] += t * APA[k, j] + T[i] * RA[k, j]
+    c = S @ com
+    Wx = np.empty((3, 3))
+    Cx = np.empty((3, 3))
+    _skew(weight, Wx)
+    _skew(c, Cx)
+    WC = Wx @ Cx
+    for k in range(3):
+        for j in range(3):
+            full[3 + k, 3 + j] += WC[k, j]
     G = np.empty((6, dofs.shape[0]))
-    Q = np.empty((6, n))
-    length = np.empty(n)
-    arm = np.empty(3)
-    m = np.empty(3)
-    twist = np.zeros(6)
-    for a in range(dofs.shape[0]):
-        for sign in (1.0, -1.0):
-            twist[:] = 0.0
-            twist[dofs[a]] = sign * FD_STEP
-            pp = p + twist[:3]
-            Sp = rotate_by(twist[3:], S)
-            cables(fixed, mobile, pp, Sp, Q, length)
-            arm[:] = Sp @ com
-            cross(arm, weight, m)
-            for k in range(6):
-                w = np.sum(Q[k] * T) + (weight[k] if k < 3 else m[k - 3])
-                if sign > 0:
-                    G[k, a] = w
-                else:
-                    G[k, a] = (G[k, a] - w) / (2.0 * FD_STEP)
+    for b in range(dofs.shape[0]):
+        G[:, b] = full[:, dofs[b]]
     return G
 
 
 @njit(cache=True)
 def wrench_sigma(J, sigma, arm_p, out):
     """Propagates independent sensor noise (sigma per channel, m) through U = J elongation: the
-    1-sigma of U (about G) and of the force and the torque about P."""
-    C = (J * sigma**2) @ J.T
-    L = np.eye(6)
-    L[3, 1], L[3, 2] = arm_p[2], -arm_p[1]
-    L[4, 0], L[4, 2] = -arm_p[2], arm_p[0]
-    L[5, 0], L[5, 1] = arm_p[1], -arm_p[0]
-    Cp = L @ C @ L.T
+    1-sigma of U (about G), of the force, and of the torque about P (M_P = M_G - arm_p x F)."""
+    n = J.shape[1]
+    C = np.zeros((6, 6))
+    for k in range(6):
+        for j in range(k, 6):
+            v = 0.0
+            for i in range(n):
+                v += J[k, i] * J[j, i] * sigma[i] * sigma[i]
+            C[k, j] = v
+            C[j, k] = v
     for k in range(6):
         out[SIGMA_U][k] = math.sqrt(max(C[k, k], 0.0))
     for k in range(3):
-        out[SIGMA_FORCE][k] = math.sqrt(max(Cp[k, k], 0.0))
-        out[SIGMA_TORQUE][k] = math.sqrt(max(Cp[3 + k, 3 + k], 0.0))
+        out[SIGMA_FORCE][k] = math.sqrt(max(C[k, k], 0.0))
+    Ax = np.empty((3, 3))
+    _skew(arm_p, Ax)
+    row = np.empty(6)
+    for k in range(3):
+        for j in range(3):
+            row[j] = -Ax[k, j]
+            row[3 + j] = 1.0 if j == k else 0.0
+        v = 0.0
+        for x in range(6):
+            for y in range(6):
+                v += row[x] * C[x, y] * row[y]
+        out[SIGMA_TORQUE][k] = math.sqrt(max(v, 0.0))
 
 
 @njit(cache=True)
@@ -217,11 +284,30 @@ def noise_jacobian(Q, G, dofs, k_spring, k_eq):
     """dU/d elongation for the exact model: U = -Q T - U_G with T = T_0 + k_s d and the pose moving
     by dx = -(Q_d Q_d^T)^-1 Q_d dl, dl = k_s d / k_eq, so J = [-Q + G (Q_d Q_d^T)^-1 Q_d / k_eq] k_s."""
     nd, n = dofs.shape[0], Q.shape[1]
-    Qd = np.empty((nd, n))
-    for a in range(nd):
-        Qd[a] = Q[dofs[a]]
-    X = np.linalg.solve(Qd @ Qd.T, Qd) / k_eq
-    return (-Q + G @ X) * k_spring
+    A = np.empty((nd, nd))
+    for x in range(nd):
+        for y in range(nd):
+            v = 0.0
+            for i in range(n):
+                v += Q[dofs[x], i] * Q[dofs[y], i]
+            A[x, y] = v
+    X = np.empty((nd, n))
+    col = np.empty(nd)
+    rhs = np.empty(nd)
+    cholesky_in_place(A)  # non-singular: forward kinematics has just solved with it
+    for i in range(n):
+        for x in range(nd):
+            rhs[x] = Q[dofs[x], i] / k_eq[i]
+        cholesky_solve(A, rhs, col)
+        X[:, i] = col
+    J = np.empty((6, n))
+    for k in range(6):
+        for i in range(n):
+            v = -Q[k, i]
+            for x in range(nd):
+                v += G[k, x] * X[x, i]
+            J[k, i] = v * k_spring[i]
+    return J
 
 
 @njit(cache=True)

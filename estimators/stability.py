@@ -62,7 +62,7 @@ def analyze(mech: Mechanism, force: np.ndarray | None = None) -> Stability:
     elastic = Qd @ np.diag(model.k_eq) @ Qd.T
     G = kernels.balance_jacobian(model.fixed, model.mobile, model.com, model.weight, p, S, T, dofs)
     # The load at P turns with A too: its moment arm S p_P moves.
-    h = kernels.FD_STEP
+    h = 1e-7  # rad: the load's moment arm turning, by central differences
     Gload = np.zeros((6, len(dofs)))
     f3 = to3(force)
     for a, dof in enumerate(dofs):

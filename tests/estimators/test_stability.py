@@ -41,3 +41,25 @@ def test_geometric_term_grows_with_preload():
     assert np.abs(st.geometric).max() > 0.1 * np.abs(st.elastic).max()
     assert st.condition_q == pytest.approx(np.linalg.cond(
         np.diag([1, 1, 1 / st.length_scale_m]) @ Estimator(mech).Q0[[0, 1, 5]]), rel=1e-3)
+
+
+@pytest.mark.parametrize("name", ["mm2_bench_ii", "mm2_bench_i", "mm1_reduced"])
+def test_analytic_geometric_jacobian_matches_finite_differences(name):
+    from estimators import kernels
+    from estimators.statics import Model
+
+    mech = load_mechanism(name)
+    est = Estimator(mech)
+    m = est.m
+    T = est.T0 + 0.5  # any tensions: the Jacobian is taken at fixed tensions
+    G = kernels.balance_jacobian(m.fixed, m.mobile, m.com, m.weight, est.p0, est.S0, T, m.dofs)
+    h = 1e-7
+    for col, dof in enumerate(m.dofs):
+        w = []
+        for sign in (1, -1):
+            twist = np.zeros(6)
+            twist[dof] = sign * h
+            S = kernels.rotate_by(twist[3:].copy(), est.S0)
+            Q, _ = Model.cables(m, est.p0 + twist[:3], S)
+            w.append(Q @ T + m.gravity_wrench(S))
+        np.testing.assert_allclose(G[:, col], (w[0] - w[1]) / (2 * h), rtol=1e-5, atol=1e-6 * np.abs(G).max())
