@@ -65,9 +65,12 @@ def naive_estimate(est: Estimator, row: np.ndarray) -> np.ndarray:
 def estimator_rates(n_batch: int = 300_000, n_stream: int = 50_000, n_naive: int = 300) -> dict:
     rows, est = bench_inputs(n_batch)
     est.estimate_batch(rows[:1000])  # start-up (compilation, threads) outside the timing
-    t = time.perf_counter()
-    b = est.estimate_batch(rows)
-    batch = n_batch / (time.perf_counter() - t)
+    runs = []
+    for _ in range(3):  # the median of three: this machine is shared
+        t = time.perf_counter()
+        b = est.estimate_batch(rows)
+        runs.append(n_batch / (time.perf_counter() - t))
+    batch = float(np.median(runs))
     est.reset()
     t = time.perf_counter()
     for r in rows[:n_stream]:
@@ -151,7 +154,7 @@ def latencies(seconds: float, rate_hz: float = 1000.0) -> dict:
 def run_bench(seconds: float) -> dict:
     print("estimator, bench II (8 cables), forward kinematics + exact wrench ...", flush=True)
     r = estimator_rates()
-    print(f"  batch (300,000 rows, vectorised)   {r['batch_per_s']:12,.0f} samples/s")
+    print(f"  batch (300,000 rows, parallel)     {r['batch_per_s']:12,.0f} samples/s (median of 3)")
     print(f"  streaming (one at a time, warm)    {r['stream_per_s']:12,.0f} samples/s")
     print(f"  naive baseline (scipy, FD Jacobian){r['naive_per_s']:12,.0f} samples/s")
     print(f"  largest force difference from the baseline: {r['max_force_difference_vs_naive_n']:.2e} N")

@@ -25,9 +25,11 @@ SIGMA_FORCE, SIGMA_TORQUE, SIGMA_U = slice(20, 23), slice(23, 26), slice(26, 32)
 ROW = 32
 
 MAX_ITERATIONS = 30
-# Gauss-Newton converges quadratically here: after a step of 1 nm the pose is off by ~1e-16 m.
-STEP_TOL_M = 1e-9
-STEP_TOL_RAD = 1e-7
+# Gauss-Newton converges quadratically on consistent lengths and, with sensor noise, linearly at a
+# rate of about (residual x curvature), 1e-3 here: after a step of 10 nm the pose is off by less
+# than 1e-10 m, four orders below a micrometre of sensor noise.
+STEP_TOL_M = 1e-8
+STEP_TOL_RAD = 1e-6
 
 
 @njit(cache=True)
@@ -60,22 +62,19 @@ def rotate_by(omega, S):
 @njit(cache=True)
 def cables(fixed, mobile, p, S, Q, length):
     """eq. 1-2 at pose (p, S): fills Q (6, n) = [r_i ; (S p_Ai) x r_i] and the lengths (n,)."""
-    arm = np.empty(3)
-    r = np.empty(3)
-    m = np.empty(3)
     for i in range(fixed.shape[0]):
-        for k in range(3):
-            arm[k] = S[k, 0] * mobile[i, 0] + S[k, 1] * mobile[i, 1] + S[k, 2] * mobile[i, 2]
-        for k in range(3):
-            r[k] = fixed[i, k] - p[k] - arm[k]
-        li = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+        mx, my, mz = mobile[i, 0], mobile[i, 1], mobile[i, 2]
+        ax = S[0, 0] * mx + S[0, 1] * my + S[0, 2] * mz
+        ay = S[1, 0] * mx + S[1, 1] * my + S[1, 2] * mz
+        az = S[2, 0] * mx + S[2, 1] * my + S[2, 2] * mz
+        rx, ry, rz = fixed[i, 0] - p[0] - ax, fixed[i, 1] - p[1] - ay, fixed[i, 2] - p[2] - az
+        li = math.sqrt(rx * rx + ry * ry + rz * rz)
         length[i] = li
-        for k in range(3):
-            r[k] /= li
-        cross(arm, r, m)
-        for k in range(3):
-            Q[k, i] = r[k]
-            Q[3 + k, i] = m[k]
+        rx, ry, rz = rx / li, ry / li, rz / li
+        Q[0, i], Q[1, i], Q[2, i] = rx, ry, rz
+        Q[3, i] = ay * rz - az * ry
+        Q[4, i] = az * rx - ax * rz
+        Q[5, i] = ax * ry - ay * rx
 
 
 @njit(cache=True)
