@@ -31,6 +31,7 @@ def _add_run(sub) -> None:
     p.add_argument("--schedule", choices=["bench_ii", "none"], help="load schedule of the simulated bench")
     p.add_argument("--sim-damping", type=float, metavar="N_S_PER_M",
                    help="simulate the bench's dynamics, with this damping per cable (N s/m)")
+    p.add_argument("--sim-ramp", type=float, metavar="S", help="with --sim-damping: each load ramps over S seconds")
     p.add_argument("--api-host")
     p.add_argument("--api-port", type=int)
     p.add_argument("--no-api", action="store_true", help="no REST server")
@@ -96,6 +97,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["schedule"] = a.schedule
     if a.sim_damping is not None:
         driver["damping_n_s_per_m"] = a.sim_damping
+    if a.sim_ramp is not None:
+        driver["ramp_s"] = a.sim_ramp
     api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
     if a.no_api:
         api["enabled"] = False

@@ -53,6 +53,8 @@ def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exa
         out[f"m{axis}"] = b.torque[:, i]
     for axis, i in (("x", 0), ("y", 1), ("z", 2)):
         out[f"tip_d{axis}"] = b.displacement[:, i]
+    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"sigma_f{axis}"] = b.sigma_force[:, i]
     out["valid"] = b.valid
     out["slack"] = b.slack
     out["residual_m"] = b.residual_m

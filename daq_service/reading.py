@@ -8,6 +8,11 @@ from drivers.base import Sample
 from estimators.estimator import Estimate
 
 
+def _finite(v) -> list[float | None]:
+    """JSON has no NaN: an undefined sigma (an invalid estimate) is null."""
+    return [float(x) if x == x else None for x in v]
+
+
 @dataclass(frozen=True, slots=True)
 class Reading:
     sample: Sample
@@ -37,5 +42,6 @@ class Reading:
             "position": e.position.tolist(), "displacement": e.displacement.tolist(),
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
+            "sigma_force": _finite(e.sigma_force), "sigma_torque": _finite(e.sigma_torque),
             "residual_m": e.residual_m, "status": int(s.status), "valid": self.valid, "reason": self.reason,
         }

@@ -24,7 +24,7 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     d = settings.driver
     if d.type == "sim":
         return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m,
-                             damping_n_s_per_m=d.damping_n_s_per_m)
+                             damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s)
     if not d.port:
         raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
     scales = [ChannelScale(d.scale_m_per_count)] * mech.n_cables

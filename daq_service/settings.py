@@ -27,6 +27,7 @@ class DriverSettings(_Section):
     noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")
     schedule: Literal["bench_ii", "none"] = "bench_ii"
     damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
+    ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
 
 
 class ApiSettings(_Section):

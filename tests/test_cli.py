@@ -64,7 +64,7 @@ def test_estimate_cli_round_trip(tmp_path):
     p = run("estimate", "--mechanism", "mm2_bench_ii", "--input", str(src), "--output", str(out))
     assert p.returncode == 0, p.stderr
     t = pacsv.read_csv(out).to_pydict()
-    for col in ("t", "fx", "fy", "fz", "mx", "my", "mz", "tip_dx", "tip_dy", "tip_dz", "valid"):
+    for col in ("t", "fx", "fy", "fz", "mx", "my", "mz", "tip_dx", "tip_dy", "tip_dz", "valid", "sigma_fz"):
         assert col in t
     np.testing.assert_allclose(np.column_stack([t["fx"], t["fy"], t["fz"]]), loads, atol=1e-6)
     assert t["valid"] == [True, True, True]

@@ -53,3 +53,23 @@ def test_mm1_turns_away_from_its_balance_and_mm2_does_not():
         assert grew is expect_runaway, (name, angles[0], angles[-1])
         if not expect_runaway:
             assert angles[-1] < angles[0]
+
+
+def test_a_ramped_load_is_followed_by_the_bench_in_motion_and_the_estimate():
+    from estimators import Estimator
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.schedule import LoadSchedule, LoadStep
+
+    mech = load_mechanism("mm2_bench_i")
+    sched = LoadSchedule([LoadStep(0.0, np.zeros(3)), LoadStep(0.1, np.array([0.0, -6.46, 0.0]))], 100.0, ramp_s=1.0)
+    assert sched.force_at(0.6)[1] == pytest.approx(-3.23)
+    bench = SimulatedBench(mech, sched, rate_hz=1000.0, noise_m=0.0, damping_n_s_per_m=2.0)
+    est = Estimator(mech)
+    tare = BenchPhysics(mech).unloaded.spring_stretch
+    for k in range(1, 1601):
+        frame = bench.tick()
+        if k in (600, 1100, 1600):
+            stretch = frame.counts * bench.scale.scale
+            f = est.update(stretch - tare).force[1]
+            expected = sched.force_at((k - 1) / 1000.0)[1]
+            assert f == pytest.approx(expected, abs=0.02), k  # quasi-static: the ramp is slow

@@ -35,6 +35,7 @@ def test_health_latest_and_docs(procs):
     r = httpx.get(f"{base}/api/v1/readings/latest").json()
     assert r["valid"] and r["frame"] == "B" and len(r["tensions"]) == 8 and len(r["cables"]) == 8
     assert np.linalg.norm(r["force"]) < 0.05  # unloaded: zero within the sensors' noise
+    assert len(r["sigma_force"]) == 3 and all(0 < s < 0.05 for s in r["sigma_force"])
     assert np.linalg.norm(r["displacement"]) < 1e-4
     assert all(t > 5 for t in r["tensions"])  # the 6 N preload, less A's weight on the upper ring
     spec = httpx.get(f"{base}/openapi.json").json()
