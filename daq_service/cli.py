@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import select
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from pydantic import ValidationError
@@ -24,6 +26,8 @@ def _add_run(sub) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="the simulated bench in-process (the default driver)")
     src.add_argument("--serial", metavar="PORT", help="a serial device path or pyserial URL")
+    src.add_argument("--can-sim", action="store_true",
+                     help="the CAN driver, with the simulated bench on python-can's virtual bus in this process")
     p.add_argument("--mechanism", help="packaged mechanism name or a mechanism file")
     p.add_argument("--model", choices=["exact", "paper"], help="wrench model")
     p.add_argument("--rate", type=float, dest="rate_hz", help="sample rate of the simulated bench, Hz")
@@ -46,15 +50,24 @@ def _add_run(sub) -> None:
 def _add_sim(sub) -> None:
     p = sub.add_parser("sim", help="the simulated bench as a device in its own process")
     p.add_argument("--mechanism", default="mm2_bench_ii")
-    p.add_argument("--serial-link", action="store_true", required=True,
-                   help="open a pseudo-terminal and stream serial frames on it (its path is printed)")
+    link = p.add_mutually_exclusive_group(required=True)
+    link.add_argument("--serial-link", action="store_true",
+                      help="open a pseudo-terminal and stream serial frames on it (its path is printed)")
+    link.add_argument("--can", choices=["virtual", "slcan", "socketcand"],
+                      help="be a CAN device: slcan on a pseudo-terminal, or a socketcand gateway on 127.0.0.1")
     p.add_argument("--rate", type=float, default=1000.0, help="Hz")
     p.add_argument("--schedule", choices=["bench_ii", "none"], default="bench_ii")
     p.add_argument("--noise", type=float, default=1e-6, help="sensor noise, m (1 sigma)")
     p.add_argument("--damping", type=float, metavar="N_S_PER_M", help="simulate dynamics with this cable damping")
     p.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of frames with a corrupted byte")
     p.add_argument("--drop-rate", type=float, default=0.0, help="fraction of frames never sent")
+    p.add_argument("--bus-error-rate", type=float, default=0.0, help="CAN: error frames per cycle")
+    p.add_argument("--port", type=int, default=0, help="socketcand: TCP port (0: any free one, printed)")
     p.add_argument("--duration", type=float, help="s")
+    p.epilog = ("While it runs, a CAN device takes one JSON command a line on standard input: "
+                '{"fault": "loss"|"corrupt"|"bus_errors", "rate": F}, {"fault": "stuck", "channel": I}, '
+                '{"fault": "burst", "seconds": S, "sigma_m": M}, {"fault": "disconnect", "seconds": S}, '
+                '{"fault": "clear"}.')
 
 
 def _add_estimate(sub) -> None:
@@ -93,6 +106,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["type"] = "sim"
     if a.serial:
         driver.update(type="serial", port=a.serial)
+    if a.can_sim:
+        driver.update(type="can", simulate=True, bus={"interface": "virtual", "channel": "miri"})
     if a.schedule:
         driver["schedule"] = a.schedule
     if a.sim_damping is not None:
@@ -161,6 +176,8 @@ def cmd_sim(a: argparse.Namespace) -> int:
 
     mech = load_mechanism(a.mechanism)
     bench = SimulatedBench(mech, make_schedule(a.schedule, mech.planar), a.rate, a.noise, damping_n_s_per_m=a.damping)
+    if a.can:
+        return _sim_can(a, mech, bench)
     device = PtySerialDevice(bench, SerialFaults(a.corrupt_rate, a.drop_rate))
     print(f"serial device: {device.path}", flush=True)
     try:
@@ -170,6 +187,47 @@ def cmd_sim(a: argparse.Namespace) -> int:
     finally:
         device.close()
         print(f"sent {device.sent} frames, dropped {device.dropped}, corrupted {device.corrupted}", file=sys.stderr)
+    return 0
+
+
+def _sim_can(a: argparse.Namespace, mech, bench) -> int:
+    import json
+
+    from drivers.can.channels import default_channels
+    from simulated_hw.can_device import CanFaults, CanFrameSource, SlcanDevice, SocketcandDevice
+
+    if a.can == "virtual":
+        raise CliError("python-can's virtual bus does not cross processes: run the simulator on it in the "
+                       "service's own process with `daq-service run --can-sim`")
+    faults = CanFaults(loss_rate=a.drop_rate, corrupt_rate=a.corrupt_rate, bus_error_rate=a.bus_error_rate)
+    source = CanFrameSource(bench, default_channels(mech.cable_names), faults)
+    if a.can == "slcan":
+        device = SlcanDevice(source)
+        print(f"slcan device: {device.path}", flush=True)
+    else:
+        device = SocketcandDevice(source, a.port)
+        print(f"socketcand: 127.0.0.1:{device.port} channel can0", flush=True)
+    device.start()
+    t0 = time.monotonic()
+    try:
+        while a.duration is None or time.monotonic() - t0 < a.duration:
+            ready, _, _ = select.select([sys.stdin], [], [], 0.1) if not sys.stdin.closed else ([], [], [])
+            if ready:
+                line = sys.stdin.readline()
+                if not line:
+                    sys.stdin.close()
+                    continue
+                try:
+                    faults.apply(json.loads(line), bench.seq / bench.rate_hz)
+                    print(f"fault: {line.strip()}", file=sys.stderr, flush=True)
+                except (ValueError, KeyError, TypeError) as exc:
+                    print(f"bad command {line.strip()!r}: {exc}", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        device.close()
+        print(f"sent {faults.sent} frames, dropped {faults.dropped}, corrupted {faults.corrupted}, "
+              f"bus errors {faults.bus_errors}", file=sys.stderr)
     return 0
 
 

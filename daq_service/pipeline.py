@@ -153,10 +153,7 @@ class Pipeline:
             "sample_rate_hz": self.rate.rate(time.monotonic()),
             "counters": {
                 **vars(self.counters),
-                "bad_frames": self.driver.counters.bad_frames,
-                "gaps": self.driver.counters.gaps,
-                "frames": self.driver.counters.frames,
-                "reconnects": self.driver.counters.reconnects,
+                **self.driver.counters.as_dict(),
                 "dropped_by_sinks": {r.sink.name: r.dropped for r in self.sinks},
             },
         }

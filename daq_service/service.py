@@ -25,10 +25,27 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     if d.type == "sim":
         return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m,
                              damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s)
+    if d.type == "can":
+        return create_driver("can", bus=d.bus, channel_names=mech.cable_names, channels=settings.channel or None,
+                             stuck_after=d.stuck_after)
     if not d.port:
         raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
     scales = [ChannelScale(d.scale_m_per_count)] * mech.n_cables
     return create_driver("serial", port=d.port, channel_names=mech.cable_names, scales=scales, baudrate=d.baudrate)
+
+
+def simulated_can_device(settings: Settings, mech: Mechanism, driver):
+    """The simulated bench on python-can's virtual bus, beside the driver, in this process."""
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.can_device import CanFrameSource, VirtualCanDevice
+    from simulated_hw.schedule import make_schedule
+
+    d = settings.driver
+    if d.bus.get("interface") != "virtual":
+        raise ValueError("driver.simulate needs driver.bus.interface = 'virtual' (the simulator's bus)")
+    bench = SimulatedBench(mech, make_schedule(d.schedule, mech.planar, d.ramp_s), settings.rate_hz, d.noise_m,
+                           damping_n_s_per_m=d.damping_n_s_per_m)
+    return VirtualCanDevice(CanFrameSource(bench, driver.channels), d.bus.get("channel", "miri"))
 
 
 class Service:
@@ -48,6 +65,9 @@ class Service:
             self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file, z.mode))
             sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id)))
         self.pipeline = Pipeline(driver, self.estimator, sinks)
+        self.can_device = None
+        if settings.driver.type == "can" and settings.driver.simulate:
+            self.can_device = simulated_can_device(settings, self.mechanism, driver)
 
     def start(self) -> None:
         """Start acquisition; calling it again while running does nothing."""
@@ -55,6 +75,8 @@ class Service:
             return
         self.running = True
         self.pipeline.start()
+        if self.can_device is not None:
+            self.can_device.start()
         if self.settings.status_line:
             self.status = StatusLine(self.pipeline)
             self.status.start()
@@ -64,6 +86,8 @@ class Service:
         if not self.running:
             return
         self.running = False
+        if self.can_device is not None:
+            self.can_device.close()
         if self.status is not None:
             self.status.stop()
         self.pipeline.stop()

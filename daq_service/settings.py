@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import contextvars
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
+
+from drivers.can.channels import ChannelConfig
 
 _toml_file: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml_file", default=None)
 
@@ -20,7 +22,7 @@ class _Section(BaseModel):
 
 
 class DriverSettings(_Section):
-    type: Literal["sim", "serial"] = "sim"
+    type: Literal["sim", "serial", "can"] = "sim"
     port: str | None = Field(None, description="serial device path or pyserial URL")
     baudrate: int = Field(921600, gt=0)
     scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
@@ -28,6 +30,10 @@ class DriverSettings(_Section):
     schedule: Literal["bench_ii", "none"] = "bench_ii"
     damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
     ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
+    bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual", "channel": "miri"},
+                                description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)")
+    simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
+    stuck_after: int = Field(200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off")
 
 
 class ApiSettings(_Section):
@@ -56,6 +62,7 @@ class Settings(BaseSettings):
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
+    channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,

@@ -16,10 +16,12 @@ class Status(enum.IntFlag):
     SENSOR_FAULT = 1 << 1  # the device reports a channel it cannot read
     DEVICE_OVERRUN = 1 << 2  # the device dropped samples of its own
     GAP_BEFORE = 1 << 8  # frames were lost between this sample and the previous one
+    INCOMPLETE = 1 << 9  # a channel's frame is missing from this cycle
+    STUCK = 1 << 10  # a channel has repeated the same count for too long
 
     @property
     def unusable(self) -> bool:
-        return bool(self & (Status.SATURATED | Status.SENSOR_FAULT))
+        return bool(self & (Status.SATURATED | Status.SENSOR_FAULT | Status.INCOMPLETE | Status.STUCK))
 
 
 WIRE_STATUS_MASK = 0xFF
@@ -45,8 +47,11 @@ class Sample:
 class DriverCounters:
     frames: int = 0
     bad_frames: int = 0  # CRC failures, undecodable frames, wrong channel count
-    gaps: int = 0  # frames missing by sequence number
+    gaps: int = 0  # samples missing by sequence number
     reconnects: int = 0
+    missing_frames: int = 0  # CAN: channel frames absent from their cycle
+    bus_errors: int = 0  # CAN error frames
+    stuck: int = 0  # times a channel was found stuck
 
     def as_dict(self) -> dict[str, int]:
         return dict(vars(self))

@@ -8,6 +8,7 @@ from typing import Any
 from drivers.base import Driver, DriverError
 
 DRIVERS: dict[str, tuple[str, str]] = {
+    "can": ("drivers.can.driver", "CanDriver"),
     "serial": ("drivers.serial.driver", "SerialDriver"),
     "sim": ("drivers.sim", "SimDriver"),
 }

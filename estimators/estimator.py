@@ -66,17 +66,18 @@ class BatchEstimate:
     slack: np.ndarray
     sigma_force: np.ndarray
     sigma_torque: np.ndarray
+    consistent: np.ndarray
 
     @property
     def valid(self) -> np.ndarray:
-        return self.converged & ~self.slack
+        return self.converged & ~self.slack & self.consistent
 
 
 class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
     def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float = 1e-6,
-                 resolution_m: float = 1e-7) -> None:
+                 resolution_m: float = 1e-7, residual_sigmas: float = 20.0) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
@@ -88,6 +89,9 @@ class Estimator:
         self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0])
         # Quantisation adds the variance of a uniform error over one count.
         noise = np.full(mech.n_cables, np.sqrt(sensor_noise_m**2 + resolution_m**2 / 12.0))
+        # With more cables than degrees of freedom the lengths over-determine the pose: a residual
+        # far beyond the sensors' noise means a sensor disagrees with the others (a burst, a fault).
+        self.max_residual_m = residual_sigmas * float(noise[0]) if mech.n_cables > mech.dof else np.inf
         self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, noise])
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
@@ -108,7 +112,12 @@ class Estimator:
         valid = K.estimate_one(*self._args, elongation, self._p, self._S, row)
         tensions = self.T0 + self.mech.k_spring * elongation
         reason = ""
-        if not valid:
+        if valid and row[K.RESIDUAL] > self.max_residual_m:
+            valid = False
+            self.reset()
+            reason = (f"cable lengths disagree: residual {row[K.RESIDUAL] * 1e6:.1f} um, more than "
+                      f"{self.max_residual_m * 1e6:.1f} um of sensor noise allows")
+        elif not valid:
             if row[K.SLACK]:
                 reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
             else:
@@ -151,4 +160,5 @@ class Estimator:
             tensions=self.T0 + self.mech.k_spring * elongation, residual_m=out[:, K.RESIDUAL],
             iterations=out[:, K.ITERATIONS].astype(np.int64), converged=out[:, K.CONVERGED] > 0,
             slack=out[:, K.SLACK] > 0, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
+            consistent=out[:, K.RESIDUAL] <= self.max_residual_m,
         )

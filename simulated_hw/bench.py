@@ -44,19 +44,23 @@ class SimulatedBench:
     def load_at(self, t: float) -> np.ndarray:
         return self.override if self.override is not None else self.schedule.force_at(t)
 
-    def tick(self) -> Frame:
-        """The next frame of the device clock."""
-        t = self.seq / self.rate_hz
+    def measure(self) -> tuple[int, float, np.ndarray]:
+        """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""
+        seq, t = self.seq, self.seq / self.rate_hz
         if self.dynamics is not None:
             stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self.mech.dim])
         else:
             stretch = self.balance_at(t).spring_stretch
         if self.noise_m:
             stretch = stretch + self._rng.normal(0.0, self.noise_m, stretch.shape)
+        self.seq += 1
+        return seq, t, stretch
+
+    def tick(self) -> Frame:
+        """The next serial frame of the device clock."""
+        seq, t, stretch = self.measure()
         counts = np.rint((stretch - self.scale.offset) / self.scale.scale)
         status = Status(0)
         if np.any(np.abs(counts) > COUNT_LIMIT):
             status |= Status.SATURATED
-        frame = Frame(self.seq, round(t * 1e6), int(status), np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT).astype(np.int64))
-        self.seq += 1
-        return frame
+        return Frame(seq, round(t * 1e6), int(status), np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT).astype(np.int64))

@@ -16,6 +16,9 @@ class HealthCounters(BaseModel):
     invalid_estimates: int
     unusable_samples: int
     reconnects: int
+    missing_frames: int
+    bus_errors: int
+    stuck: int
     dropped_by_sinks: dict[str, int]
 
 

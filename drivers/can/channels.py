@@ -1,0 +1,57 @@
+"""Per-channel sensor configuration: counts to SI, and the range beyond which a reading is saturated.
+
+- spring: a linear displacement sensor, value = gain * counts + offset (m);
+- encoder: a motor encoder on a pulley (the paper's motor-joint case), delta = R theta with
+  theta = 2 pi counts / (counts_per_rev * gear_ratio) (m of cable).
+A reading outside ``range_m`` is flagged saturated, as force sensors flag readings beyond 105 % of
+their calibrated range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class ChannelConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    cable: str = Field(description="the mechanism cable this channel measures")
+    kind: Literal["spring", "encoder"] = "spring"
+    node: int = Field(ge=1, le=127, description="CAN node: frame 0x280 + node (spring) or 0x180 + node (encoder)")
+    gain_m_per_count: float = Field(1e-7, description="spring: metres per ADC count")
+    offset_m: float = 0.0
+    counts_per_rev: int = Field(4096, gt=0, description="encoder counts per motor revolution")
+    gear_ratio: float = Field(1.0, gt=0, description="motor turns per pulley turn")
+    pulley_radius_mm: float = Field(3.4577, gt=0, description="encoder: the pulley's radius, mm")
+    range_m: tuple[float, float] = Field((-0.05, 0.05), description="readings outside are saturated")
+
+    @model_validator(mode="after")
+    def _range_ordered(self) -> ChannelConfig:
+        if not self.range_m[0] < self.range_m[1]:
+            raise ValueError(f"range_m must be [low, high] with low < high, got {list(self.range_m)}")
+        return self
+
+    @property
+    def m_per_count(self) -> float:
+        if self.kind == "spring":
+            return self.gain_m_per_count
+        return 2.0 * math.pi * self.pulley_radius_mm * 1e-3 / (self.counts_per_rev * self.gear_ratio)
+
+    @property
+    def offset(self) -> float:
+        return self.offset_m if self.kind == "spring" else 0.0
+
+
+@dataclass(frozen=True)
+class ChannelKey:
+    kind: str
+    node: int
+
+
+def default_channels(cable_names: tuple[str, ...]) -> list[ChannelConfig]:
+    """Spring sensors on nodes 1..n in the mechanism's cable order, 0.1 um per count."""
+    return [ChannelConfig(cable=name, node=i + 1) for i, name in enumerate(cable_names)]

@@ -1,0 +1,311 @@
+"""The simulated bench as a CAN device: the frames of ``drivers/can/miri.dbc`` on python-can's
+virtual bus, as a USB-CAN adapter speaking slcan (Lawicel) over a pseudo-terminal, or as a
+socketcand gateway on TCP loopback (channel ``can0``). Faults are injected on request.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import threading
+import time
+import tty
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from drivers.can.channels import ChannelConfig
+from drivers.can.protocol import encoder_frame, spring_frame, sync_frame
+from simulated_hw.bench import SimulatedBench
+
+
+@dataclass
+class CanFaults:
+    """What the bench does wrong, now. Rates are per frame; times are the device clock's (s)."""
+
+    loss_rate: float = 0.0  # frames never sent
+    corrupt_rate: float = 0.0  # a payload byte flipped after the CRC was computed
+    bus_error_rate: float = 0.0  # error frames on the bus, per cycle
+    stuck_channel: int | None = None  # this channel repeats its last count
+    burst_until_s: float = 0.0  # until then, noise of burst_sigma_m on every channel
+    burst_sigma_m: float = 0.0
+    silent_until_s: float = 0.0  # until then, nothing at all: a disconnected cable or gateway
+    sent: int = 0
+    dropped: int = 0
+    corrupted: int = 0
+    bus_errors: int = 0
+
+    def apply(self, command: dict, now_s: float) -> None:
+        """A control while running: {"fault": name, ...} (see ``daq-service sim --help``)."""
+        name = command.get("fault")
+        if name == "loss":
+            self.loss_rate = float(command["rate"])
+        elif name == "corrupt":
+            self.corrupt_rate = float(command["rate"])
+        elif name == "bus_errors":
+            self.bus_error_rate = float(command["rate"])
+        elif name == "stuck":
+            self.stuck_channel = command.get("channel")
+        elif name == "burst":
+            self.burst_sigma_m = float(command.get("sigma_m", 1e-4))
+            self.burst_until_s = now_s + float(command["seconds"])
+        elif name == "disconnect":
+            self.silent_until_s = now_s + float(command["seconds"])
+        elif name == "clear":
+            self.loss_rate = self.corrupt_rate = self.bus_error_rate = 0.0
+            self.stuck_channel, self.burst_until_s, self.silent_until_s = None, 0.0, 0.0
+        else:
+            raise ValueError(f"unknown fault {name!r}")
+
+
+@dataclass
+class CanFrameSource:
+    """The bench's cycle as CAN messages: one per channel, then Sync."""
+
+    bench: SimulatedBench
+    channels: list[ChannelConfig]
+    faults: CanFaults = field(default_factory=CanFaults)
+    seed: int = 2
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._scale = np.array([c.m_per_count for c in self.channels])
+        self._offset = np.array([c.offset for c in self.channels])
+        self._last_counts: np.ndarray | None = None
+        self._previous = np.zeros(len(self.channels))
+
+    def cycle(self) -> list[can.Message]:
+        seq, t, stretch = self.bench.measure()
+        f = self.faults
+        if t < f.silent_until_s:
+            return []
+        if t < f.burst_until_s:
+            stretch = stretch + self._rng.normal(0.0, f.burst_sigma_m, stretch.shape)
+        counts = np.rint((stretch - self._offset) / self._scale).astype(np.int64)
+        if f.stuck_channel is not None and self._last_counts is not None:
+            counts[f.stuck_channel] = self._last_counts[f.stuck_channel]
+        self._last_counts = counts.copy()
+        velocity = np.clip(counts - self._previous, -32768, 32767).astype(np.int64)
+        self._previous = counts
+        frames = []
+        for ch, c, v in zip(self.channels, counts, velocity):
+            if ch.kind == "spring":
+                frames.append(spring_frame(ch.node, int(c), 0, seq))
+            else:
+                frames.append(encoder_frame(ch.node, int(c), int(v), 0, seq))
+        frames.append(sync_frame(seq, round(t * 1e6)))
+        out = []
+        for can_id, data in frames:
+            if self._rng.random() < f.loss_rate:
+                f.dropped += 1
+                continue
+            if can_id != 0x080 and self._rng.random() < f.corrupt_rate:
+                buf = bytearray(data)
+                buf[int(self._rng.integers(0, len(buf) - 1))] ^= 0x10
+                data = bytes(buf)
+                f.corrupted += 1
+            out.append(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, timestamp=t))
+        if self._rng.random() < f.bus_error_rate:
+            out.append(can.Message(arbitration_id=0x20000004, is_error_frame=True, is_extended_id=True, data=b"\x00" * 8,
+                                   timestamp=t))
+            f.bus_errors += 1
+        f.sent += len(out)
+        return out
+
+
+class _Paced:
+    """Runs ``emit`` once per device tick, in real time, on a thread of its own."""
+
+    def __init__(self, source: CanFrameSource) -> None:
+        self.source = source
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="can-device")
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        rate = self.source.bench.rate_hz
+        while not self._stop.is_set():
+            wait = t0 + self.source.bench.seq / rate - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            self.emit(self.source.cycle())
+
+    def emit(self, messages: list[can.Message]) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+class VirtualCanDevice(_Paced):
+    """On python-can's virtual bus, in this process (the bus does not cross processes)."""
+
+    def __init__(self, source: CanFrameSource, channel: str = "miri") -> None:
+        super().__init__(source)
+        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+
+    def emit(self, messages: list[can.Message]) -> None:
+        for m in messages:
+            self.bus.send(m)
+
+    def close(self) -> None:
+        super().close()
+        self.bus.shutdown()
+
+
+def slcan_line(m: can.Message) -> bytes:
+    """A frame in Lawicel ASCII: tIIILDD..\\r (standard) or TIIIIIIIILDD..\\r (extended)."""
+    if m.is_extended_id:
+        return f"T{m.arbitration_id:08X}{m.dlc}{m.data.hex().upper()}\r".encode()
+    return f"t{m.arbitration_id:03X}{m.dlc}{m.data.hex().upper()}\r".encode()
+
+
+class SlcanDevice(_Paced):
+    """A USB-CAN adapter speaking slcan on a pseudo-terminal: answers the host's commands (O, C, S,
+    V, N, F, ...) and sends the bus's frames while the channel is open. Error frames have no slcan
+    form and are not sent."""
+
+    def __init__(self, source: CanFrameSource) -> None:
+        super().__init__(source)
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self._slave)
+        self.is_open = False
+        self._commands = bytearray()
+        self.overflowed = 0
+
+    def _serve_commands(self) -> None:
+        try:
+            self._commands += os.read(self.master, 4096)
+        except (BlockingIOError, OSError):
+            return
+        while b"\r" in self._commands:
+            line, _, rest = bytes(self._commands).partition(b"\r")
+            self._commands = bytearray(rest)
+            cmd = line.decode(errors="replace")
+            if cmd.startswith(("O", "L")):
+                self.is_open = True
+            elif cmd.startswith("C"):
+                self.is_open = False
+            reply = {"V": "V1013\r", "v": "vSTM32\r", "N": "NMIRI\r", "F": "F00\r"}.get(cmd[:1], "\r")
+            self._write(reply.encode())
+
+    def _write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except BlockingIOError:
+            self.overflowed += 1
+        except OSError:
+            pass
+
+    def emit(self, messages: list[can.Message]) -> None:
+        self._serve_commands()
+        if self.is_open:
+            self._write(b"".join(slcan_line(m) for m in messages if not m.is_error_frame))
+
+    def close(self) -> None:
+        super().close()
+        for fd in (self.master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class SocketcandDevice(_Paced):
+    """A socketcand gateway on 127.0.0.1 with one channel, ``can0``, in raw mode: frames as
+    ``< frame ID SECS.USECS DATA >`` and error frames as ``< error ID SECS.USECS >``. A disconnect
+    fault closes the client's connection, as a gateway that loses its bus does."""
+
+    def __init__(self, source: CanFrameSource, port: int = 0, channel: str = "can0") -> None:
+        super().__init__(source)
+        self.channel = channel
+        self.server = socket.create_server(("127.0.0.1", port))
+        self.port = self.server.getsockname()[1]
+        self.server.setblocking(False)
+        self._client: socket.socket | None = None
+        self._state = "idle"
+        self._inbox = b""
+
+    def _accept(self) -> None:
+        try:
+            client, _ = self.server.accept()
+        except BlockingIOError:
+            return
+        if self._client is not None:
+            self._client.close()
+        client.setblocking(True)
+        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        client.sendall(b"< hi >")
+        client.setblocking(False)
+        self._client, self._state, self._inbox = client, "hello", b""
+
+    def _handshake(self) -> None:
+        try:
+            ready, _, _ = select.select([self._client], [], [], 0)
+            if ready:
+                data = self._client.recv(4096)
+                if not data:
+                    return self._drop()
+                self._inbox += data
+        except OSError:
+            return self._drop()
+        while b">" in self._inbox:
+            msg, _, self._inbox = self._inbox.partition(b">")
+            text = msg.decode(errors="replace").strip().lstrip("<").strip()
+            if text == f"open {self.channel}" and self._state == "hello":
+                self._send(b"< ok >")
+                self._state = "open"
+            elif text == "rawmode" and self._state == "open":
+                self._send(b"< ok >")
+                self._state = "raw"
+            elif text.startswith("open "):
+                self._send(b"< error unknown channel >")
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self._client.setblocking(True)
+            self._client.sendall(data)
+            self._client.setblocking(False)
+        except OSError:
+            self._drop()
+
+    def _drop(self) -> None:
+        if self._client is not None:
+            self._client.close()
+        self._client, self._state = None, "idle"
+
+    def emit(self, messages: list[can.Message]) -> None:
+        self._accept()
+        if self._client is None:
+            return
+        self._handshake()
+        if self._client is None or self._state != "raw":
+            return
+        if not messages and time_silent(self.source):
+            return self._drop()
+        parts = []
+        for m in messages:
+            secs = f"{m.timestamp:.6f}"
+            if m.is_error_frame:
+                parts.append(f"< error {m.arbitration_id & 0x1FFFFFFF:08X} {secs} >")
+            else:
+                parts.append(f"< frame {m.arbitration_id:03X} {secs} {m.data.hex().upper()} >")
+        if parts:
+            self._send("".join(parts).encode())
+
+    def close(self) -> None:
+        super().close()
+        self._drop()
+        self.server.close()
+
+
+def time_silent(source: CanFrameSource) -> bool:
+    return source.bench.seq / source.bench.rate_hz < source.faults.silent_until_s
