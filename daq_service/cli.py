@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import select
 import signal
 import sys
@@ -26,6 +27,7 @@ def _add_run(sub) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="the simulated bench in-process (the default driver)")
     src.add_argument("--serial", metavar="PORT", help="a serial device path or pyserial URL")
+    src.add_argument("--replay", metavar="LOG", help="stream a python-can log (.asc, .blf, .log, .csv) as if live")
     src.add_argument("--can-sim", action="store_true",
                      help="the CAN driver, with the simulated bench on python-can's virtual bus in this process")
     p.add_argument("--mechanism", help="packaged mechanism name or a mechanism file")
@@ -86,6 +88,12 @@ def parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_sim(sub)
     _add_estimate(sub)
+    rl = sub.add_parser("replay", help="a python-can log through the CAN decoder and the estimator, to CSV")
+    rl.add_argument("log", type=Path)
+    rl.add_argument("--mechanism", required=True)
+    rl.add_argument("--output", type=Path, required=True)
+    rl.add_argument("--model", choices=["exact", "paper"], default="exact")
+    rl.add_argument("--config", type=Path, help="device configuration with the [[channel]] entries of the recording")
     sub.add_parser("mechanisms", help="list the packaged mechanism files")
     an = sub.add_parser("analyze", help="stability of a mechanism's balance: stiffness, eigenvalues, Q's conditioning")
     an.add_argument("--mechanism", required=True)
@@ -106,6 +114,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["type"] = "sim"
     if a.serial:
         driver.update(type="serial", port=a.serial)
+    if a.replay:
+        driver.update(type="replay", port=a.replay)
     if a.can_sim:
         driver.update(type="can", simulate=True, bus={"interface": "virtual", "channel": "miri"})
     if a.schedule:
@@ -209,19 +219,23 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
         print(f"socketcand: 127.0.0.1:{device.port} channel can0", flush=True)
     device.start()
     t0 = time.monotonic()
+    stdin, pending = sys.stdin.fileno(), b""  # raw reads: a buffered reader would hide lines from select
     try:
         while a.duration is None or time.monotonic() - t0 < a.duration:
-            ready, _, _ = select.select([sys.stdin], [], [], 0.1) if not sys.stdin.closed else ([], [], [])
-            if ready:
-                line = sys.stdin.readline()
-                if not line:
-                    sys.stdin.close()
-                    continue
+            ready, _, _ = select.select([stdin], [], [], 0.1) if stdin is not None else ([], [], [])
+            if not ready:
+                continue
+            chunk = os.read(stdin, 4096)
+            if not chunk:
+                stdin = None
+                continue
+            *lines, pending = (pending + chunk).split(b"\n")
+            for line in lines:
                 try:
                     faults.apply(json.loads(line), bench.seq / bench.rate_hz)
-                    print(f"fault: {line.strip()}", file=sys.stderr, flush=True)
+                    print(f"fault: {line.decode().strip()}", file=sys.stderr, flush=True)
                 except (ValueError, KeyError, TypeError) as exc:
-                    print(f"bad command {line.strip()!r}: {exc}", file=sys.stderr, flush=True)
+                    print(f"bad command {line!r}: {exc}", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         pass
     finally:
@@ -236,6 +250,16 @@ def cmd_estimate(a: argparse.Namespace) -> int:
 
     rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model)
     print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
+    return 0
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from daq_service.offline import replay_file
+    from daq_service.settings import load_settings
+
+    channels = load_settings(a.config).channel or None if a.config else None
+    n, counters = replay_file(a.log, a.mechanism, a.output, a.model, channels)
+    print(f"{n} samples -> {a.output}; " + ", ".join(f"{k} {v}" for k, v in counters.items()), file=sys.stderr)
     return 0
 
 
@@ -277,7 +301,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
+COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
+            "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
             "reproduce": cmd_reproduce, "bench": cmd_bench}
 
 

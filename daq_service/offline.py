@@ -37,6 +37,41 @@ def read_elongations(path: Path, cable_names: tuple[str, ...]) -> tuple[pa.Table
     return table, np.column_stack(cols) * MM if cols else np.zeros((table.num_rows, 0))
 
 
+def write_estimates(b, dst: Path, first: dict | None = None, valid: np.ndarray | None = None) -> None:
+    """The columns of ``estimate``: [first...], f, m, tip displacement, valid, sigma, diagnostics."""
+    out = dict(first or {})
+    for name, arr in (("f", b.force), ("m", b.torque), ("tip_d", b.displacement)):
+        for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+            out[f"{name}{axis}"] = arr[:, i]
+    out["valid"] = b.valid if valid is None else valid
+    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
+        out[f"sigma_f{axis}"] = b.sigma_force[:, i]
+    out["slack"] = b.slack
+    out["residual_m"] = b.residual_m
+    out["iterations"] = b.iterations
+    pacsv.write_csv(pa.table(out), dst)
+
+
+def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact", channels=None) -> tuple[int, dict]:
+    """A python-can log through the CAN decoder and the estimator; returns (samples, driver counters)."""
+    from drivers.base import Status
+    from drivers.can.driver import CanDriver
+    from drivers.can.replay import log_samples
+
+    est = Estimator(load_mechanism(mechanism), model)
+    decoder = CanDriver({}, est.mech.cable_names, channels)
+    samples = list(log_samples(log, est.mech.cable_names, decoder=decoder))
+    if not samples:
+        raise InputError(f"{log}: no complete cycle of the mechanism's channels in the log")
+    offsets = est.T0 / est.mech.k_spring
+    b = est.estimate_batch(np.array([s.values for s in samples]) - offsets)
+    usable = np.array([not Status(s.status).unusable for s in samples])
+    first = {"seq": np.array([s.seq for s in samples]), "t_device": np.array([s.t_device for s in samples]),
+             "status": np.array([int(s.status) for s in samples])}
+    write_estimates(b, dst, first, valid=b.valid & usable)
+    return len(samples), decoder.counters.as_dict()
+
+
 def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact") -> tuple[int, float]:
     """Estimate every row; returns (rows, seconds spent estimating, I/O excluded)."""
     est = Estimator(load_mechanism(mechanism), model)
@@ -44,20 +79,5 @@ def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exa
     t0 = time.perf_counter()
     b = est.estimate_batch(elong)
     seconds = time.perf_counter() - t0
-    out = {}
-    if "t" in table.column_names:
-        out["t"] = table.column("t")
-    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
-        out[f"f{axis}"] = b.force[:, i]
-    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
-        out[f"m{axis}"] = b.torque[:, i]
-    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
-        out[f"tip_d{axis}"] = b.displacement[:, i]
-    for axis, i in (("x", 0), ("y", 1), ("z", 2)):
-        out[f"sigma_f{axis}"] = b.sigma_force[:, i]
-    out["valid"] = b.valid
-    out["slack"] = b.slack
-    out["residual_m"] = b.residual_m
-    out["iterations"] = b.iterations
-    pacsv.write_csv(pa.table(out), dst)
+    write_estimates(b, dst, {"t": table.column("t")} if "t" in table.column_names else None)
     return len(elong), seconds

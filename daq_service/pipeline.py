@@ -118,7 +118,9 @@ class Pipeline:
                 continue
             now = time.monotonic()
             if sample is None:
-                if now - last > STALL_S:
+                if getattr(self.driver, "finished", False):
+                    self.state, self.fault = OperatingState.DISABLED, "replay finished: the log has no more samples"
+                elif now - last > STALL_S:
                     self._fault(f"no sample for {now - last:.1f} s")
                 continue
             last = now

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from drivers.base import Sample
@@ -10,7 +11,7 @@ from estimators.estimator import Estimate
 
 def _finite(v) -> list[float | None]:
     """JSON has no NaN: an undefined sigma (an invalid estimate) is null."""
-    return [float(x) if x == x else None for x in v]
+    return [float(x) if math.isfinite(x) else None for x in v]
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,6 +25,8 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     if d.type == "sim":
         return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m,
                              damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s)
+    if d.type == "replay":
+        return create_driver("replay", path=d.port, channel_names=mech.cable_names, channels=settings.channel or None)
     if d.type == "can":
         return create_driver("can", bus=d.bus, channel_names=mech.cable_names, channels=settings.channel or None,
                              stuck_after=d.stuck_after)

@@ -22,8 +22,8 @@ class _Section(BaseModel):
 
 
 class DriverSettings(_Section):
-    type: Literal["sim", "serial", "can"] = "sim"
-    port: str | None = Field(None, description="serial device path or pyserial URL")
+    type: Literal["sim", "serial", "can", "replay"] = "sim"
+    port: str | None = Field(None, description="serial device path or pyserial URL; for replay, the log")
     baudrate: int = Field(921600, gt=0)
     scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
     noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")

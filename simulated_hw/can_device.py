@@ -233,6 +233,7 @@ class SocketcandDevice(_Paced):
         self._client: socket.socket | None = None
         self._state = "idle"
         self._inbox = b""
+        self._raw_from = 0.0
 
     def _accept(self) -> None:
         try:
@@ -265,6 +266,8 @@ class SocketcandDevice(_Paced):
                 self._state = "open"
             elif text == "rawmode" and self._state == "open":
                 self._send(b"< ok >")
+                # python-can's client reads its '< ok >' in one recv: let it arrive alone.
+                self._raw_from = time.monotonic() + 0.05
                 self._state = "raw"
             elif text.startswith("open "):
                 self._send(b"< error unknown channel >")
@@ -287,7 +290,7 @@ class SocketcandDevice(_Paced):
         if self._client is None:
             return
         self._handshake()
-        if self._client is None or self._state != "raw":
+        if self._client is None or self._state != "raw" or time.monotonic() < self._raw_from:
             return
         if not messages and time_silent(self.source):
             return self._drop()

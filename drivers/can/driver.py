@@ -84,13 +84,14 @@ class CanDriver:
                     raise DeviceNotFound(f"no CAN frames for {now - self._last_frame:.1f} s")
                 continue
             self._last_frame = now
-            if msg.is_error_frame:
-                self.counters.bus_errors += 1
-                continue
-            if (sample := self._frame(msg, now)) is not None:
+            if (sample := self.feed(msg, now)) is not None:
                 return sample
 
-    def _frame(self, msg: can.Message, now: float) -> Sample | None:
+    def feed(self, msg: can.Message, now: float) -> Sample | None:
+        """One frame in; the sample it completes, if any (also for replaying a log)."""
+        if msg.is_error_frame:
+            self.counters.bus_errors += 1
+            return None
         try:
             frame = decode(msg.arbitration_id, bytes(msg.data))
         except FrameError:

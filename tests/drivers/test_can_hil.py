@@ -1,0 +1,181 @@
+"""The CAN driver against the simulator: virtual bus in-process, slcan over a pseudo-terminal and
+socketcand over TCP loopback in another process; faults and their reactions; a captured log."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from daq_service.pipeline import OperatingState, Pipeline, wait_for_samples
+from drivers.base import Status
+from drivers.can.channels import default_channels
+from drivers.can.driver import CanDriver
+from estimators import Estimator, load_mechanism
+from simulated_hw import BenchPhysics
+from simulated_hw.bench import SimulatedBench
+from simulated_hw.can_device import CanFrameSource, VirtualCanDevice
+from simulated_hw.schedule import make_schedule
+
+from ..conftest import wait_until
+
+pytestmark = pytest.mark.hil
+MECH = load_mechanism("mm2_bench_ii")
+TARE = BenchPhysics(MECH).unloaded.spring_stretch
+
+
+def read_for(driver, seconds):
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        if (s := driver.read(0.2)) is not None:
+            out.append(s)
+    return out
+
+
+def check_stream(samples, at_least):
+    assert len(samples) >= at_least
+    seqs = np.array([s.seq for s in samples])
+    assert np.all(np.diff(seqs) == 1)
+    clean = [s for s in samples if s.status == Status(0)]
+    assert len(clean) >= len(samples) - 1  # the first cycle may have been joined half-way
+    np.testing.assert_allclose(np.mean([s.values for s in clean], axis=0), TARE, atol=5e-7)
+
+
+def start_device(procs, kind, *flags):
+    p = procs.start("sim", "--can", kind, "--schedule", "none", *flags, stdin=subprocess.PIPE)
+    line = p.stdout.readline().strip()
+    assert line, p.stderr.read()
+    return p, line
+
+
+def socketcand_bus(line):
+    port = int(line.split(":")[2].split()[0])
+    return {"interface": "socketcand", "host": "127.0.0.1", "port": port, "channel": "can0"}
+
+
+def test_virtual_bus_in_process():
+    bench = SimulatedBench(MECH, make_schedule("none", False), 1000.0)
+    device = VirtualCanDevice(CanFrameSource(bench, default_channels(MECH.cable_names)), "test-virtual")
+    driver = CanDriver({"interface": "virtual", "channel": "test-virtual"}, MECH.cable_names)
+    driver.open()
+    device.start()
+    try:
+        samples = read_for(driver, 1.5)
+    finally:
+        device.close()
+        driver.close()
+    check_stream(samples, 1300)
+
+
+def test_slcan_adapter_over_a_pseudo_terminal(procs):
+    _, line = start_device(procs, "slcan", "--rate", "500")
+    path = line.split(": ", 1)[1]
+    driver = CanDriver({"interface": "slcan", "channel": path, "bitrate": 1_000_000, "sleep_after_open": 0.05},
+                       MECH.cable_names)
+    driver.open()
+    try:
+        samples = read_for(driver, 1.5)
+    finally:
+        driver.close()
+    check_stream(samples, 600)
+
+
+def test_socketcand_gateway_over_tcp(procs):
+    _, line = start_device(procs, "socketcand", "--rate", "1000")
+    driver = CanDriver(socketcand_bus(line), MECH.cable_names)
+    driver.open()
+    try:
+        samples = read_for(driver, 1.5)
+    finally:
+        driver.close()
+    check_stream(samples, 1300)
+
+
+def command(p, **cmd):
+    p.stdin.write(json.dumps(cmd) + "\n")
+    p.stdin.flush()
+
+
+def test_faults_and_the_reactions_to_them(procs):
+    """Each fault in turn on one running gateway; nothing invalid is ever published as valid."""
+    p, line = start_device(procs, "socketcand", "--rate", "500")
+    est = Estimator(MECH)
+    pipe = Pipeline(CanDriver(socketcand_bus(line), MECH.cable_names, stuck_after=100), est)
+    seen = []
+    handle = pipe.latest.handle
+    pipe.latest.handle = lambda r: (seen.append(r), handle(r))
+    pipe.start()
+    c = pipe.driver.counters
+    try:
+        assert wait_for_samples(pipe, 200, 20)
+
+        command(p, fault="loss", rate=0.05)
+        time.sleep(1.0)
+        command(p, fault="clear")
+        assert c.missing_frames > 10 and c.gaps > 0  # lost Syncs lose whole cycles
+
+        before = c.bad_frames
+        command(p, fault="corrupt", rate=0.05)
+        time.sleep(1.0)
+        command(p, fault="clear")
+        assert c.bad_frames - before > 10
+
+        command(p, fault="bus_errors", rate=0.2)
+        time.sleep(0.5)
+        command(p, fault="clear")
+        assert c.bus_errors > 20
+
+        command(p, fault="stuck", channel=3)
+        time.sleep(1.0)
+        command(p, fault="clear")
+        assert c.stuck == 1
+
+        command(p, fault="burst", seconds=0.5, sigma_m=2e-4)
+        time.sleep(1.0)
+        burst = [r for r in seen if "cable lengths disagree" in r.reason]
+        assert len(burst) > 100
+
+        reconnects = c.reconnects
+        command(p, fault="disconnect", seconds=2.0)
+        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=5)
+        t_fault = time.monotonic()
+        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=10)
+        recovered_after = time.monotonic() - t_fault
+        assert c.reconnects > reconnects and recovered_after < 6
+        n = pipe.counters.samples
+        assert wait_for_samples(pipe, n + 100, 5)
+    finally:
+        pipe.stop()
+    flagged = [r for r in seen if r.sample.status.unusable or r.reason]
+    assert all(not r.valid for r in flagged)
+    assert all(r.valid for r in seen if not r.sample.status.unusable and not r.reason)
+    assert sum(r.valid for r in seen) > 0.5 * len(seen)
+
+
+def test_can_logger_captures_the_simulator_and_replay_reads_it_back(procs, tmp_path):
+    _, line = start_device(procs, "socketcand", "--rate", "500")
+    bus = socketcand_bus(line)
+    log = tmp_path / "capture.asc"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "can0", "--bus-kwargs",
+                               "host=127.0.0.1", f"port={bus['port']}", "-f", str(log)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    procs.procs.append(logger)
+    wait_until(lambda: log.exists() and log.stat().st_size > 100_000, timeout=30)
+    logger.send_signal(2)
+    logger.wait(10)
+    out = tmp_path / "replayed.csv"
+    r = subprocess.run([sys.executable, "-m", "daq_service.cli", "replay", str(log), "--mechanism", "mm2_bench_ii",
+                        "--output", str(out)], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    import pyarrow.csv as pacsv
+
+    t = pacsv.read_csv(out).to_pydict()
+    assert len(t["seq"]) > 200 and np.all(np.diff(t["seq"]) == 1)
+    valid = np.array(t["valid"])
+    assert valid[1:].all()
+    force = np.column_stack([t["fx"], t["fy"], t["fz"]])[valid]
+    assert np.abs(force.mean(axis=0)).max() < 0.01  # unloaded, within the noise
