@@ -151,6 +151,54 @@ def latencies(seconds: float, rate_hz: float = 1000.0) -> dict:
     return {"raw_zenoh": _percentiles(raw), "frame_to_console": _percentiles(service)}
 
 
+def can_frame_bits(dlc: int) -> tuple[int, int]:
+    """Bits a classic CAN frame with an 11-bit identifier takes on the wire: (no stuffing, worst case),
+    interframe space included. 47 bits of overhead, 8 per data byte; stuffing adds up to one bit in
+    four over the 34 + 8 dlc bits it applies to."""
+    nominal = 47 + 8 * dlc
+    return nominal, nominal + (34 + 8 * dlc - 1) // 4
+
+
+def can_rates(channels: int = 8, bitrate: float = 1e6) -> dict:
+    out = {}
+    for kind, dlc in (("spring", 6), ("encoder", 8)):
+        data, sync = can_frame_bits(dlc), can_frame_bits(8)
+        out[kind] = {"frames_per_sample": channels + 1,
+                     "max_sample_rate_hz": [bitrate / (channels * data[i] + sync[i]) for i in (0, 1)]}
+    return out
+
+
+def can_driver_throughput(cycles: int = 20_000) -> dict:
+    """A saturated bus, and more: every frame of ``cycles`` cycles queued at once on the virtual
+    bus, then read by the driver as fast as it can; frames per second and cycles lost."""
+    import can
+
+    from drivers.can.channels import default_channels
+    from drivers.can.driver import CanDriver
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.can_device import CanFrameSource
+    from simulated_hw.schedule import make_schedule
+
+    mech = load_mechanism("mm2_bench_ii")
+    source = CanFrameSource(SimulatedBench(mech, make_schedule("none", False), 1000.0),
+                            default_channels(mech.cable_names))
+    messages = [m for _ in range(cycles) for m in source.cycle()]
+    driver = CanDriver({"interface": "virtual", "channel": "bench-saturated"}, mech.cable_names, stuck_after=0)
+    driver.open()
+    sender = can.Bus(interface="virtual", channel="bench-saturated")
+    for m in messages:
+        sender.send(m)
+    t = time.perf_counter()
+    samples = 0
+    while samples < cycles and driver.read(0.5) is not None:
+        samples += 1
+    seconds = time.perf_counter() - t
+    driver.close()
+    sender.shutdown()
+    return {"frames_per_s": len(messages) / seconds, "samples": samples, "cycles": cycles,
+            "lost": cycles - samples, "missing_frames": driver.counters.missing_frames}
+
+
 def run_bench(seconds: float) -> dict:
     print("estimator, bench II (8 cables), forward kinematics + exact wrench ...", flush=True)
     r = estimator_rates()
@@ -158,12 +206,21 @@ def run_bench(seconds: float) -> dict:
     print(f"  streaming (one at a time, warm)    {r['stream_per_s']:12,.0f} samples/s")
     print(f"  naive baseline (scipy, FD Jacobian){r['naive_per_s']:12,.0f} samples/s")
     print(f"  largest force difference from the baseline: {r['max_force_difference_vs_naive_n']:.2e} N")
+    print("CAN, 8 channels, classic CAN at 1 Mbit/s ...", flush=True)
+    rates = can_rates()
+    for kind, v in rates.items():
+        lo, hi = v["max_sample_rate_hz"][1], v["max_sample_rate_hz"][0]
+        print(f"  {kind} frames: {v['frames_per_sample']} frames a sample, at most {lo:,.0f}-{hi:,.0f} samples/s "
+              "(worst-case stuffing - none)")
+    c = can_driver_throughput()
+    print(f"  driver on a queue of {c['cycles']:,} cycles: {c['frames_per_s']:,.0f} frames/s decoded "
+          f"(a saturated 1 Mbit/s bus carries about 8,000), {c['lost']} cycles lost, {c['missing_frames']} frames missing")
     print(f"latency at 1 kHz, {seconds:.0f} s each ...", flush=True)
     lat = latencies(seconds)
     for name, label in (("raw_zenoh", "raw zenoh publish -> subscribe"), ("frame_to_console", "frame received -> console")):
         v = lat[name]
         print(f"  {label:34s} p50 {v['p50_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  max {v['max_ms']:7.3f} ms  (n={v['n']})")
-    return {"estimator": r, **lat}
+    return {"estimator": r, "can": {"rates": rates, "driver": c}, **lat}
 
 
 if __name__ == "__main__":

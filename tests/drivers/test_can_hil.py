@@ -179,3 +179,55 @@ def test_can_logger_captures_the_simulator_and_replay_reads_it_back(procs, tmp_p
     assert valid[1:].all()
     force = np.column_stack([t["fx"], t["fy"], t["fz"]])[valid]
     assert np.abs(force.mean(axis=0)).max() < 0.01  # unloaded, within the noise
+
+
+def test_the_service_on_a_device_configuration_file(procs, tmp_path):
+    """``run --config`` with [driver] type = "can", [driver.bus] and [[channel]], against the
+    simulator's socketcand gateway in another process; REST shows the CAN counters."""
+    import httpx
+
+    from ..conftest import ROOT, free_port
+
+    port = free_port()
+    start_device(procs, "socketcand", "--rate", "500", "--port", str(port))
+    text = (ROOT / "examples" / "can_socketcand.toml").read_text().replace("port = 29536", f"port = {port}")
+    cfg = tmp_path / "bench.toml"
+    cfg.write_text(text)
+    api = free_port()
+    procs.start("run", "--config", str(cfg), "--api-port", str(api), "--no-zenoh", "--quiet", "--duration", "30")
+
+    def health():
+        try:
+            return httpx.get(f"http://127.0.0.1:{api}/api/v1/health", timeout=2).json()
+        except httpx.TransportError:
+            return None
+
+    h = wait_until(lambda: (h := health()) and h["counters"]["samples"] > 500 and h, timeout=40)
+    assert h["operating_state"] == "ENABLED" and 450 < h["sample_rate_hz"] < 550
+    assert h["counters"]["missing_frames"] == 0 and h["counters"]["bus_errors"] == 0
+
+
+def test_run_replay_streams_a_log_as_if_live(procs, tmp_path):
+    import can
+    import httpx
+
+    from ..conftest import free_port
+
+    log = tmp_path / "short.asc"
+    bench = SimulatedBench(MECH, make_schedule("none", False), 500.0)
+    source = CanFrameSource(bench, default_channels(MECH.cable_names))
+    with can.Logger(str(log)) as writer:
+        for _ in range(1000):  # 2 s at 500 Hz
+            for m in source.cycle():
+                writer.on_message_received(m)
+    api = free_port()
+    procs.start("run", "--replay", str(log), "--api-port", str(api), "--no-zenoh", "--quiet", "--duration", "30")
+
+    def health():
+        try:
+            return httpx.get(f"http://127.0.0.1:{api}/api/v1/health", timeout=2).json()
+        except httpx.TransportError:
+            return None
+
+    h = wait_until(lambda: (h := health()) and h["operating_state"] == "DISABLED" and h, timeout=40)
+    assert h["counters"]["samples"] == 1000 and "replay finished" in h["fault"]
