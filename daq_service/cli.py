@@ -46,6 +46,10 @@ def _add_run(sub) -> None:
     p.add_argument("--zenoh-config", type=Path, help="zenoh configuration file (json5)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish on zenoh")
     p.add_argument("--device-id")
+    p.add_argument("--data-dir", type=Path, help="tare, calibrations, runs (default: the user data folder)")
+    p.add_argument("--token", help="bearer token for mutating endpoints (or DAQ_TOKEN); random when unset")
+    p.add_argument("--sim-stiffness-scale", type=float, metavar="S",
+                   help="the simulated springs are S times as stiff as the mechanism file says")
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
@@ -108,7 +112,8 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _run_overrides(a: argparse.Namespace) -> dict:
-    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id") if (v := getattr(a, k)) is not None}
+    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id", "data_dir", "token")
+               if (v := getattr(a, k)) is not None}
     driver: dict = {}
     if a.sim:
         driver["type"] = "sim"
@@ -124,6 +129,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["damping_n_s_per_m"] = a.sim_damping
     if a.sim_ramp is not None:
         driver["ramp_s"] = a.sim_ramp
+    if a.sim_stiffness_scale is not None:
+        driver["stiffness_scale"] = a.sim_stiffness_scale
     api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
     if a.no_api:
         api["enabled"] = False
@@ -171,6 +178,10 @@ def cmd_run(a: argparse.Namespace) -> int:
         timer.daemon = True
         timer.start()
     print(f"REST: http://{settings.api.host}:{settings.api.port}/api/v1/health (OpenAPI at /docs)", file=sys.stderr)
+    if service.token_generated:
+        print(f"token for mutating endpoints (Authorization: Bearer ...): {service.token}", file=sys.stderr)
+    for warning in service.bench.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     try:
         server.run()
     finally:

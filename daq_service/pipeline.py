@@ -68,8 +68,12 @@ class Pipeline:
         self.state = OperatingState.DISABLED
         self.fault: str = ""
         mech = estimator.mech
-        # The model's tare: the spring stretch of the unloaded balance under gravity.
-        self.offsets = estimator.T0 / mech.k_spring
+        # The model's tare: the spring stretch of the unloaded balance under gravity. Swapped whole
+        # (one reference) by a tare, so that no sample sees half of one.
+        self.model_offsets = estimator.T0 / mech.k_spring
+        self.offsets = self.model_offsets.copy()
+        self.correction = None  # calibration.Fit, swapped whole too
+        self._collectors: list[tuple[list, int, threading.Event]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -99,13 +103,33 @@ class Pipeline:
             valid, reason = False, f"device status {sample.status!r}"
         elif not valid:
             self.counters.invalid_estimates += 1
-        reading = Reading(sample, estimate, valid, reason)
+        force, displacement = estimate.force, estimate.displacement
+        if (fit := self.correction) is not None:
+            force, displacement = fit.correct_force(force), fit.correct_displacement(displacement)
+        reading = Reading(sample, estimate, valid, reason, force, displacement)
         self.counters.samples += 1
+        for collector in self._collectors:
+            readings, wanted, done = collector
+            if len(readings) < wanted:
+                readings.append(reading)
+                if len(readings) == wanted:
+                    done.set()
         self.rate.tick(sample.t_mono)
         self.latest.handle(reading)
         for runner in self.sinks:
             runner.offer(reading)
         return reading
+
+    def collect(self, n: int, timeout: float) -> list[Reading]:
+        """The next ``n`` readings, as the loop makes them (for tare, calibration and experiments)."""
+        entry: tuple[list, int, threading.Event] = ([], n, threading.Event())
+        self._collectors = [*self._collectors, entry]
+        try:
+            if not entry[2].wait(timeout):
+                raise TimeoutError(f"only {len(entry[0])} of {n} samples in {timeout:.1f} s")
+            return entry[0]
+        finally:
+            self._collectors = [c for c in self._collectors if c is not entry]
 
     def _run(self) -> None:
         last = time.monotonic()

@@ -16,10 +16,20 @@ def _finite(v) -> list[float | None]:
 
 @dataclass(frozen=True, slots=True)
 class Reading:
+    """``force`` and ``displacement`` are tared and calibrated; ``estimate`` is the estimator's own."""
+
     sample: Sample
     estimate: Estimate
     valid: bool
     reason: str
+    force: object = None  # np.ndarray; the estimate's when no calibration is active
+    displacement: object = None
+
+    def __post_init__(self) -> None:
+        if self.force is None:
+            object.__setattr__(self, "force", self.estimate.force)
+        if self.displacement is None:
+            object.__setattr__(self, "displacement", self.estimate.displacement)
 
     @property
     def seq(self) -> int:
@@ -27,7 +37,7 @@ class Reading:
 
     def measured_cf(self) -> dict:
         e = self.estimate
-        return {"t": self.sample.t_wall, "seq": self.seq, "force": e.force.tolist(), "torque": e.torque.tolist(),
+        return {"t": self.sample.t_wall, "seq": self.seq, "force": self.force.tolist(), "torque": e.torque.tolist(),
                 "frame": "B", "valid": self.valid}
 
     def measured_cp(self) -> dict:
@@ -39,8 +49,10 @@ class Reading:
         e, s = self.estimate, self.sample
         return {
             "t": s.t_wall, "t_device": s.t_device, "seq": s.seq, "frame": "B",
-            "force": e.force.tolist(), "torque": e.torque.tolist(),
-            "position": e.position.tolist(), "displacement": e.displacement.tolist(),
+            "force": self.force.tolist(), "torque": e.torque.tolist(),
+            "position": e.position.tolist(), "displacement": self.displacement.tolist(),
+            "force_uncalibrated": e.force.tolist(), "displacement_uncalibrated": e.displacement.tolist(),
+            "spring_stretch": s.values.tolist(),
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
             "sigma_force": _finite(e.sigma_force), "sigma_torque": _finite(e.sigma_torque),

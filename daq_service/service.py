@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import sys
 
+import numpy as np
 import zenoh
 
+from daq_service.bench_state import BenchState
 from daq_service.pipeline import Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import SinkRunner
@@ -24,7 +27,8 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     d = settings.driver
     if d.type == "sim":
         return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m,
-                             damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s)
+                             damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s,
+                             stiffness_scale=d.stiffness_scale)
     if d.type == "replay":
         return create_driver("replay", path=d.port, channel_names=mech.cable_names, channels=settings.channel or None)
     if d.type == "can":
@@ -50,6 +54,10 @@ def simulated_can_device(settings: Settings, mech: Mechanism, driver):
     return VirtualCanDevice(CanFrameSource(bench, driver.channels), d.bus.get("channel", "miri"))
 
 
+class NotSimulated(RuntimeError):
+    pass
+
+
 class Service:
     """Everything that runs while the service runs; started and stopped as one."""
 
@@ -67,9 +75,19 @@ class Service:
             self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file, z.mode))
             sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id)))
         self.pipeline = Pipeline(driver, self.estimator, sinks)
+        self.bench = BenchState(settings.data_dir, self.pipeline)
+        self.token = settings.token or secrets.token_urlsafe(16)
+        self.token_generated = settings.token is None
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
+
+    def set_sim_load(self, force) -> None:
+        """Hang a load on the simulated bench (N at P, B frame), or None for its schedule."""
+        bench = getattr(self.pipeline.driver, "bench", None)
+        if bench is None:
+            raise NotSimulated(f"the driver is {self.settings.driver.type!r}, not the simulator: hang real weights")
+        bench.set_load(None if force is None else np.asarray(force, float))
 
     def start(self) -> None:
         """Start acquisition; calling it again while running does nothing."""

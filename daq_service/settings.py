@@ -9,6 +9,7 @@ import contextvars
 from pathlib import Path
 from typing import Any, Literal
 
+import platformdirs
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
@@ -30,6 +31,7 @@ class DriverSettings(_Section):
     schedule: Literal["bench_ii", "none"] = "bench_ii"
     damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
     ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
+    stiffness_scale: float = Field(1.0, gt=0, description="the simulated springs are this many times stiffer")
     bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual", "channel": "miri"},
                                 description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)")
     simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
@@ -59,6 +61,9 @@ class Settings(BaseSettings):
     duration_s: float | None = Field(None, gt=0)
     device_id: str = Field("bench", pattern=r"^[A-Za-z0-9_\-]+$")
     status_line: bool = True
+    data_dir: Path = Field(default_factory=lambda: Path(platformdirs.user_data_dir("miri-daq")),
+                           description="tare, calibrations and experiment runs")
+    token: str | None = Field(None, description="bearer token for mutating endpoints; DAQ_TOKEN; random if unset")
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()

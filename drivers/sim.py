@@ -13,9 +13,9 @@ from simulated_hw.schedule import make_schedule
 class SimDriver:
     def __init__(self, mechanism: Mechanism, rate_hz: float = 1000.0, schedule: str = "bench_ii",
                  noise_m: float = 1e-6, seed: int | None = 0, damping_n_s_per_m: float | None = None,
-                 ramp_s: float = 0.0) -> None:
+                 ramp_s: float = 0.0, stiffness_scale: float = 1.0) -> None:
         self.bench = SimulatedBench(mechanism, make_schedule(schedule, mechanism.planar, ramp_s), rate_hz, noise_m,
-                                    seed=seed, damping_n_s_per_m=damping_n_s_per_m)
+                                    seed=seed, damping_n_s_per_m=damping_n_s_per_m, stiffness_scale=stiffness_scale)
         self.channel_names = mechanism.cable_names
         self.counters = DriverCounters()
         self._t0: float | None = None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from drivers.base import ChannelScale, Status
@@ -24,7 +26,10 @@ class SimulatedBench:
 
     def __init__(self, mech: Mechanism, schedule: LoadSchedule, rate_hz: float = 1000.0,
                  noise_m: float = 1e-6, scale: ChannelScale | None = None, seed: int | None = 0,
-                 damping_n_s_per_m: float | None = None) -> None:
+                 damping_n_s_per_m: float | None = None, stiffness_scale: float = 1.0) -> None:
+        # The bench's springs may differ from the file: a model error that calibration must find.
+        if stiffness_scale != 1.0:
+            mech = dataclasses.replace(mech, k_spring=mech.k_spring * stiffness_scale)
         self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
         self.noise_m, self.scale = noise_m, scale or ChannelScale()
         self.physics = BenchPhysics(mech)
@@ -33,16 +38,25 @@ class SimulatedBench:
         for i, step in enumerate(schedule.steps):
             self._balances[i] = self.physics.balance(step.force)
         self.seq = 0
-        self.override: np.ndarray | None = None
+        self._override: tuple[np.ndarray, Balance] | None = None  # one reference: swapped atomically
         self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
 
+    def set_load(self, force: np.ndarray | None) -> None:
+        """Hang a load at P (N, B frame; 3 numbers) in place of the schedule's, or None to go back to it."""
+        if force is None:
+            self._override = None
+            return
+        force = np.asarray(force, dtype=float)
+        self._override = (force, self.physics.balance(force))  # solved once here, not at every tick
+
     def balance_at(self, t: float) -> Balance:
-        if self.override is not None:
-            return self.physics.balance(self.override)
+        if (override := self._override) is not None:
+            return override[1]
         return self._balances[self.schedule.index_at(t)]
 
     def load_at(self, t: float) -> np.ndarray:
-        return self.override if self.override is not None else self.schedule.force_at(t)
+        override = self._override
+        return override[0] if override is not None else self.schedule.force_at(t)
 
     def measure(self) -> tuple[int, float, np.ndarray]:
         """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""

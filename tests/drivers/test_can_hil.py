@@ -202,8 +202,9 @@ def test_the_service_on_a_device_configuration_file(procs, tmp_path):
         except httpx.TransportError:
             return None
 
-    h = wait_until(lambda: (h := health()) and h["counters"]["samples"] > 500 and h, timeout=40)
-    assert h["operating_state"] == "ENABLED" and 450 < h["sample_rate_hz"] < 550
+    h = wait_until(lambda: (h := health()) and h["counters"]["samples"] > 1500 and h, timeout=40)
+    # Arrival rate over the last second: TCP delivers in bursts, so near 500 Hz, not at it.
+    assert h["operating_state"] == "ENABLED" and 400 < h["sample_rate_hz"] < 650
     assert h["counters"]["missing_frames"] == 0 and h["counters"]["bus_errors"] == 0
 
 

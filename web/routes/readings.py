@@ -21,6 +21,9 @@ class ReadingOut(BaseModel):
     tensions: list[float] = Field(description="per cable, N")
     elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
     cables: list[str]
+    force_uncalibrated: list[float] = Field(description="the estimator's force before the active calibration, N")
+    displacement_uncalibrated: list[float]
+    spring_stretch: list[float] = Field(description="raw: each spring's stretch from its free length, m")
     sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise, N")
     sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, N m")
     residual_m: float = Field(description="rms cable-length residual of forward kinematics, m")

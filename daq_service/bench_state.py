@@ -1,0 +1,176 @@
+"""The bench's tare and calibrations: applied to the running pipeline, persisted in the data
+directory (one folder per mechanism), and kept across restarts.
+
+    DATA_DIR/<mechanism>/tare.json
+    DATA_DIR/<mechanism>/calibrations/<id>.json     every calibration: points, fit, times, version
+    DATA_DIR/<mechanism>/calibrations/active.json   {"applied": [id, ...]}: the last is active
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import asdict
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from daq_service import __version__
+from daq_service.calibration import Calibration, CalibrationError, Point, fit_points, new_calibration
+from daq_service.pipeline import Pipeline
+from daq_service.store import read_json, write_json
+from daq_service.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
+
+COLLECT_TIMEOUT_S = 30.0
+
+
+class NotFound(KeyError):
+    pass
+
+
+class Conflict(RuntimeError):
+    """The request is well formed but the bench is not in a state to do it (HTTP 409)."""
+
+
+class BenchState:
+    def __init__(self, data_dir: Path, pipeline: Pipeline) -> None:
+        self.pipeline = pipeline
+        mech = pipeline.estimator.mech
+        self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
+        self.dir = Path(data_dir) / mech.name
+        self.warnings: list[str] = []
+        self._lock = threading.Lock()
+        self.tare = model_tare(pipeline.model_offsets, self.cables)
+        self.sessions: dict[str, Calibration] = {}
+        self._load()
+
+    # persistence
+    def _load(self) -> None:
+        doc, warning = read_json(self.dir / "tare.json")
+        self._warn(warning)
+        if doc is not None:
+            if doc.get("cables") == list(self.cables):
+                self._apply_tare(Tare(**doc))
+            else:
+                self._warn(f"{self.dir / 'tare.json'} is for cables {doc.get('cables')}: ignored")
+        for path in sorted((self.dir / "calibrations").glob("*.json")):
+            if path.name == "active.json":
+                continue
+            d, warning = read_json(path)
+            self._warn(warning)
+            if d is not None:
+                self.sessions[d["id"]] = Calibration.from_dict(d)
+        active, warning = read_json(self.dir / "calibrations" / "active.json")
+        self._warn(warning)
+        self.applied: list[str] = [i for i in (active or {}).get("applied", []) if i in self.sessions]
+        if self.applied:
+            self.pipeline.correction = self.sessions[self.applied[-1]].fit
+
+    def _warn(self, warning: str) -> None:
+        if warning:
+            self.warnings.append(warning)
+
+    def _save_calibration(self, cal: Calibration) -> None:
+        write_json(self.dir / "calibrations" / f"{cal.id}.json", cal.as_dict())
+
+    def _save_active(self) -> None:
+        write_json(self.dir / "calibrations" / "active.json", {"applied": self.applied})
+
+    # tare
+    def _apply_tare(self, tare: Tare) -> None:
+        self.tare = tare
+        self.pipeline.offsets = np.array(tare.offsets_m)  # one reference swap: between two samples
+        self.pipeline.estimator.reset()
+
+    def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M) -> Tare:
+        with self._lock:
+            readings = self._collect(samples)
+            tare = tare_from(readings, self.cables, max_spread_m)
+            write_json(self.dir / "tare.json", tare.as_dict())
+            self._apply_tare(tare)
+            return tare
+
+    def _collect(self, samples: int):
+        try:
+            return self.pipeline.collect(samples, COLLECT_TIMEOUT_S)
+        except TimeoutError as exc:
+            raise Conflict(f"no samples to average: {exc}") from exc
+
+    # calibration
+    def new_session(self) -> Calibration:
+        cal = new_calibration(self.mechanism, __version__)
+        with self._lock:
+            self.sessions[cal.id] = cal
+            self._save_calibration(cal)
+        return cal
+
+    def session(self, cal_id: str) -> Calibration:
+        if cal_id not in self.sessions:
+            raise NotFound(f"no calibration session {cal_id!r}")
+        return self.sessions[cal_id]
+
+    def add_point(self, cal_id: str, applied_force: list[float], measured_displacement: list[float] | None,
+                  samples: int, max_spread_n: float) -> Point:
+        cal = self.session(cal_id)
+        if cal.applied_at is not None:
+            raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
+        with self._lock:
+            readings = self._collect(samples)
+            if any(not r.valid for r in readings):
+                raise Conflict(f"{sum(not r.valid for r in readings)} of {len(readings)} samples invalid: "
+                               f"{next(r.reason for r in readings if not r.valid)}")
+            forces = np.array([r.estimate.force for r in readings])
+            spread = forces.std(axis=0)
+            if np.any(spread > max_spread_n):
+                raise Conflict(f"the reading moves: force spreads {spread.max():.4f} N (1 sigma), "
+                               f"more than {max_spread_n} N; wait for the load to settle")
+            point = Point(list(map(float, applied_force)), forces.mean(axis=0).tolist(), spread.tolist(),
+                          np.mean([r.estimate.displacement for r in readings], axis=0).tolist(), len(readings),
+                          measured_displacement)
+            cal.points.append(point)
+            cal.fit = None
+            self._save_calibration(cal)
+            return point
+
+    def fit(self, cal_id: str):
+        cal = self.session(cal_id)
+        try:
+            cal.fit = fit_points(cal.points, self.dim)
+        except CalibrationError as exc:
+            raise Conflict(str(exc)) from exc
+        self._save_calibration(cal)
+        return cal.fit
+
+    def apply(self, cal_id: str) -> Calibration:
+        cal = self.session(cal_id)
+        if cal.fit is None:
+            raise Conflict(f"calibration {cal_id} has no fit: fit it first")
+        with self._lock:
+            cal.applied_at = datetime.now(UTC).isoformat()
+            self._save_calibration(cal)
+            self.applied.append(cal_id)
+            self._save_active()
+            self.pipeline.correction = cal.fit
+        return cal
+
+    def active(self) -> Calibration | None:
+        return self.sessions[self.applied[-1]] if self.applied else None
+
+    def history(self) -> list[dict]:
+        return [self.sessions[i].as_dict() for i in self.applied]
+
+    def rollback(self) -> Calibration | None:
+        with self._lock:
+            if not self.applied:
+                raise Conflict("no calibration is active: nothing to roll back")
+            self.applied.pop()
+            self._save_active()
+            active = self.active()
+            self.pipeline.correction = active.fit if active else None
+            return active
+
+    def describe_tare(self) -> dict:
+        return {**asdict(self.tare), "warnings": self.warnings}
+
+
+__all__ = ["BenchState", "Conflict", "NotFound", "TareRefused"]

@@ -1,0 +1,55 @@
+"""Tare: the zero of the spring sensors, taken at the current state, in elongation space.
+
+The sensors read each spring's stretch; the estimator takes elongations from a zero. Before any
+tare that zero is the model's (the stretch of the unloaded balance under gravity). A tare
+averages N samples and makes their mean the zero: the estimate there becomes the unloaded
+balance, whatever the model's error in preload or free length. It is refused while the reading
+moves (a spread above the threshold) or while samples are invalid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+
+import numpy as np
+
+from daq_service.reading import Reading
+
+DEFAULT_SAMPLES = 500
+MAX_SPREAD_M = 5e-6  # 1 sigma of any channel over the window: 5 um is a reading that moves
+
+
+class TareRefused(RuntimeError):
+    pass
+
+
+@dataclass
+class Tare:
+    offsets_m: list[float]
+    cables: list[str]
+    taken_at: str
+    samples: int
+    spread_m: list[float]
+    source: str = "measured"  # or "model"
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def model_tare(offsets: np.ndarray, cables: tuple[str, ...]) -> Tare:
+    return Tare(offsets.tolist(), list(cables), "", 0, [0.0] * len(offsets), "model")
+
+
+def tare_from(readings: list[Reading], cables: tuple[str, ...], max_spread_m: float = MAX_SPREAD_M) -> Tare:
+    if any(not r.valid for r in readings):
+        bad = next(r for r in readings if not r.valid)
+        raise TareRefused(f"{sum(not r.valid for r in readings)} of {len(readings)} samples invalid ({bad.reason})")
+    values = np.array([r.sample.values for r in readings])
+    spread = values.std(axis=0)
+    if np.any(spread > max_spread_m):
+        worst = int(np.argmax(spread))
+        raise TareRefused(f"the reading moves: cable {cables[worst]} spreads {spread[worst] * 1e6:.1f} um "
+                          f"(1 sigma) over {len(readings)} samples, more than {max_spread_m * 1e6:.1f} um")
+    return Tare(values.mean(axis=0).tolist(), list(cables), datetime.now(UTC).isoformat(), len(readings),
+                spread.tolist())
