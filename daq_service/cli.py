@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 from pydantic import ValidationError
 
 from daq_service import __version__
@@ -92,6 +93,16 @@ def parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_sim(sub)
     _add_estimate(sub)
+    ex = sub.add_parser("experiment", help="run a bench protocol (bench_i, bench_ii or a file): MF beside CF, MD beside CD")
+    ex.add_argument("--protocol", required=True)
+    ex.add_argument("--sim", action="store_true", help="on the simulator, which hangs each load itself")
+    ex.add_argument("--serial", metavar="PORT", help="on a serial device: the operator hangs the weights")
+    ex.add_argument("--config", type=Path, help="settings file (a CAN device, for example)")
+    ex.add_argument("--data-dir", type=Path)
+    ex.add_argument("--model", choices=["exact", "paper"])
+    ex.add_argument("--notes", default="")
+    ex.add_argument("--sim-stiffness-scale", type=float, metavar="S")
+    ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
     rl = sub.add_parser("replay", help="a python-can log through the CAN decoder and the estimator, to CSV")
     rl.add_argument("log", type=Path)
     rl.add_argument("--mechanism", required=True)
@@ -264,6 +275,51 @@ def cmd_estimate(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(a: argparse.Namespace) -> int:
+    from daq_service.experiments import ExperimentRun, SimOperator, TerminalOperator, load_protocol
+    from daq_service.service import Service
+    from daq_service.settings import load_settings
+
+    protocol = load_protocol(a.protocol)
+    driver: dict = {"type": "sim", "schedule": "none"} if a.sim or not (a.serial or a.config) else {}
+    if a.serial:
+        driver = {"type": "serial", "port": a.serial}
+    if a.sim_stiffness_scale:
+        driver["stiffness_scale"] = a.sim_stiffness_scale
+    if a.sim_damping:
+        driver["damping_n_s_per_m"] = a.sim_damping
+    over = {"mechanism": protocol.mechanism, "status_line": False, "zenoh": {"enabled": False}}
+    over.update({k: v for k, v in (("data_dir", a.data_dir), ("model", a.model)) if v is not None})
+    if driver:
+        over["driver"] = driver
+    settings = load_settings(a.config, **over)
+    service = Service(settings)
+    service.start()
+    simulated = settings.driver.type == "sim"
+    operator = SimOperator(service) if simulated else TerminalOperator()
+
+    def progress(done, total):
+        bar = "#" * done + "." * (total - done)
+        print(f"\r[{bar}] step {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    run = ExperimentRun(protocol, service, operator, settings.data_dir, a.notes, progress)
+    try:
+        print(f"{protocol.name}: {protocol.description} ({len(protocol.steps)} steps, "
+              f"{'simulated' if simulated else 'operator'})", file=sys.stderr)
+        progress(0, len(protocol.steps))
+        folder = run.run()
+    finally:
+        service.stop()
+    print(f"{'step':>4} {'MF (N)':>8} {'CF (N)':>8} {'err %':>7} {'MD (mm)':>8} {'CD (mm)':>8} {'err (mm)':>8}")
+    for r in run.rows:
+        md = "-" if r.md_mm is None else f"{np.linalg.norm(r.md_mm):.3f}"
+        de = "-" if r.displacement_error_mm is None else f"{r.displacement_error_mm:.4f}"
+        print(f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
+              f"{np.linalg.norm(r.cd_mm):8.3f} {de:>8}")
+    print(f"run folder: {folder}")
+    return 0
+
+
 def cmd_replay(a: argparse.Namespace) -> int:
     from daq_service.offline import replay_file
     from daq_service.settings import load_settings
@@ -313,6 +369,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
+            "experiment": cmd_experiment,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
             "reproduce": cmd_reproduce, "bench": cmd_bench}
 

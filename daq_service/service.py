@@ -78,6 +78,7 @@ class Service:
         self.bench = BenchState(settings.data_dir, self.pipeline)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
+        self.experiments: dict = {}  # id -> experiments.ExperimentRun
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)

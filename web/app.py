@@ -10,7 +10,7 @@ from fastapi import FastAPI
 from daq_service import __version__
 from daq_service.service import Service
 from daq_service.settings import Settings
-from web.routes import calibration, health, readings, sim, tare
+from web.routes import calibration, experiments, health, readings, sim, tare
 
 
 def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
@@ -32,4 +32,5 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.include_router(tare.router, prefix="/api/v1")
     app.include_router(calibration.router, prefix="/api/v1")
     app.include_router(sim.router, prefix="/api/v1")
+    app.include_router(experiments.router, prefix="/api/v1")
     return app
