@@ -53,7 +53,7 @@ def start(body: StartRequest, service: ServiceDep) -> dict:
 def _run_quietly(run: ExperimentRun) -> None:
     try:
         run.run()
-    except Exception:  # noqa: BLE001 - kept in run.state and run.error, which GET reports
+    except Exception:
         log.exception("experiment %s failed", run.id)
 
 
