@@ -85,6 +85,11 @@ def _add_estimate(sub) -> None:
     p.add_argument("--model", choices=["exact", "paper"], default="exact")
 
 
+def _add_client(p) -> None:
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the running service")
+    p.add_argument("--token", help="bearer token (or DAQ_TOKEN)")
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="daq-service", description=__doc__)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -103,6 +108,16 @@ def parser() -> argparse.ArgumentParser:
     ex.add_argument("--notes", default="")
     ex.add_argument("--sim-stiffness-scale", type=float, metavar="S")
     ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
+    ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare)")
+    ta.add_argument("--samples", type=int, default=500)
+    _add_client(ta)
+    ca = sub.add_parser("calibrate", help="calibration on a running service, step by step")
+    ca.add_argument("action", choices=["new", "point", "fit", "apply", "show", "history", "rollback"])
+    ca.add_argument("--session", help="session id (point, fit, apply)")
+    ca.add_argument("--force", type=float, nargs="+", metavar="F", help="point: the applied force at P, N")
+    ca.add_argument("--displacement", type=float, nargs="+", metavar="D", help="point: measured tip displacement, m")
+    ca.add_argument("--samples", type=int, default=500)
+    _add_client(ca)
     rl = sub.add_parser("replay", help="a python-can log through the CAN decoder and the estimator, to CSV")
     rl.add_argument("log", type=Path)
     rl.add_argument("--mechanism", required=True)
@@ -320,6 +335,44 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_tare(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.client import call
+
+    print(json.dumps(call(a.url, "POST", "/api/v1/tare", a.token, {"samples": a.samples}), indent=1))
+    return 0
+
+
+def cmd_calibrate(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.client import call
+
+    def need_session():
+        if not a.session:
+            raise CliError(f"calibrate {a.action} needs --session ID (from 'calibrate new')")
+        return f"/api/v1/calibration/sessions/{a.session}"
+
+    if a.action == "new":
+        out = call(a.url, "POST", "/api/v1/calibration/sessions", a.token)
+    elif a.action == "point":
+        if not a.force:
+            raise CliError("calibrate point needs --force FX FY [FZ] (N)")
+        body = {"applied_force": a.force, "measured_displacement": a.displacement, "samples": a.samples}
+        out = call(a.url, "POST", need_session() + "/points", a.token, body)
+    elif a.action in ("fit", "apply"):
+        out = call(a.url, "POST", need_session() + f"/{a.action}", a.token)
+    elif a.action == "show":
+        out = call(a.url, "GET", "/api/v1/calibration", a.token)
+    elif a.action == "history":
+        out = call(a.url, "GET", "/api/v1/calibration/history", a.token)
+    else:
+        out = call(a.url, "POST", "/api/v1/calibration/rollback", a.token)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
 def cmd_replay(a: argparse.Namespace) -> int:
     from daq_service.offline import replay_file
     from daq_service.settings import load_settings
@@ -369,12 +422,14 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
-            "experiment": cmd_experiment,
+            "experiment": cmd_experiment, "tare": cmd_tare, "calibrate": cmd_calibrate,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
             "reproduce": cmd_reproduce, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:
+    from daq_service.bench_state import Conflict, TareRefused
+    from daq_service.client import ApiError
     from daq_service.settings import SettingsError
     from drivers.base import DriverError
     from estimators.mechanism import MechanismError
@@ -383,7 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return COMMANDS[a.command](a)
-    except (CliError, MechanismError, DriverError, SettingsError, ValueError, OSError) as exc:
+    except (CliError, MechanismError, DriverError, SettingsError, ApiError, Conflict, TareRefused, ValueError,
+            OSError) as exc:
         if isinstance(exc, ValidationError):
             exc = _settings_message(exc)
         print(f"daq-service: error: {exc}", file=sys.stderr)

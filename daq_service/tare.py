@@ -4,7 +4,10 @@ The sensors read each spring's stretch; the estimator takes elongations from a z
 tare that zero is the model's (the stretch of the unloaded balance under gravity). A tare
 averages N samples and makes their mean the zero: the estimate there becomes the unloaded
 balance, whatever the model's error in preload or free length. It is refused while the reading
-moves (a spread above the threshold) or while samples are invalid.
+moves (a spread above the threshold) or while the device marks samples unusable (saturated,
+faulty, incomplete). An estimate the model cannot make valid does not refuse a tare: a model far
+from the bench (springs stiffer than the file says) makes the cable lengths disagree until the
+tare re-bases them, which is what the tare is for.
 """
 
 from __future__ import annotations
@@ -42,9 +45,9 @@ def model_tare(offsets: np.ndarray, cables: tuple[str, ...]) -> Tare:
 
 
 def tare_from(readings: list[Reading], cables: tuple[str, ...], max_spread_m: float = MAX_SPREAD_M) -> Tare:
-    if any(not r.valid for r in readings):
-        bad = next(r for r in readings if not r.valid)
-        raise TareRefused(f"{sum(not r.valid for r in readings)} of {len(readings)} samples invalid ({bad.reason})")
+    unusable = [r for r in readings if r.sample.status.unusable]
+    if unusable:
+        raise TareRefused(f"{len(unusable)} of {len(readings)} samples unusable ({unusable[0].sample.status!r})")
     values = np.array([r.sample.values for r in readings])
     spread = values.std(axis=0)
     if np.any(spread > max_spread_m):

@@ -1,0 +1,129 @@
+"""Tare, calibration and experiments on a running service (the simulator with a stiffness error)."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from ..conftest import free_port, wait_until
+
+pytestmark = pytest.mark.hil
+TOKEN = "test-token-123"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+class Bench:
+    def __init__(self, procs, data_dir, *flags):
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}/api/v1"
+        self.proc = procs.start("run", "--sim", "--schedule", "none", "--api-port", str(self.port), "--no-zenoh",
+                                "--quiet", "--duration", "120", "--data-dir", str(data_dir), "--token", TOKEN, *flags)
+        wait_until(self._ready, timeout=40)
+
+    def _ready(self):
+        try:
+            return httpx.get(f"{self.base}/readings/latest", timeout=2).status_code == 200
+        except httpx.TransportError:
+            assert self.proc.poll() is None, self.proc.stderr.read()
+            return False
+
+    def get(self, path):
+        r = httpx.get(self.base + path, timeout=30)
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def post(self, path, body=None, status=200, auth=True):
+        r = httpx.post(self.base + path, json=body, headers=AUTH if auth else {}, timeout=120)
+        assert r.status_code == status, r.text
+        return r.json()
+
+    def load(self, force):
+        self.post("/sim/load", {"force": force})
+        time.sleep(0.2)
+
+    def force(self, n=300):
+        """The mean force over n fresh readings."""
+        seen, forces = set(), []
+        while len(forces) < n:
+            r = self.get("/readings/latest")
+            if r["seq"] not in seen and r["valid"]:
+                seen.add(r["seq"])
+                forces.append(r["force"])
+        return np.mean(forces, axis=0)
+
+    def stop(self):
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def error_pct(measured, applied):
+    return np.linalg.norm(np.asarray(measured) - applied) / np.linalg.norm(applied) * 100
+
+
+def test_tare_round_trip_and_refusals(procs, tmp_path):
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    assert b.get("/tare")["source"] == "model"
+    untared = b.get("/readings/latest")  # stiffer springs sit elsewhere at rest than the model says
+    assert not untared["valid"] and untared["reason"]  # lengths that disagree, or no pose that fits them
+    b.post("/tare", {"samples": 200}, status=401, auth=False)
+    refused = b.post("/tare", {"samples": 200, "max_spread_m": 1e-9}, status=409)
+    assert "the reading moves" in refused["detail"]
+    assert b.post("/tare", {"samples": "many"}, status=422)["detail"][0]["loc"] == ["body", "samples"]
+    tare = b.post("/tare", {"samples": 200})
+    assert tare["source"] == "measured" and tare["samples"] == 200 and tare["taken_at"]
+    assert np.linalg.norm(b.force(50)) < 0.02  # zero after the tare, at once
+    h1 = b.get("/health")["counters"]
+    b.force(200)
+    h2 = b.get("/health")["counters"]
+    assert h2["gaps"] == 0 and h2["invalid_estimates"] == h1["invalid_estimates"]  # no hole, no glitch after
+    assert b.get("/tare")["offsets_m"] == tare["offsets_m"]
+
+
+def test_calibration_finds_the_stiffness_error_and_survives_a_restart(procs, tmp_path):
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    b.post("/tare", {"samples": 300})
+    check = np.array([1.2, -0.8, -5.0])  # not among the fit's loads
+    b.load(check.tolist())
+    uncalibrated = error_pct(b.force(), check)
+    assert uncalibrated > 3.0
+    sid = b.post("/calibration/sessions")["id"]
+    b.post(f"/calibration/sessions/{sid}/fit", status=409)  # no points yet
+    b.post(f"/calibration/sessions/{sid}/apply", status=409)  # no fit yet
+    b.load([0.0, 0.0, 0.0])
+    for f in ([0, 0, -3.25], [0, 0, -6.46], [0, 0, -9.57], [2.5, 0, -6.0], [0, 2.5, -6.0], [-2.0, -2.0, -7.0]):
+        b.load(f)
+        point = b.post(f"/calibration/sessions/{sid}/points", {"applied_force": f, "samples": 300})
+        assert point["samples"] == 300 and point["applied_force"] == f
+    fit = b.post(f"/calibration/sessions/{sid}/fit")
+    assert fit["kind"] == "matrix" and max(fit["residual_rms_n"]) < 0.1
+    b.post(f"/calibration/sessions/{sid}/apply")
+    b.load(check.tolist())
+    calibrated = error_pct(b.force(), check)
+    assert calibrated < 1.0
+    b.stop()
+
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    active = b.get("/calibration")["active"]
+    assert active["id"] == sid and len(active["points"]) == 6 and active["software_version"]
+    assert active["mechanism"] == "mm2_bench_ii"
+    b.load(check.tolist())
+    assert error_pct(b.force(), check) < 1.0  # tare and calibration both back
+    assert [c["id"] for c in b.get("/calibration/history")] == [sid]
+    assert b.post("/calibration/rollback")["active"] is None
+    assert error_pct(b.force(), check) > 3.0
+    b.post("/calibration/rollback", status=409)
+
+
+def test_an_experiment_over_rest_on_the_simulator(procs, tmp_path):
+    b = Bench(procs, tmp_path)
+    b.post("/experiments", {"protocol": "bench_i"}, status=409)  # for another mechanism
+    b.post("/experiments", {"protocol": "../../etc/passwd"}, status=422)
+    run = b.post("/experiments", {"protocol": "bench_ii", "notes": "CI"})
+    done = wait_until(lambda: (r := b.get(f"/experiments/{run['id']}"))["state"] in ("done", "failed") and r,
+                      timeout=120, interval=0.5)
+    assert done["state"] == "done", done["error"]
+    assert len(done["rows"]) == 7 and all(r["force_error_pct"] < 1.0 for r in done["rows"])
+    assert all(r["displacement_error_mm"] < 0.01 for r in done["rows"])
