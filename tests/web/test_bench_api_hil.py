@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import httpx
@@ -127,3 +128,60 @@ def test_an_experiment_over_rest_on_the_simulator(procs, tmp_path):
     assert done["state"] == "done", done["error"]
     assert len(done["rows"]) == 7 and all(r["force_error_pct"] < 1.0 for r in done["rows"])
     assert all(r["displacement_error_mm"] < 0.01 for r in done["rows"])
+
+
+def test_tare_and_calibration_from_the_cli(procs, tmp_path):
+    import json
+    import subprocess
+
+    from ..conftest import daq_command
+
+    b = Bench(procs, tmp_path)
+
+    def cli(*args):
+        p = subprocess.run(daq_command(*args, "--url", f"http://127.0.0.1:{b.port}", "--token", TOKEN),
+                           capture_output=True, text=True, timeout=120, check=False)
+        assert p.returncode == 0, p.stderr
+        return json.loads(p.stdout)
+
+    assert cli("tare", "--samples", "100")["source"] == "measured"
+    sid = cli("calibrate", "new")["id"]
+    b.load([0.0, 0.0, -5.0])
+    assert cli("calibrate", "point", "--session", sid, "--force", "0", "0", "-5", "--samples", "100")["samples"] == 100
+    assert cli("calibrate", "fit", "--session", sid)["kind"] == "gain"  # one point: the paper's VF
+    assert cli("calibrate", "apply", "--session", sid)["id"] == sid
+    assert cli("calibrate", "show")["active"]["fit"]["vf"] == pytest.approx(1.0, abs=0.01)
+    p = subprocess.run(daq_command("tare", "--url", f"http://127.0.0.1:{b.port}"), capture_output=True, text=True,
+                       timeout=60, check=False, env={k: v for k, v in os.environ.items() if k != "DAQ_TOKEN"})
+    assert p.returncode == 2 and "401" in p.stderr
+
+
+def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
+    """On hardware (here the simulator behind a serial link, unloaded) each step waits for the
+    operator: the flow, not the loads, is what this checks."""
+    dev = procs.start("sim", "--serial-link", "--schedule", "none")
+    path = dev.stdout.readline().split(": ", 1)[1].strip()
+    port = free_port()
+    base = f"http://127.0.0.1:{port}/api/v1"
+    procs.start("run", "--serial", path, "--api-port", str(port), "--no-zenoh", "--quiet", "--duration", "120",
+                "--data-dir", str(tmp_path), "--token", TOKEN)
+    wait_until(lambda: _up(base), timeout=40)
+    run = httpx.post(f"{base}/experiments", json={"protocol": "bench_ii"}, headers=AUTH, timeout=10).json()
+    url = f"{base}/experiments/{run['id']}"
+    for step in range(7):
+        wait_until(lambda s=step: httpx.get(url, timeout=5).json()["waiting_for_step"] == s, timeout=30)
+        wrong = httpx.post(f"{url}/steps/{step + 1}/confirm", json={}, headers=AUTH, timeout=10)
+        assert wrong.status_code == 409
+        ok = httpx.post(f"{url}/steps/{step}/confirm", json={"measured_displacement": [0, 0, -0.001]},
+                        headers=AUTH, timeout=10)
+        assert ok.status_code == 200
+    done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "done" and r, timeout=60)
+    assert len(done["rows"]) == 7 and done["rows"][0]["md_mm"] == [0.0, 0.0, -1.0]
+    assert done["folder"] and all(r["force_error_pct"] > 90 for r in done["rows"])  # nothing was hung
+
+
+def _up(base):
+    try:
+        return httpx.get(f"{base}/readings/latest", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
