@@ -46,6 +46,11 @@ def _add_run(sub) -> None:
     p.add_argument("--zenoh-connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
     p.add_argument("--zenoh-config", type=Path, help="zenoh configuration file (json5)")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish on zenoh")
+    p.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
+    p.add_argument("--zenoh-encoding", choices=["json", "binary"], help="the streams' encoding (binary: see README)")
+    p.add_argument("--lowpass", type=float, metavar="HZ", help="also publish measured_cf_filtered at this cut-off")
+    p.add_argument("--force-limit", type=float, nargs=3, metavar="N", help="|F| limits per axis: events and flags")
+    p.add_argument("--torque-limit", type=float, nargs=3, metavar="NM", help="|M| limits per axis")
     p.add_argument("--device-id")
     p.add_argument("--data-dir", type=Path, help="tare, calibrations, runs (default: the user data folder)")
     p.add_argument("--token", help="bearer token for mutating endpoints (or DAQ_TOKEN); random when unset")
@@ -132,6 +137,11 @@ def parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="the paper's multibody scenarios (Fig. 17-21): tables, plots, summary.json")
     rp.add_argument("--out", type=Path, required=True)
     rp.add_argument("--workers", type=int, default=2)
+    co = sub.add_parser("console", help="a terminal console: live wrench, rate, latency and state of devices")
+    co.add_argument("--connect", action="append", metavar="EP", help="zenoh endpoint (repeatable)")
+    co.add_argument("--device", default="*", help="one device id, or all (*)")
+    co.add_argument("--mode", choices=["peer", "client"], default="peer")
+    co.add_argument("--duration", type=float, help="stop after S seconds")
     b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
     b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
     return ap
@@ -160,7 +170,11 @@ def _run_overrides(a: argparse.Namespace) -> dict:
     api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
     if a.no_api:
         api["enabled"] = False
-    zen = {k: v for k, v in (("listen", a.zenoh_listen), ("connect", a.zenoh_connect), ("config_file", a.zenoh_config)) if v}
+    zen = {k: v for k, v in (("listen", a.zenoh_listen), ("connect", a.zenoh_connect), ("config_file", a.zenoh_config),
+                             ("mode", a.zenoh_mode), ("encoding", a.zenoh_encoding), ("lowpass_hz", a.lowpass)) if v}
+    lim = {k: v for k, v in (("force_n", a.force_limit), ("torque_nm", a.torque_limit)) if v}
+    if lim:
+        o["limits"] = lim
     if a.no_zenoh:
         zen["enabled"] = False
     for name, section in (("driver", driver), ("api", api), ("zenoh", zen)):
@@ -414,6 +428,12 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_console(a: argparse.Namespace) -> int:
+    from daq_service.console import run_console
+
+    return run_console(a.connect or ["tcp/127.0.0.1:7447"], a.device, a.duration, a.mode)
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     from daq_service.bench import run_bench
 
@@ -424,7 +444,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
             "experiment": cmd_experiment, "tare": cmd_tare, "calibrate": cmd_calibrate,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
-            "reproduce": cmd_reproduce, "bench": cmd_bench}
+            "reproduce": cmd_reproduce, "console": cmd_console, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -73,6 +73,7 @@ class Pipeline:
         self.model_offsets = estimator.T0 / mech.k_spring
         self.offsets = self.model_offsets.copy()
         self.correction = None  # calibration.Fit, swapped whole too
+        self.limits = None  # sinks.filters.Limits
         self._collectors: list[tuple[list, int, threading.Event]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -106,7 +107,8 @@ class Pipeline:
         force, displacement = estimate.force, estimate.displacement
         if (fit := self.correction) is not None:
             force, displacement = fit.correct_force(force), fit.correct_displacement(displacement)
-        reading = Reading(sample, estimate, valid, reason, force, displacement)
+        exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None else ()
+        reading = Reading(sample, estimate, valid, reason, force, displacement, exceeded)
         self.counters.samples += 1
         for collector in self._collectors:
             readings, wanted, done = collector

@@ -24,6 +24,7 @@ class Reading:
     reason: str
     force: object = None  # np.ndarray; the estimate's when no calibration is active
     displacement: object = None
+    exceeded: tuple[str, ...] = ()  # axes beyond the configured limits
 
     def __post_init__(self) -> None:
         if self.force is None:
@@ -38,7 +39,12 @@ class Reading:
     def measured_cf(self) -> dict:
         e = self.estimate
         return {"t": self.sample.t_wall, "seq": self.seq, "force": self.force.tolist(), "torque": e.torque.tolist(),
-                "frame": "B", "valid": self.valid}
+                "frame": "B", "valid": self.valid, **({"limits_exceeded": list(self.exceeded)} if self.exceeded else {})}
+
+    def measured_js(self, names: tuple[str, ...]) -> dict:
+        e = self.estimate
+        return {"t": self.sample.t_wall, "seq": self.seq, "name": list(names), "length": e.lengths.tolist(),
+                "elongation": e.elongations.tolist(), "tension": e.tensions.tolist(), "valid": self.valid}
 
     def measured_cp(self) -> dict:
         e = self.estimate
@@ -57,4 +63,5 @@ class Reading:
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
             "sigma_force": _finite(e.sigma_force), "sigma_torque": _finite(e.sigma_torque),
             "residual_m": e.residual_m, "status": int(s.status), "valid": self.valid, "reason": self.reason,
+            "limits_exceeded": list(self.exceeded),
         }

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import secrets
 import sys
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -13,6 +15,7 @@ from daq_service.bench_state import BenchState
 from daq_service.pipeline import Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import SinkRunner
+from daq_service.sinks.filters import Limits, LowPass
 from daq_service.sinks.zenoh_sink import ZenohSink, zenoh_config
 from daq_service.status import StatusLine
 from drivers.base import ChannelScale, Driver
@@ -54,6 +57,12 @@ def simulated_can_device(settings: Settings, mech: Mechanism, driver):
     return VirtualCanDevice(CanFrameSource(bench, driver.channels), d.bus.get("channel", "miri"))
 
 
+def _env_config():
+    """The zenoh configuration file named by ZENOH_CONFIG, zenoh's own convention."""
+    path = os.environ.get("ZENOH_CONFIG")
+    return Path(path) if path else None
+
+
 class NotSimulated(RuntimeError):
     pass
 
@@ -69,12 +78,16 @@ class Service:
         self.status: StatusLine | None = None
         self.running = False
         driver = build_driver(settings, self.mechanism)
-        sinks = []
+        self.pipeline = Pipeline(driver, self.estimator)
+        if settings.limits.force_n or settings.limits.torque_nm:
+            inf = (float("inf"),) * 3
+            self.pipeline.limits = Limits(tuple(settings.limits.force_n or inf), tuple(settings.limits.torque_nm or inf))
         if settings.zenoh.enabled:
             z = settings.zenoh
-            self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file, z.mode))
-            sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id)))
-        self.pipeline = Pipeline(driver, self.estimator, sinks)
+            self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file or _env_config(), z.mode))
+            lowpass = LowPass(z.lowpass_hz, settings.rate_hz) if z.lowpass_hz else None
+            self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
+                                              z.encoding, lowpass, self._state)))
         self.bench = BenchState(settings.data_dir, self.pipeline)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
@@ -82,6 +95,10 @@ class Service:
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
+
+    def _state(self) -> dict:
+        p = self.pipeline
+        return {"state": p.state.value, "fault": p.fault}
 
     def set_sim_load(self, force) -> None:
         """Hang a load on the simulated bench (N at P, B frame), or None for its schedule."""

@@ -49,7 +49,14 @@ class ZenohSettings(_Section):
     mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     connect: list[str] = []
-    config_file: Path | None = None
+    config_file: Path | None = Field(None, description="a zenoh configuration file; ZENOH_CONFIG if unset")
+    encoding: Literal["json", "binary"] = "json"
+    lowpass_hz: float | None = Field(None, gt=0, description="also publish a low-pass filtered wrench")
+
+
+class LimitSettings(_Section):
+    force_n: list[float] | None = Field(None, min_length=3, max_length=3, description="|F| limit per axis, N")
+    torque_nm: list[float] | None = Field(None, min_length=3, max_length=3, description="|M| limit per axis, N m")
 
 
 class Settings(BaseSettings):
@@ -67,6 +74,7 @@ class Settings(BaseSettings):
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
+    limits: LimitSettings = LimitSettings()
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 
     @classmethod

@@ -48,6 +48,7 @@ class Estimate:
     reason: str = ""
     sigma_force: np.ndarray | None = None
     sigma_torque: np.ndarray | None = None
+    lengths: np.ndarray | None = None  # cable lengths, anchor to exit, m
 
 
 @dataclass
@@ -128,6 +129,7 @@ class Estimator:
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
             elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
             valid=bool(valid), reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
+            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq,
         )
 
     def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> np.ndarray:

@@ -1,24 +1,45 @@
-"""Readings to zenoh. Key expressions, written down once:
+"""Readings to zenoh, for teleoperation consoles. Key expressions, written down once:
 
-    miri/<device>/measured_cf   wrench at P, B frame (JSON)
-    miri/<device>/measured_cp   pose of P and A (JSON)
+    miri/<device>/measured_cf            wrench at P, B frame, tared and calibrated, unfiltered
+    miri/<device>/measured_cf_filtered   the same through a low-pass (when configured)
+    miri/<device>/measured_cp            pose of P and A
+    miri/<device>/measured_js            per cable: length, elongation, tension
+    miri/<device>/operating_state        CRTK state, on change and every second
+    miri/<device>/events                 limit crossings, with the sample that crossed
+    miri/<device>                        liveliness token, while the device runs
+
+Each key but events also answers ``get`` with its latest value. JSON by default; with
+``encoding = "binary"`` the streams are packed little-endian structs (``BINARY``), declared in
+each sample's encoding as ``application/octet-stream;miri/<key>/v1``.
 """
 
 from __future__ import annotations
 
 import json
+import struct
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from daq_service.reading import Reading
+from daq_service.sinks.filters import LowPass
 
 KEY_PREFIX = "miri"
+STATE_PERIOD_S = 1.0
+
+# Binary layouts, little-endian; flags: bit 0 valid, bit 1 a limit exceeded.
+CF = struct.Struct("<Qd3d3dB")  # seq, t (unix s), force (N), torque (N m about P), flags: 65 bytes
+CP = struct.Struct("<Qd3d4dB")  # seq, t, position of P (m), orientation xyzw, flags: 73 bytes
+JS_HEAD = struct.Struct("<QdH")  # seq, t, n; then n x (length m, elongation m, tension N) f64; then flags u8
+BINARY = {"measured_cf": CF, "measured_cp": CP}
 
 
-def key(device_id: str, topic: str) -> str:
-    return f"{KEY_PREFIX}/{device_id}/{topic}"
+def key(device_id: str, topic: str = "") -> str:
+    return f"{KEY_PREFIX}/{device_id}" + (f"/{topic}" if topic else "")
 
 
 def zenoh_config(listen: Sequence[str], connect: Sequence[str], config_file: Path | None = None,
@@ -34,21 +55,119 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str], config_file: Pat
     return conf
 
 
+def binary_encoding(topic: str) -> zenoh.Encoding:
+    return zenoh.Encoding(f"application/octet-stream;{KEY_PREFIX}/{topic}/v1")
+
+
+def _flags(r: Reading) -> int:
+    return (1 if r.valid else 0) | (2 if r.exceeded else 0)
+
+
+def pack_cf(r: Reading, force=None, torque=None) -> bytes:
+    f = r.force if force is None else force
+    m = r.estimate.torque if torque is None else torque
+    return CF.pack(r.seq, r.sample.t_wall, *f, *m, _flags(r))
+
+
+def pack_cp(r: Reading) -> bytes:
+    return CP.pack(r.seq, r.sample.t_wall, *r.estimate.position, *r.estimate.orientation, _flags(r))
+
+
+def pack_js(r: Reading) -> bytes:
+    e = r.estimate
+    body = np.column_stack([e.lengths, e.elongations, e.tensions]).astype("<f8").tobytes()
+    return JS_HEAD.pack(r.seq, r.sample.t_wall, len(e.tensions)) + body + bytes([_flags(r)])
+
+
+def unpack_cf(payload: bytes) -> dict:
+    seq, t, fx, fy, fz, mx, my, mz, flags = CF.unpack(payload)
+    return {"seq": seq, "t": t, "force": [fx, fy, fz], "torque": [mx, my, mz], "valid": bool(flags & 1),
+            "limit": bool(flags & 2)}
+
+
 class ZenohSink:
     name = "zenoh"
 
-    def __init__(self, session: zenoh.Session, device_id: str) -> None:
+    def __init__(self, session: zenoh.Session, device_id: str, cable_names: Sequence[str], encoding: str = "json",
+                 lowpass: LowPass | None = None, state=None) -> None:
+        self.session, self.device_id, self.cables = session, device_id, tuple(cable_names)
+        self.binary = encoding == "binary"
+        self.lowpass, self._state_fn = lowpass, state
         # Reliable and blocking: a stalled network holds this sink's thread, never the acquisition
         # loop, whose queue in front of the sink drops (and counts) what cannot be sent.
-        opts = {"encoding": zenoh.Encoding.APPLICATION_JSON, "congestion_control": zenoh.CongestionControl.BLOCK,
-                "reliability": zenoh.Reliability.RELIABLE, "express": True}
-        self._cf = session.declare_publisher(key(device_id, "measured_cf"), priority=zenoh.Priority.REAL_TIME, **opts)
-        self._cp = session.declare_publisher(key(device_id, "measured_cp"), **opts)
+        common = {"congestion_control": zenoh.CongestionControl.BLOCK, "reliability": zenoh.Reliability.RELIABLE,
+                  "express": True}
+        topics = ["measured_cf", "measured_cp", "measured_js"] + (["measured_cf_filtered"] if lowpass else [])
+        self._enc = {t: self._encoding(t) for t in [*topics, "operating_state", "events"]}
+        self._pub = {t: session.declare_publisher(key(device_id, t), encoding=self._enc[t],
+                                                  priority=zenoh.Priority.REAL_TIME if t == "measured_cf" else
+                                                  zenoh.Priority.DATA, **common)
+                     for t in [*topics, "operating_state", "events"]}
+        self._latest: dict[str, bytes] = {}
+        self._queryables = [session.declare_queryable(key(device_id, t), self._answer(t))
+                            for t in [*topics, "operating_state"]]
+        self._token = session.liveliness().declare_token(key(device_id))
+        self._exceeded: tuple[str, ...] = ()
+        self._stop = threading.Event()
+        self._state_thread = None
+        if state is not None:
+            self._state_thread = threading.Thread(target=self._publish_states, daemon=True, name="zenoh-state")
+            self._state_thread.start()
+
+    def _encoding(self, topic: str) -> zenoh.Encoding:
+        if self.binary and topic.startswith("measured_"):
+            return binary_encoding(topic)
+        return zenoh.Encoding.APPLICATION_JSON
+
+    def _answer(self, topic: str):
+        def reply(query: zenoh.Query) -> None:
+            if (payload := self._latest.get(topic)) is not None:
+                query.reply(key(self.device_id, topic), payload, encoding=self._enc[topic])
+
+        return reply
+
+    def _put(self, topic: str, payload: bytes) -> None:
+        self._latest[topic] = payload
+        self._pub[topic].put(payload)
 
     def handle(self, reading: Reading) -> None:
-        self._cf.put(json.dumps(reading.measured_cf()))
-        self._cp.put(json.dumps(reading.measured_cp()))
+        if self.binary:
+            self._put("measured_cf", pack_cf(reading))
+            self._put("measured_cp", pack_cp(reading))
+            self._put("measured_js", pack_js(reading))
+        else:
+            self._put("measured_cf", json.dumps(reading.measured_cf()).encode())
+            self._put("measured_cp", json.dumps(reading.measured_cp()).encode())
+            self._put("measured_js", json.dumps(reading.measured_js(self.cables)).encode())
+        if self.lowpass is not None:
+            w = self.lowpass(np.concatenate([reading.force, reading.estimate.torque]))
+            if self.binary:
+                payload = pack_cf(reading, w[:3], w[3:])
+            else:
+                payload = json.dumps({**reading.measured_cf(), "force": w[:3].tolist(), "torque": w[3:].tolist(),
+                                      "cutoff_hz": self.lowpass.cutoff_hz, "delay_s": self.lowpass.delay_s}).encode()
+            self._put("measured_cf_filtered", payload)
+        if reading.exceeded and not set(reading.exceeded) <= set(self._exceeded):
+            event = {"type": "limit", "t": reading.sample.t_wall, "seq": reading.seq,
+                     "axes": [a for a in reading.exceeded if a not in self._exceeded], "sample": reading.measured_cf()}
+            self._pub["events"].put(json.dumps(event).encode())
+        self._exceeded = reading.exceeded
+
+    def _publish_states(self) -> None:
+        last, last_t = None, 0.0
+        while not self._stop.wait(0.05):
+            state = self._state_fn()
+            now = time.monotonic()
+            if state != last or now - last_t > STATE_PERIOD_S:
+                self._put("operating_state", json.dumps({"t": time.time(), **state}).encode())
+                last, last_t = state, now
 
     def close(self) -> None:
-        self._cf.undeclare()
-        self._cp.undeclare()
+        self._stop.set()
+        if self._state_thread is not None:
+            self._state_thread.join(1.0)
+        self._token.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+        for p in self._pub.values():
+            p.undeclare()

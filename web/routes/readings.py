@@ -27,6 +27,7 @@ class ReadingOut(BaseModel):
     sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise, N")
     sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, N m")
     residual_m: float = Field(description="rms cable-length residual of forward kinematics, m")
+    limits_exceeded: list[str] = Field(description="axes beyond the configured force and torque limits")
     status: int
     valid: bool
     reason: str
