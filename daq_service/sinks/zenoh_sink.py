@@ -30,6 +30,8 @@ from daq_service.sinks.filters import LowPass
 
 KEY_PREFIX = "miri"
 STATE_PERIOD_S = 1.0
+TX_QUEUE = {"control": 2, "real_time": 16, "interactive_high": 2, "interactive_low": 2, "data_high": 16, "data": 16,
+            "data_low": 16, "background": 4}
 
 # Binary layouts, little-endian; flags: bit 0 valid, bit 1 a limit exceeded.
 CF = struct.Struct("<Qd3d3dB")  # seq, t (unix s), force (N), torque (N m about P), flags: 65 bytes
@@ -52,6 +54,9 @@ def zenoh_config(listen: Sequence[str], connect: Sequence[str], config_file: Pat
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # Express samples travel one to a batch, and zenoh's queue for real-time priority holds one
+    # batch: a millisecond's hiccup on this side would drop samples for every subscriber.
+    conf.insert_json5("transport/link/tx/queue/size", json.dumps(TX_QUEUE))
     return conf
 
 
@@ -93,8 +98,11 @@ class ZenohSink:
         self.session, self.device_id, self.cables = session, device_id, tuple(cable_names)
         self.binary = encoding == "binary"
         self.lowpass, self._state_fn = lowpass, state
-        # Reliable and blocking: a stalled network holds this sink's thread, never the acquisition
-        # loop, whose queue in front of the sink drops (and counts) what cannot be sent.
+        # Reliable and blocking: every sample reaches every subscriber that keeps up. A stalled
+        # network holds this sink's thread, never the acquisition loop, whose queue in front of the
+        # sink drops (and counts) what cannot be sent. A subscriber that cannot keep up subscribes
+        # with a ring channel (as `daq-service console` does): it loses its own oldest samples,
+        # seen as gaps in seq, and holds up no one.
         common = {"congestion_control": zenoh.CongestionControl.BLOCK, "reliability": zenoh.Reliability.RELIABLE,
                   "express": True}
         topics = ["measured_cf", "measured_cp", "measured_js"] + (["measured_cf_filtered"] if lowpass else [])
