@@ -56,6 +56,7 @@ def _add_run(sub) -> None:
     p.add_argument("--token", help="bearer token for mutating endpoints (or DAQ_TOKEN); random when unset")
     p.add_argument("--sim-stiffness-scale", type=float, metavar="S",
                    help="the simulated springs are S times as stiff as the mechanism file says")
+    p.add_argument("--rerun", metavar="TARGET", help="the bench in rerun: save:FILE, spawn, connect:URL or serve")
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
@@ -148,7 +149,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _run_overrides(a: argparse.Namespace) -> dict:
-    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id", "data_dir", "token")
+    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id", "data_dir", "token", "rerun")
                if (v := getattr(a, k)) is not None}
     driver: dict = {}
     if a.sim:

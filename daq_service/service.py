@@ -89,12 +89,25 @@ class Service:
             self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
                                               z.encoding, lowpass, self._state)))
         self.bench = BenchState(settings.data_dir, self.pipeline)
+        self.rerun_sink = None
+        if settings.rerun:
+            self._add_rerun(settings.rerun)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
         self.experiments: dict = {}  # id -> experiments.ExperimentRun
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
+
+    def _add_rerun(self, target: str) -> None:
+        from daq_service.sinks.rerun_sink import RerunSink, open_recording
+
+        rec, where = open_recording(target)
+        bench = getattr(self.pipeline.driver, "bench", None)
+        applied = (lambda: bench.load_at(bench.seq / bench.rate_hz)) if bench is not None else None
+        self.rerun_sink = RerunSink(rec, self.mechanism, self.settings.rate_hz, applied)
+        self.pipeline.sinks.append(SinkRunner(self.rerun_sink, capacity=20_000))
+        print(f"rerun: {where}", file=sys.stderr)
 
     def _state(self) -> dict:
         p = self.pipeline

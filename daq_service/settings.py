@@ -75,6 +75,7 @@ class Settings(BaseSettings):
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
     limits: LimitSettings = LimitSettings()
+    rerun: str | None = Field(None, description="save:FILE, spawn, connect:URL or serve")
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 
     @classmethod

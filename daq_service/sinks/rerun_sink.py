@@ -1,0 +1,140 @@
+"""Readings to rerun, for people at the bench. Entity paths, written down once:
+
+    bench/B            the exit points on the fixed part (static)
+    bench/A            the anchors on the mobile part, where A is now
+    bench/cables       anchor-to-exit lines, coloured by tension (blue slack .. red at 2x preload)
+    bench/force        the force arrow at P (2 mm per newton)
+    bench/trail        P's last 300 positions
+    force/{x,y,z}      CF, N; and force/applied/{x,y,z}, MF, when the simulator knows it
+    tip/{x,y,z}        displacement of P from the tare, mm
+    tension/<cable>    N;  elongation/<cable>, mm
+
+Scalars go in columns, batched every ~33 ms, on the timelines ``seq`` and ``device_time``; the
+geometry at about 30 Hz. The recording stream is the sink's own, never rerun's global one.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from daq_service.reading import Reading
+from estimators.statics import to3
+
+GEOMETRY_HZ = 30.0
+ARROW_M_PER_N = 2e-3
+TRAIL = 300
+
+
+def blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="bench", name="bench"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="force", name="force (CF, MF), N"),
+                rrb.TimeSeriesView(origin="tip", name="tip displacement, mm"),
+                rrb.TimeSeriesView(origin="tension", name="tensions, N"),
+                rrb.TimeSeriesView(origin="elongation", name="elongations, mm"),
+            ),
+        ),
+        collapse_panels=True,
+    )
+
+
+def open_recording(target: str, application_id: str = "miri-daq") -> tuple[rr.RecordingStream, str]:
+    """``save:FILE``, ``spawn``, ``connect:URL`` or ``serve``; returns the stream and where it goes."""
+    rec = rr.RecordingStream(application_id)
+    bp = blueprint()
+    if target.startswith("save:"):
+        path = target[5:]
+        rec.save(path, default_blueprint=bp)
+        return rec, path
+    if target == "spawn":
+        rec.spawn(default_blueprint=bp)
+        return rec, "a spawned viewer"
+    if target.startswith("connect:"):
+        rec.connect_grpc(target[8:], default_blueprint=bp)
+        return rec, target[8:]
+    if target == "serve":
+        return rec, rec.serve_grpc(default_blueprint=bp)
+    raise ValueError(f"--rerun takes save:FILE, spawn, connect:URL or serve, not {target!r}")
+
+
+def _rotation(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+class RerunSink:
+    name = "rerun"
+
+    def __init__(self, rec: rr.RecordingStream, mech, rate_hz: float, applied_load=None) -> None:
+        self.rec, self.mech = rec, mech
+        self.cables = mech.cable_names
+        self.fixed, self.mobile, self.point_p = to3(mech.fixed), to3(mech.mobile), to3(mech.point_p)
+        self.preload = float(np.mean(mech.preload)) or 1.0
+        self.applied_load = applied_load
+        self.batch = max(1, round(rate_hz / GEOMETRY_HZ))
+        self._rows: list[Reading] = []
+        self._trail: deque = deque(maxlen=TRAIL)
+        self.samples = 0
+        rec.log("bench/B", rr.Points3D(self.fixed, radii=0.0006, labels=list(self.cables), colors=[120, 120, 120]),
+                static=True)
+
+    def handle(self, reading: Reading) -> None:
+        self._rows.append(reading)
+        if len(self._rows) >= self.batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        rows, self._rows = self._rows, []
+        if not rows:
+            return
+        rec = self.rec
+        seq = [r.seq for r in rows]
+        times = rr.TimeColumn("device_time", duration=[r.sample.t_device for r in rows])
+        index = [rr.TimeColumn("seq", sequence=seq), times]
+        force = np.array([r.force for r in rows])
+        tip = np.array([r.displacement for r in rows]) * 1e3
+        tension = np.array([r.estimate.tensions for r in rows])
+        elong = np.array([r.estimate.elongations for r in rows]) * 1e3
+        for i, axis in enumerate("xyz"):
+            rec.send_columns(f"force/{axis}", indexes=index, columns=rr.Scalars.columns(scalars=force[:, i]))
+            rec.send_columns(f"tip/{axis}", indexes=index, columns=rr.Scalars.columns(scalars=tip[:, i]))
+        for j, name in enumerate(self.cables):
+            rec.send_columns(f"tension/{name}", indexes=index, columns=rr.Scalars.columns(scalars=tension[:, j]))
+            rec.send_columns(f"elongation/{name}", indexes=index, columns=rr.Scalars.columns(scalars=elong[:, j]))
+        if self.applied_load is not None and (load := self.applied_load()) is not None:
+            for i, axis in enumerate("xyz"):
+                rec.send_columns(f"force/applied/{axis}", indexes=index,
+                                 columns=rr.Scalars.columns(scalars=np.full(len(rows), load[i])))
+        self.samples += len(rows)
+        self._geometry(rows[-1])
+
+    def _geometry(self, r: Reading) -> None:
+        rec = self.rec
+        rec.set_time("seq", sequence=r.seq)
+        rec.set_time("device_time", duration=r.sample.t_device)
+        S = _rotation(r.estimate.orientation)
+        tip = r.estimate.position
+        origin = tip - S @ self.point_p
+        anchors = origin + self.mobile @ S.T
+        heat = np.clip(r.estimate.tensions / (2 * self.preload), 0, 1)
+        colors = np.stack([255 * heat, 60 * np.ones_like(heat), 255 * (1 - heat)], -1).astype(np.uint8)
+        rec.log("bench/A", rr.Points3D(anchors, radii=0.0006, colors=[40, 160, 40]))
+        rec.log("bench/cables", rr.LineStrips3D(np.stack([anchors, self.fixed], 1), colors=colors, radii=0.0002,
+                                                labels=[f"{t:.2f} N" for t in r.estimate.tensions]))
+        rec.log("bench/force", rr.Arrows3D(origins=[tip], vectors=[r.force * ARROW_M_PER_N], colors=[230, 120, 0]))
+        self._trail.append(tip)
+        if len(self._trail) > 1:
+            rec.log("bench/trail", rr.LineStrips3D([np.array(self._trail)], radii=0.0001, colors=[200, 200, 0]))
+
+    def close(self) -> None:
+        self._flush()
+        self.rec.flush()
+        self.rec.disconnect()
