@@ -89,8 +89,8 @@ def test_binary_encoding_and_devices_coming_and_going(procs):
         b.terminate()
         b.wait(10)
         wait_until(lambda: ("miri/right", zenoh.SampleKind.DELETE) in alive, timeout=10)
-        js = [r.ok for r in s.get("miri/left/measured_js", timeout=5) if r.ok][0]
-        cp = [r.ok for r in s.get("miri/left/measured_cp", timeout=5) if r.ok][0]
+        js = next(r.ok for r in s.get("miri/left/measured_js", timeout=5) if r.ok)
+        cp = next(r.ok for r in s.get("miri/left/measured_cp", timeout=5) if r.ok)
     finally:
         s.close()
     left = [(p, e) for k, p, e in got if k == "miri/left/measured_cf"]
@@ -103,7 +103,7 @@ def test_binary_encoding_and_devices_coming_and_going(procs):
     right = [json.loads(p) for k, p, e in got if k == "miri/right/measured_cf"]
     assert right and right[0]["frame"] == "B"  # JSON from the other device, one wildcard for both
     assert ("miri/left", zenoh.SampleKind.PUT) in alive and ("miri/right", zenoh.SampleKind.PUT) in alive
-    seq, t, n = JS_HEAD.unpack_from(js.payload.to_bytes())
+    _, _, n = JS_HEAD.unpack_from(js.payload.to_bytes())
     body = np.frombuffer(js.payload.to_bytes(), "<f8", count=3 * n, offset=JS_HEAD.size).reshape(n, 3)
     assert n == 8 and np.all(body[:, 2] > 3)
     assert len(cp.payload.to_bytes()) == CP.size and str(cp.encoding).endswith("miri/measured_cp/v1")
