@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 from scipy.optimize import least_squares
 
-from daq_service.sinks.zenoh_sink import zenoh_config
+from daq_service.sinks.zenoh_sink import unpack_cf, zenoh_config
 from estimators import Estimator, load_mechanism
 from simulated_hw import BenchPhysics
 from simulated_hw.schedule import bench_ii_schedule
@@ -88,7 +88,13 @@ def _probe(endpoint: str, key: str, count: int, timeout: float) -> None:
     """In the second process: print the latencies (now - message t) of ``count`` messages."""
     session = zenoh.open(zenoh_config([], [endpoint]))
     lat: list[float] = []
-    session.declare_subscriber(key, lambda s: lat.append(time.time() - json.loads(s.payload.to_bytes())["t"]))
+    def on(s):
+        raw = s.payload.to_bytes()
+        binary = str(s.encoding).startswith("application/octet-stream")
+        t = unpack_cf(raw)["t"] if binary else json.loads(raw)["t"]
+        lat.append(time.time() - t)
+
+    session.declare_subscriber(key, on)
     print("ready", flush=True)
     deadline = time.monotonic() + timeout
     while len(lat) < count and time.monotonic() < deadline:
@@ -111,7 +117,7 @@ def _percentiles(lat: list[float]) -> dict:
             "max_ms": float(a.max())}
 
 
-def latencies(seconds: float, rate_hz: float = 1000.0) -> dict:
+def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -> dict:
     from daq_service.pipeline import Pipeline
     from daq_service.sinks.base import SinkRunner
     from daq_service.sinks.zenoh_sink import ZenohSink
@@ -138,7 +144,8 @@ def latencies(seconds: float, rate_hz: float = 1000.0) -> dict:
         try:
             path = device.stdout.readline().split(": ", 1)[1].strip()
             probe = _start_probe(ep, "miri/bench/measured_cf", count)
-            pipe = Pipeline(SerialDriver(path, mech.cable_names), Estimator(mech), [SinkRunner(ZenohSink(session, "bench"))])
+            sink = ZenohSink(session, "bench", mech.cable_names, encoding)
+            pipe = Pipeline(SerialDriver(path, mech.cable_names), Estimator(mech), [SinkRunner(sink)])
             pipe.start()
             out = probe.communicate(timeout=seconds * 3 + 30)[0]
             pipe.stop()
@@ -148,7 +155,13 @@ def latencies(seconds: float, rate_hz: float = 1000.0) -> dict:
             device.wait(5)
     finally:
         session.close()
-    return {"raw_zenoh": _percentiles(raw), "frame_to_console": _percentiles(service)}
+    return {"rate_hz": rate_hz, "encoding": encoding, "raw_zenoh": _percentiles(raw),
+            "frame_to_console": _percentiles(service), "samples_processed": pipe.counters.samples,
+            "dropped_by_sink": sink_dropped(pipe)}
+
+
+def sink_dropped(pipe) -> int:
+    return sum(r.dropped for r in pipe.sinks)
 
 
 def can_frame_bits(dlc: int) -> tuple[int, int]:
@@ -215,12 +228,18 @@ def run_bench(seconds: float) -> dict:
     c = can_driver_throughput()
     print(f"  driver on a queue of {c['cycles']:,} cycles: {c['frames_per_s']:,.0f} frames/s decoded "
           f"(a saturated 1 Mbit/s bus carries about 8,000), {c['lost']} cycles lost, {c['missing_frames']} frames missing")
-    print(f"latency at 1 kHz, {seconds:.0f} s each ...", flush=True)
-    lat = latencies(seconds)
-    for name, label in (("raw_zenoh", "raw zenoh publish -> subscribe"), ("frame_to_console", "frame received -> console")):
-        v = lat[name]
-        print(f"  {label:34s} p50 {v['p50_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  max {v['max_ms']:7.3f} ms  (n={v['n']})")
-    return {"estimator": r, "can": {"rates": rates, "driver": c}, **lat}
+    runs = []
+    for rate, encoding in ((1000.0, "json"), (5000.0, "json"), (5000.0, "binary")):
+        print(f"latency at {rate / 1000:g} kHz, {encoding}, {seconds:.0f} s each ...", flush=True)
+        lat = latencies(seconds, rate, encoding)
+        for name, label in (("raw_zenoh", "raw zenoh publish -> subscribe"),
+                            ("frame_to_console", "frame received -> console")):
+            v = lat[name]
+            print(f"  {label:34s} p50 {v['p50_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  max {v['max_ms']:7.3f} ms"
+                  f"  (n={v['n']})")
+        print(f"  dropped by the zenoh sink's queue: {lat['dropped_by_sink']}")
+        runs.append(lat)
+    return {"estimator": r, "can": {"rates": rates, "driver": c}, "latency": runs}
 
 
 if __name__ == "__main__":
