@@ -135,3 +135,21 @@ def test_a_slow_consumer_loses_its_own_samples_never_the_service(procs):
     assert len(got_fast) > 4500 and np.all(np.diff(got_fast) == 1)  # the other consumer loses nothing
     slow_gaps = np.diff(got_slow) - 1
     assert len(got_slow) < 600 and slow_gaps.sum() > 3000  # the slow one loses its own, and sees it
+
+
+def test_the_console_shows_each_device(procs):
+    import subprocess
+
+    from ..conftest import daq_command
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    svc = procs.start("run", "--rate", "500", "--duration", "40", "--zenoh-listen", ep, "--no-api", "--quiet",
+                      "--device-id", "arm9", "--zenoh-encoding", "binary")
+    session_to(ep, svc).close()
+    p = subprocess.run(daq_command("console", "--connect", ep, "--duration", "4"), capture_output=True, text=True,
+                       timeout=60, check=False)
+    assert p.returncode == 0, p.stderr
+    last = [ln for ln in p.stdout.splitlines() if ln.startswith("arm9")][-1]
+    assert "alive" in last and "ENABLED" in last and "valid" in last and "gaps 0" in last
+    rate = float(last.split(" Hz")[0].split()[-1])
+    assert 400 < rate < 600
