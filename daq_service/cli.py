@@ -196,7 +196,10 @@ def cmd_run(a: argparse.Namespace) -> int:
     print(f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
           f"device '{settings.device_id}'", file=sys.stderr)
     if settings.zenoh.enabled:
-        print(f"zenoh: {settings.zenoh.mode}, listening on {', '.join(settings.zenoh.listen) or '-'}", file=sys.stderr)
+        z = settings.zenoh
+        where = ", ".join(z.listen) if z.listen else ("as its configuration file says" if service.zenoh_config_file
+                                                       else "tcp/127.0.0.1:7447")
+        print(f"zenoh: {z.mode}, listening on {where}", file=sys.stderr)
     if not settings.api.enabled:
         stop = threading.Event()
         signal.signal(signal.SIGTERM, lambda *_: stop.set())

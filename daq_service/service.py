@@ -75,6 +75,7 @@ class Service:
         self.mechanism = load_mechanism(settings.mechanism)
         self.estimator = Estimator(self.mechanism, settings.model)
         self.session: zenoh.Session | None = None
+        self.zenoh_config_file = None
         self.status: StatusLine | None = None
         self.running = False
         driver = build_driver(settings, self.mechanism)
@@ -84,7 +85,8 @@ class Service:
             self.pipeline.limits = Limits(tuple(settings.limits.force_n or inf), tuple(settings.limits.torque_nm or inf))
         if settings.zenoh.enabled:
             z = settings.zenoh
-            self.session = zenoh.open(zenoh_config(z.listen, z.connect, z.config_file or _env_config(), z.mode))
+            self.zenoh_config_file = z.config_file or _env_config()
+            self.session = zenoh.open(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
             lowpass = LowPass(z.lowpass_hz, settings.rate_hz) if z.lowpass_hz else None
             self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
                                               z.encoding, lowpass, self._state)))

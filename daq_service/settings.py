@@ -47,7 +47,7 @@ class ApiSettings(_Section):
 class ZenohSettings(_Section):
     enabled: bool = True
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    listen: list[str] | None = Field(None, description="tcp/127.0.0.1:7447 unless a zenoh config file says")
     connect: list[str] = []
     config_file: Path | None = Field(None, description="a zenoh configuration file; ZENOH_CONFIG if unset")
     encoding: Literal["json", "binary"] = "json"

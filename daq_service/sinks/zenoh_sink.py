@@ -44,13 +44,19 @@ def key(device_id: str, topic: str = "") -> str:
     return f"{KEY_PREFIX}/{device_id}" + (f"/{topic}" if topic else "")
 
 
-def zenoh_config(listen: Sequence[str], connect: Sequence[str], config_file: Path | None = None,
+DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+
+
+def zenoh_config(listen: Sequence[str] | None, connect: Sequence[str], config_file: Path | None = None,
                  mode: str = "peer") -> zenoh.Config:
-    """A zenoh configuration: the file's (if any), with scouting by multicast off and our endpoints."""
+    """A zenoh configuration: the file's (if any), with scouting by multicast off and our endpoints.
+    With ``listen`` None, the file's listen endpoints stand, or ``DEFAULT_LISTEN`` without a file."""
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
+    if listen is None and not config_file:
+        listen = DEFAULT_LISTEN
+    if listen is not None:  # [] listens nowhere: a client of the others, bound to no interface
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))

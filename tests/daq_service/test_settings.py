@@ -23,7 +23,7 @@ def test_defaults_are_the_simulated_bench_on_loopback(monkeypatch):
         monkeypatch.delenv(var, raising=False)
     s = load_settings()
     assert (s.driver.type, s.rate_hz, s.api.host, s.api.port) == ("sim", 1000.0, "127.0.0.1", 8000)
-    assert s.zenoh.listen == ["tcp/127.0.0.1:7447"] and s.zenoh.mode == "peer"
+    assert s.zenoh.listen is None and s.zenoh.mode == "peer"  # 7447, unless a zenoh config file says
 
 
 def test_bad_values_name_the_setting(tmp_path):

@@ -153,3 +153,16 @@ def test_the_console_shows_each_device(procs):
     assert "alive" in last and "ENABLED" in last and "valid" in last and "gaps 0" in last
     rate = float(last.split(" Hz")[0].split()[-1])
     assert 400 < rate < 600
+
+
+def test_zenoh_config_from_the_environment(procs, tmp_path):
+    port = free_port()
+    cfg = tmp_path / "zenoh.json5"
+    cfg.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:%d"] } }' % port)
+    svc = procs.start("run", "--rate", "200", "--duration", "30", "--no-api", "--quiet", env={"ZENOH_CONFIG": str(cfg)})
+    s = session_to(f"tcp/127.0.0.1:{port}", svc)
+    try:
+        got = wait_until(lambda: [r.ok for r in s.get("miri/bench/measured_cf", timeout=2) if r.ok], timeout=20)
+    finally:
+        s.close()
+    assert json.loads(got[0].payload.to_bytes())["frame"] == "B"
