@@ -9,7 +9,7 @@
     tip/{x,y,z}        displacement of P from the tare, mm
     tension/<cable>    N;  elongation/<cable>, mm
 
-Scalars go in columns, batched every ~33 ms, on the timelines ``seq`` and ``device_time``; the
+Scalars go in columns, batched every 0.25 s, on the timelines ``seq`` and ``device_time``; the
 geometry at about 30 Hz. The recording stream is the sink's own, never rerun's global one.
 """
 
@@ -25,6 +25,7 @@ from daq_service.reading import Reading
 from estimators.statics import to3
 
 GEOMETRY_HZ = 30.0
+SCALAR_BATCH_S = 0.25  # each send_columns is a chunk: few, large chunks keep the SDK's memory flat
 ARROW_M_PER_N = 2e-3
 TRAIL = 300
 
@@ -50,7 +51,8 @@ def open_recording(target: str, application_id: str = "miri-daq") -> tuple[rr.Re
     bp = blueprint()
     if target.startswith("save:"):
         path = target[5:]
-        rec.save(path, default_blueprint=bp)
+        # No footer: its index of every chunk would grow in memory with the recording's length.
+        rec.save(path, default_blueprint=bp, write_footer=False)
         return rec, path
     if target == "spawn":
         rec.spawn(default_blueprint=bp)
@@ -79,7 +81,8 @@ class RerunSink:
         self.fixed, self.mobile, self.point_p = to3(mech.fixed), to3(mech.mobile), to3(mech.point_p)
         self.preload = float(np.mean(mech.preload)) or 1.0
         self.applied_load = applied_load
-        self.batch = max(1, round(rate_hz / GEOMETRY_HZ))
+        self.batch = max(1, round(rate_hz * SCALAR_BATCH_S))
+        self.geometry_every = max(1, round(rate_hz / GEOMETRY_HZ))
         self._rows: list[Reading] = []
         self._trail: deque = deque(maxlen=TRAIL)
         self.samples = 0
@@ -88,6 +91,8 @@ class RerunSink:
 
     def handle(self, reading: Reading) -> None:
         self._rows.append(reading)
+        if reading.seq % self.geometry_every == 0:
+            self._geometry(reading)
         if len(self._rows) >= self.batch:
             self._flush()
 
@@ -114,7 +119,6 @@ class RerunSink:
                 rec.send_columns(f"force/applied/{axis}", indexes=index,
                                  columns=rr.Scalars.columns(scalars=np.full(len(rows), load[i])))
         self.samples += len(rows)
-        self._geometry(rows[-1])
 
     def _geometry(self, r: Reading) -> None:
         rec = self.rec

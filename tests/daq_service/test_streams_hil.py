@@ -158,7 +158,7 @@ def test_the_console_shows_each_device(procs):
 def test_zenoh_config_from_the_environment(procs, tmp_path):
     port = free_port()
     cfg = tmp_path / "zenoh.json5"
-    cfg.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:%d"] } }' % port)
+    cfg.write_text(f'{{ listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}')
     svc = procs.start("run", "--rate", "200", "--duration", "30", "--no-api", "--quiet", env={"ZENOH_CONFIG": str(cfg)})
     s = session_to(f"tcp/127.0.0.1:{port}", svc)
     try:
