@@ -14,6 +14,7 @@ from ..conftest import daq_command
 pytestmark = pytest.mark.hil
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # written so on purpose: see the sink
 def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
     rrd = tmp_path / "bench.rrd"
     p = subprocess.run(daq_command("run", "--rate", "1000", "--duration", "4", "--no-api", "--no-zenoh", "--quiet",
