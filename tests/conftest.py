@@ -72,6 +72,33 @@ def procs() -> Iterator[Processes]:
         ps.close()
 
 
+def get_json(url: str):
+    """The JSON at url, or None while the service is not answering yet."""
+    import httpx
+
+    try:
+        return httpx.get(url, timeout=2).json()
+    except httpx.TransportError:
+        return None
+
+
+def zenoh_session_to(endpoint: str, proc: subprocess.Popen):
+    """A zenoh session connected to a service's endpoint, once the service has a peer to offer."""
+    import zenoh
+
+    from daq_service.sinks.zenoh_sink import zenoh_config
+
+    def try_open():
+        assert proc.poll() is None, proc.stderr.read()
+        s = zenoh.open(zenoh_config([], [endpoint]))
+        if list(s.info.peers_zid()):
+            return s
+        s.close()
+        return None
+
+    return wait_until(try_open, timeout=30)
+
+
 def wait_until(predicate, timeout: float, interval: float = 0.05):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -10,23 +10,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from daq_service.sinks.zenoh_sink import CF, CP, JS_HEAD, unpack_cf, zenoh_config
+from daq_service.sinks.zenoh_sink import CF, CP, JS_HEAD, unpack_cf
 
-from ..conftest import free_port, wait_until
+from ..conftest import free_port, wait_until, zenoh_session_to
 
 pytestmark = pytest.mark.hil
 
 
-def session_to(ep, proc):
-    def try_open():
-        assert proc.poll() is None, proc.stderr.read()
-        s = zenoh.open(zenoh_config([], [ep]))
-        if list(s.info.peers_zid()):
-            return s
-        s.close()
-        return None
-
-    return wait_until(try_open, timeout=30)
+session_to = zenoh_session_to
 
 
 def test_every_key_get_liveliness_filter_and_limit_events(procs):

@@ -8,11 +8,8 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 
-from daq_service.sinks.zenoh_sink import zenoh_config
-
-from ..conftest import free_port, wait_until
+from ..conftest import free_port, wait_until, zenoh_session_to
 
 pytestmark = pytest.mark.hil
 
@@ -33,7 +30,7 @@ def test_every_sample_of_5_s_at_1khz_arrives_in_order(procs):
         with lock:
             cp.append(json.loads(s.payload.to_bytes()))
 
-    session = wait_until(lambda: _open(ep, svc), timeout=20)
+    session = zenoh_session_to(ep, svc)
     try:
         session.declare_subscriber("miri/bench7/measured_cf", on_cf)
         session.declare_subscriber("miri/*/measured_cp", on_cp)
@@ -55,12 +52,3 @@ def test_every_sample_of_5_s_at_1khz_arrives_in_order(procs):
     assert np.all(np.diff(cp_seqs) == 1)
     assert set(got_cp[0]) == {"t", "seq", "position", "orientation", "valid"}
     assert np.linalg.norm(got_cp[0]["orientation"]) == pytest.approx(1.0)
-
-
-def _open(ep, svc):
-    assert svc.poll() is None, svc.stderr.read()
-    s = zenoh.open(zenoh_config([], [ep]))
-    if list(s.info.peers_zid()):
-        return s
-    s.close()
-    return None

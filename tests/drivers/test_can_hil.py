@@ -184,9 +184,7 @@ def test_can_logger_captures_the_simulator_and_replay_reads_it_back(procs, tmp_p
 def test_the_service_on_a_device_configuration_file(procs, tmp_path):
     """``run --config`` with [driver] type = "can", [driver.bus] and [[channel]], against the
     simulator's socketcand gateway in another process; REST shows the CAN counters."""
-    import httpx
-
-    from ..conftest import ROOT, free_port
+    from ..conftest import ROOT, free_port, get_json
 
     port = free_port()
     start_device(procs, "socketcand", "--rate", "500", "--port", str(port))
@@ -197,10 +195,7 @@ def test_the_service_on_a_device_configuration_file(procs, tmp_path):
     procs.start("run", "--config", str(cfg), "--api-port", str(api), "--no-zenoh", "--quiet", "--duration", "30")
 
     def health():
-        try:
-            return httpx.get(f"http://127.0.0.1:{api}/api/v1/health", timeout=2).json()
-        except httpx.TransportError:
-            return None
+        return get_json(f"http://127.0.0.1:{api}/api/v1/health")
 
     h = wait_until(lambda: (h := health()) and h["counters"]["samples"] > 1500 and h, timeout=40)
     # Arrival rate over the last second: TCP delivers in bursts, so near 500 Hz, not at it.
@@ -210,9 +205,8 @@ def test_the_service_on_a_device_configuration_file(procs, tmp_path):
 
 def test_run_replay_streams_a_log_as_if_live(procs, tmp_path):
     import can
-    import httpx
 
-    from ..conftest import free_port
+    from ..conftest import free_port, get_json
 
     log = tmp_path / "short.asc"
     bench = SimulatedBench(MECH, make_schedule("none", False), 500.0)
@@ -225,10 +219,7 @@ def test_run_replay_streams_a_log_as_if_live(procs, tmp_path):
     procs.start("run", "--replay", str(log), "--api-port", str(api), "--no-zenoh", "--quiet", "--duration", "30")
 
     def health():
-        try:
-            return httpx.get(f"http://127.0.0.1:{api}/api/v1/health", timeout=2).json()
-        except httpx.TransportError:
-            return None
+        return get_json(f"http://127.0.0.1:{api}/api/v1/health")
 
     h = wait_until(lambda: (h := health()) and h["operating_state"] == "DISABLED" and h, timeout=40)
     assert h["counters"]["samples"] == 1000 and "replay finished" in h["fault"]
