@@ -46,6 +46,8 @@ class BenchState:
 
     # persistence
     def _load(self) -> None:
+        for leftover in self.dir.rglob(".*.tmp") if self.dir.exists() else ():
+            leftover.unlink(missing_ok=True)  # a write that a kill interrupted: never renamed, never read
         doc, warning = read_json(self.dir / "tare.json")
         self._warn(warning)
         if doc is not None:

@@ -23,6 +23,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session", autouse=True)
+def own_data_dir(tmp_path_factory) -> None:
+    """No tare or calibration from the machine's user folder leaks into a test, nor out of one."""
+    os.environ["DAQ_DATA_DIR"] = str(tmp_path_factory.mktemp("daq-data"))
+
+
+@pytest.fixture(scope="session", autouse=True)
 def compiled_kernels() -> None:
     """Compile the estimator's kernels once, into numba's cache, before any service process needs them."""
     from estimators import Estimator, load_mechanism
