@@ -52,7 +52,12 @@ class Reading:
                 "orientation": e.orientation.tolist(), "valid": self.valid}
 
     def as_dict(self) -> dict:
+        """Everything, JSON-safe: an undefined number (an estimate that failed) is null."""
         e, s = self.estimate, self.sample
+        return {k: _finite(v) if isinstance(v, list) and v and isinstance(v[0], float) else v
+                for k, v in self._fields(e, s).items()}
+
+    def _fields(self, e, s) -> dict:
         return {
             "t": s.t_wall, "t_device": s.t_device, "seq": s.seq, "frame": "B",
             "force": self.force.tolist(), "torque": e.torque.tolist(),
@@ -62,6 +67,7 @@ class Reading:
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
             "sigma_force": _finite(e.sigma_force), "sigma_torque": _finite(e.sigma_torque),
-            "residual_m": e.residual_m, "status": int(s.status), "valid": self.valid, "reason": self.reason,
+            "residual_m": e.residual_m if math.isfinite(e.residual_m) else None,
+            "status": int(s.status), "valid": self.valid, "reason": self.reason,
             "limits_exceeded": list(self.exceeded),
         }

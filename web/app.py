@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
 
 from daq_service import __version__
 from daq_service.service import Service
 from daq_service.settings import Settings
-from web.routes import calibration, experiments, health, readings, sim, tare
+from web.routes import calibration, experiments, health, readings, sim, stream, tare
+
+STATIC = Path(__file__).parent / "static"
 
 
 def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
@@ -33,4 +37,6 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.include_router(calibration.router, prefix="/api/v1")
     app.include_router(sim.router, prefix="/api/v1")
     app.include_router(experiments.router, prefix="/api/v1")
+    app.include_router(stream.router, prefix="/api/v1")
+    app.mount("/", StaticFiles(directory=STATIC, html=True), name="dashboard")  # after the API: it takes the rest
     return app

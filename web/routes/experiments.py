@@ -5,6 +5,7 @@ import threading
 from dataclasses import asdict
 
 from fastapi import APIRouter, HTTPException
+from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from daq_service.experiments import ExperimentError, ExperimentRun, RestOperator, SimOperator, load_protocol
@@ -62,6 +63,16 @@ def get_run(run_id: str, service: ServiceDep) -> dict:
     if run_id not in service.experiments:
         raise HTTPException(404, f"no experiment {run_id!r}")
     return _describe(service.experiments[run_id])
+
+
+@router.get("/{run_id}/table.csv", summary="The run's table, once it is done")
+def table(run_id: str, service: ServiceDep) -> FileResponse:
+    run = service.experiments.get(run_id)
+    if run is None:
+        raise HTTPException(404, f"no experiment {run_id!r}")
+    if run.folder is None:
+        raise HTTPException(409, f"experiment {run_id} is {run.state}: no table yet")
+    return FileResponse(run.folder / "table.csv", media_type="text/csv", filename=f"{run.id}_{run.protocol.name}.csv")
 
 
 @router.post("/{run_id}/steps/{index}/confirm", dependencies=[Authorized],

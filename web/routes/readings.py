@@ -13,20 +13,20 @@ class ReadingOut(BaseModel):
     t_device: float = Field(description="device clock, s")
     seq: int
     frame: str = Field(description="frame of force, torque and positions")
-    force: list[float] = Field(description="N, at P")
-    torque: list[float] = Field(description="N m, about P")
-    position: list[float] = Field(description="tip P in B, m")
-    displacement: list[float] = Field(description="of P from the tare, m")
-    orientation: list[float] = Field(description="A in B, quaternion xyzw")
+    force: list[float | None] = Field(description="N, at P (null where an invalid estimate has no number)")
+    torque: list[float | None] = Field(description="N m, about P")
+    position: list[float | None] = Field(description="tip P in B, m")
+    displacement: list[float | None] = Field(description="of P from the tare, m")
+    orientation: list[float | None] = Field(description="A in B, quaternion xyzw")
     tensions: list[float] = Field(description="per cable, N")
     elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
     cables: list[str]
-    force_uncalibrated: list[float] = Field(description="the estimator's force before the active calibration, N")
-    displacement_uncalibrated: list[float]
+    force_uncalibrated: list[float | None] = Field(description="the estimator's force before the active calibration, N")
+    displacement_uncalibrated: list[float | None]
     spring_stretch: list[float] = Field(description="raw: each spring's stretch from its free length, m")
     sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise, N")
     sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, N m")
-    residual_m: float = Field(description="rms cable-length residual of forward kinematics, m")
+    residual_m: float | None = Field(description="rms cable-length residual of forward kinematics, m")
     limits_exceeded: list[str] = Field(description="axes beyond the configured force and torque limits")
     status: int
     valid: bool

@@ -1,0 +1,107 @@
+"""The dashboard in a real Chromium (Debian's, driven by Playwright; no browser download)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import httpx
+import pytest
+
+from ..conftest import ROOT, free_port, wait_until
+
+pytestmark = pytest.mark.hil
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync"]
+TOKEN = "browser-token"
+
+
+@pytest.fixture
+def service(procs, tmp_path):
+    port = free_port()
+    procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
+                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN, "--sim-stiffness-scale", "1.1")
+    base = f"http://127.0.0.1:{port}"
+
+    def up():
+        try:
+            return httpx.get(f"{base}/api/v1/readings/latest", timeout=2).status_code == 200
+        except httpx.TransportError:
+            return False
+
+    wait_until(up, timeout=40)
+    return base
+
+
+def text(page, testid):
+    return page.get_by_test_id(testid).inner_text()
+
+
+def number(page, testid):
+    return float(text(page, testid))
+
+
+def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    errors = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(service + "/")
+            wait_until(lambda: text(page, "state") == "ENABLED", timeout=20)
+            assert "mm2_bench_ii" in text(page, "mechanism")
+
+            # Springs 10 % stiffer than the file says: untared, the estimate is invalid; the tare
+            # button brings the force to zero.
+            wait_until(lambda: "INVALID" in text(page, "valid"), timeout=10)
+            page.get_by_test_id("token").fill(TOKEN)
+            page.get_by_test_id("tare").click()
+            wait_until(lambda: "tared at" in text(page, "tare-result"), timeout=20)
+            wait_until(lambda: text(page, "valid") == "valid", timeout=5)
+            assert abs(number(page, "force-x")) < 0.02 and abs(number(page, "force-z")) < 0.02
+
+            # The values update: a load hung on the simulator shows up on the page, and lives.
+            httpx.post(f"{service}/api/v1/sim/load", json={"force": [0, 0, -5]},
+                       headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+            wait_until(lambda: number(page, "force-z") < -4.5, timeout=10)
+            first = text(page, "force-x")
+            wait_until(lambda: text(page, "force-x") != first, timeout=5)
+
+            # The calibration wizard, on the simulator, to the end.
+            page.get_by_test_id("cal-new").click()
+            wait_until(lambda: "session" in text(page, "cal-status"), timeout=10)
+            for f in ([0, 0, -3], [0, 0, -6], [2, 0, -5], [0, 2, -5]):
+                for axis, v in zip("xyz", f):
+                    page.get_by_test_id(f"cal-f{axis}").fill(str(v))
+                n = page.get_by_test_id("cal-points").locator("tr").count()
+                page.get_by_test_id("cal-point").click()
+                try:
+                    wait_until(lambda n=n: page.get_by_test_id("cal-points").locator("tr").count() == n + 1, timeout=30)
+                except TimeoutError:
+                    raise AssertionError(f"no point added: {text(page, 'cal-status')}") from None
+            page.get_by_test_id("cal-fit").click()
+            wait_until(lambda: "matrix: residuals" in text(page, "cal-residuals"), timeout=10)
+            page.get_by_test_id("cal-apply").click()
+            wait_until(lambda: "applied" in text(page, "cal-status"), timeout=10)
+            active = httpx.get(f"{service}/api/v1/calibration", timeout=5).json()["active"]
+            assert active and len(active["points"]) == 4
+            assert "upper_000" in text(page, "tensions") and "samples" in text(page, "counters")
+
+            shot = Path(os.environ.get("DASHBOARD_SCREENSHOT", tmp_path / "dashboard.png"))
+            shot.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(shot), full_page=True)
+            assert shot.stat().st_size > 20_000
+        finally:
+            browser.close()
+    assert errors == []
+
+
+def test_the_page_needs_nothing_from_outside():
+    html = (ROOT / "web" / "static" / "index.html").read_text() + (ROOT / "web" / "static" / "app.js").read_text()
+    assert "http://" not in html and "https://" not in html  # no CDN: it works offline

@@ -1,0 +1,51 @@
+"""The dashboard's live data: Server-Sent Events at a decimated rate, read from the latest value,
+so that no browser can slow acquisition."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import StreamingResponse
+
+from web.deps import ServiceDep
+
+router = APIRouter(tags=["stream"])
+
+
+@router.get("/stream", summary="Server-Sent Events: the latest reading and health, 1-60 times a second")
+async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, ge=1.0, le=60.0)) -> StreamingResponse:
+    cables = list(service.mechanism.cable_names)
+
+    async def events():
+        last_seq = None
+        while not await request.is_disconnected():
+            reading = service.pipeline.latest.reading
+            if reading is not None and reading.seq != last_seq:
+                last_seq = reading.seq
+                payload = {"reading": {**reading.as_dict(), "cables": cables}, "health": service.pipeline.health()}
+                yield f"data: {json.dumps(payload)}\n\n"
+            await asyncio.sleep(1.0 / hz)
+
+    return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/mechanism", summary="The mechanism's geometry in SI (for the dashboard's sketch)")
+def mechanism(service: ServiceDep) -> dict:
+    from estimators.statics import to3
+
+    m = service.mechanism
+    return {"name": m.name, "model": m.model, "planar": m.planar, "cables": list(m.cable_names),
+            "fixed": to3(m.fixed).tolist(), "mobile": to3(m.mobile).tolist(), "point_p": to3(m.point_p).tolist(),
+            "preload_n": m.preload.tolist(), "simulated": hasattr(service.pipeline.driver, "bench"),
+            "protocols": [p for p, proto in _protocols_for(m.name)]}
+
+
+def _protocols_for(mechanism: str):
+    from daq_service.experiments import load_protocol, packaged_protocols
+
+    for name in sorted(packaged_protocols()):
+        proto = load_protocol(name)
+        if proto.mechanism == mechanism:
+            yield name, proto
