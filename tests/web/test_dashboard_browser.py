@@ -24,14 +24,7 @@ def service(procs, tmp_path):
     procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
                 "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN, "--sim-stiffness-scale", "1.1")
     base = f"http://127.0.0.1:{port}"
-
-    def up():
-        try:
-            return httpx.get(f"{base}/api/v1/readings/latest", timeout=2).status_code == 200
-        except httpx.TransportError:
-            return False
-
-    wait_until(up, timeout=40)
+    wait_until(lambda: _up(base), timeout=40)
     return base
 
 
@@ -105,3 +98,44 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
 def test_the_page_needs_nothing_from_outside():
     html = (ROOT / "web" / "static" / "index.html").read_text() + (ROOT / "web" / "static" / "app.js").read_text()
     assert "http://" not in html and "https://" not in html  # no CDN: it works offline
+
+
+def test_the_experiment_runner_on_the_page(procs, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    port = free_port()
+    procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
+                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN)
+    base = f"http://127.0.0.1:{port}"
+    wait_until(lambda: _up(base), timeout=40)
+    errors = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            page = browser.new_page()
+            page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(base + "/")
+            wait_until(lambda: text(page, "state") == "ENABLED", timeout=20)
+            page.get_by_test_id("token").fill(TOKEN)
+            page.get_by_test_id("exp-protocol").select_option("bench_ii")
+            page.get_by_test_id("exp-start").click()
+            wait_until(lambda: "done 7/7" in text(page, "exp-status"), timeout=120, interval=0.5)
+            rows = page.get_by_test_id("exp-table").locator("tr")
+            assert rows.count() == 8  # a header and seven steps
+            errors_pct = [float(rows.nth(i).locator("td").nth(3).inner_text()) for i in range(1, 8)]
+            assert max(errors_pct) < 1.0
+            link = page.get_by_test_id("exp-csv")
+            assert link.is_visible()
+            csv = httpx.get(base + link.get_attribute("href"), timeout=10)
+            assert csv.status_code == 200 and csv.text.startswith('"step"') and csv.text.count("\n") == 8
+        finally:
+            browser.close()
+    assert errors == []
+
+
+def _up(base):
+    try:
+        return httpx.get(f"{base}/api/v1/readings/latest", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
