@@ -143,6 +143,12 @@ def parser() -> argparse.ArgumentParser:
     co.add_argument("--device", default="*", help="one device id, or all (*)")
     co.add_argument("--mode", choices=["peer", "client"], default="peer")
     co.add_argument("--duration", type=float, help="stop after S seconds")
+    so = sub.add_parser("soak", help="the whole pipeline for a while, under load: lost samples, memory, latency")
+    so.add_argument("--duration", type=float, default=60.0, help="s, after 5 s of warm-up")
+    so.add_argument("--rate", type=float, default=1000.0, help="Hz")
+    so.add_argument("--sse-clients", type=int, default=0, help="dashboard streams attached")
+    so.add_argument("--rest-rps", type=float, default=0.0, help="REST requests a second")
+    so.add_argument("--json", action="store_true")
     b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
     b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
     return ap
@@ -438,6 +444,16 @@ def cmd_console(a: argparse.Namespace) -> int:
     return run_console(a.connect or ["tcp/127.0.0.1:7447"], a.device, a.duration, a.mode)
 
 
+def cmd_soak(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.soak import print_report, soak
+
+    result = soak(a.duration, a.rate, a.sse_clients, a.rest_rps)
+    print(json.dumps(result, indent=1)) if a.json else print_report(result)
+    return 0
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     from daq_service.bench import run_bench
 
@@ -448,7 +464,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
 COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
             "experiment": cmd_experiment, "tare": cmd_tare, "calibrate": cmd_calibrate,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
-            "reproduce": cmd_reproduce, "console": cmd_console, "bench": cmd_bench}
+            "reproduce": cmd_reproduce, "console": cmd_console, "soak": cmd_soak,
+            "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:
