@@ -41,6 +41,7 @@ def _add_run(sub) -> None:
     p.add_argument("--sim-ramp", type=float, metavar="S", help="with --sim-damping: each load ramps over S seconds")
     p.add_argument("--api-host")
     p.add_argument("--api-port", type=int)
+    p.add_argument("--cors-origin", action="append", metavar="ORIGIN", help="allow this origin cross-origin (repeatable)")
     p.add_argument("--no-api", action="store_true", help="no REST server")
     p.add_argument("--zenoh-listen", action="append", metavar="EP", help="zenoh listen endpoint (repeatable)")
     p.add_argument("--zenoh-connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
@@ -174,7 +175,7 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["ramp_s"] = a.sim_ramp
     if a.sim_stiffness_scale is not None:
         driver["stiffness_scale"] = a.sim_stiffness_scale
-    api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port)) if v is not None}
+    api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port), ("cors_origins", a.cors_origin)) if v is not None}
     if a.no_api:
         api["enabled"] = False
     zen = {k: v for k, v in (("listen", a.zenoh_listen), ("connect", a.zenoh_connect), ("config_file", a.zenoh_config),
@@ -219,7 +220,10 @@ def cmd_run(a: argparse.Namespace) -> int:
     import uvicorn
 
     from web.app import create_app
+    from web.limits import exposure_warning
 
+    if (warning := exposure_warning(settings.api.host)) is not None:
+        print(warning, file=sys.stderr)
     config = uvicorn.Config(create_app(settings, service), host=settings.api.host, port=settings.api.port,
                             log_level="warning", lifespan="on")
     server = uvicorn.Server(config)

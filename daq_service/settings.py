@@ -42,6 +42,8 @@ class ApiSettings(_Section):
     enabled: bool = True
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
+    cors_origins: list[str] = Field(default_factory=list, description="origins allowed cross-origin; none by default")
+    max_body_bytes: int = Field(65_536, ge=1024, description="larger request bodies get 413")
 
 
 class ZenohSettings(_Section):

@@ -111,7 +111,7 @@ def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: floa
     lat = np.array(latencies[n0:]) * 1e3
     return {
         "duration_s": duration_s, "rate_hz": rate_hz, "sse_clients": sse_clients, "rest_rps": rest_rps * (2 if rest_rps else 1),
-        "samples_produced": produced, "samples_received": int(len(window)), "lost_samples": lost,
+        "samples_produced": produced, "samples_received": len(window), "lost_samples": lost,
         "dropped_by_sinks": h1["counters"]["dropped_by_sinks"], "gaps": h1["counters"]["gaps"] - h0["counters"]["gaps"],
         "rate_min_hz": float(min(rates)), "rate_mean_hz": float(np.mean(rates)),
         "rss_start_mib": rss0, "rss_end_mib": rss1, "rss_growth_pct": (rss1 - rss0) / rss0 * 100,

@@ -7,11 +7,13 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from daq_service import __version__
 from daq_service.service import Service
 from daq_service.settings import Settings
+from web.limits import BodyLimit
 from web.routes import calibration, experiments, health, readings, sim, stream, tare
 
 STATIC = Path(__file__).parent / "static"
@@ -31,6 +33,10 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
             svc.stop()
 
     app = FastAPI(title="MIRI cable-driven sensing DAQ", version=__version__, lifespan=lifespan)
+    app.add_middleware(BodyLimit, max_bytes=settings.api.max_body_bytes)
+    if settings.api.cors_origins:  # closed unless configured: no CORS header at all
+        app.add_middleware(CORSMiddleware, allow_origins=settings.api.cors_origins, allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "Content-Type"])
     app.include_router(health.router, prefix="/api/v1")
     app.include_router(readings.router, prefix="/api/v1")
     app.include_router(tare.router, prefix="/api/v1")

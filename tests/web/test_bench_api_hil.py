@@ -185,3 +185,31 @@ def _up(base):
         return httpx.get(f"{base}/readings/latest", timeout=2).status_code == 200
     except httpx.TransportError:
         return False
+
+
+def test_bodies_are_capped_and_cors_is_closed_by_default(procs, tmp_path):
+    b = Bench(procs, tmp_path)
+    big = {"applied_force": [0, 0, -5], "pad": "x" * 100_000}
+    r = httpx.post(f"{b.base}/calibration/sessions/x/points", json=big, headers=AUTH, timeout=10)
+    assert r.status_code == 413 and "larger than 65536 bytes" in r.json()["detail"]
+
+    def chunks():
+        for _ in range(40):
+            yield b"x" * 4096
+
+    r = httpx.post(f"{b.base}/tare", content=chunks(), headers={**AUTH, "Content-Type": "application/json"}, timeout=10)
+    assert r.status_code == 413  # streamed without a length: counted as it comes
+    r = httpx.get(f"{b.base}/health", headers={"Origin": "http://evil.example"}, timeout=5)
+    assert "access-control-allow-origin" not in r.headers
+
+
+def test_cors_when_configured_and_a_warning_beyond_loopback(procs, tmp_path):
+    from web.limits import exposure_warning
+
+    b = Bench(procs, tmp_path, "--cors-origin", "http://console.local")
+    r = httpx.get(f"{b.base}/health", headers={"Origin": "http://console.local"}, timeout=5)
+    assert r.headers["access-control-allow-origin"] == "http://console.local"
+    r = httpx.get(f"{b.base}/health", headers={"Origin": "http://evil.example"}, timeout=5)
+    assert "access-control-allow-origin" not in r.headers
+    assert exposure_warning("127.0.0.1") is None
+    assert "beyond this machine" in exposure_warning("0.0.0.0")
