@@ -21,6 +21,7 @@ from typing import Protocol as TypingProtocol
 import numpy as np
 
 from daq_service import __version__
+from daq_service.store import write_json
 
 SETTLE_WINDOW = 100
 SETTLE_TIMEOUT_S = 60.0
@@ -200,14 +201,19 @@ class ExperimentRun:
             pipeline = self.service.pipeline
             if self.protocol.tare_first:
                 self.service.bench.take_tare(self.protocol.window_samples)
+            self.folder = Path(self.data_dir) / "runs" / f"{self.id}_{self.protocol.name}"
+            self.folder.mkdir(parents=True, exist_ok=False)
             for i, step in enumerate(self.protocol.steps):
                 self.operator.apply(step, i)
                 readings = self._settled(pipeline)
                 self.rows.append(self._row(i, step, readings))
+                # Each step is on disk as soon as it is measured: a kill loses at most the step under way.
+                write_json(self.folder / "rows.json", {"state": "running", "rows": [asdict(r) for r in self.rows]})
                 if self.progress:
                     self.progress(i + 1, len(self.protocol.steps))
             self.operator.unload()
-            self.folder = self._write()
+            self._write()
+            write_json(self.folder / "rows.json", {"state": "done", "rows": [asdict(r) for r in self.rows]})
             self.state = "done"
             return self.folder
         except Exception as exc:
@@ -242,8 +248,7 @@ class ExperimentRun:
         import pyarrow.csv as pacsv
         import pyarrow.parquet as pq
 
-        folder = Path(self.data_dir) / "runs" / f"{self.id}_{self.protocol.name}"
-        folder.mkdir(parents=True, exist_ok=False)
+        folder = self.folder
         flat = []
         for r in self.rows:
             d = asdict(r)

@@ -32,3 +32,34 @@ def test_an_unknown_protocol_is_a_clear_error(tmp_path):
     p = subprocess.run(daq_command("experiment", "--protocol", "bench_iii", "--sim", "--data-dir", str(tmp_path)),
                        capture_output=True, text=True, timeout=60, check=False)
     assert p.returncode == 2 and "no packaged protocol 'bench_iii'; known: bench_i, bench_ii" in p.stderr
+
+
+def test_a_kill_in_the_middle_of_an_experiment_keeps_the_steps_measured(tmp_path):
+    import os
+    import signal
+    import time
+
+    from daq_service.store import read_json
+
+    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        rows = None
+        while time.monotonic() < deadline:
+            found = list((tmp_path / "runs").glob("*/rows.json")) if (tmp_path / "runs").exists() else []
+            if found:
+                doc, _ = read_json(found[0])
+                if doc and len(doc["rows"]) >= 3:
+                    rows = found[0]
+                    break
+            time.sleep(0.05)
+        assert rows is not None, "no step recorded in time"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    doc, warning = read_json(rows)
+    assert warning == "" and doc["state"] == "running" and 3 <= len(doc["rows"]) < 7
+    assert all(r["force_error_pct"] < 1.0 for r in doc["rows"])  # what was measured is whole and kept
