@@ -145,6 +145,7 @@ def test_faults_and_the_reactions_to_them(procs):
         t_fault = time.monotonic()
         wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=10)
         recovered_after = time.monotonic() - t_fault
+        print(f"FAULT to ENABLED after a 2 s disconnect: {recovered_after:.2f} s")
         assert c.reconnects > reconnects and recovered_after < 6
         n = pipe.counters.samples
         assert wait_for_samples(pipe, n + 100, 5)
