@@ -105,7 +105,7 @@ class SimOperator:
 
     def __init__(self, service) -> None:
         self.service = service
-        self.bench = service.pipeline.driver.bench
+        self.bench = service.sim_bench
 
     def apply(self, step: Step, index: int) -> None:
         self.service.set_sim_load(list(step.force))

@@ -12,8 +12,6 @@ import pyarrow.csv as pacsv
 from estimators.estimator import Estimator
 from estimators.mechanism import MM, load_mechanism
 
-OUTPUT_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz", "tip_dx", "tip_dy", "tip_dz", "valid")
-
 
 class InputError(ValueError):
     pass

@@ -66,7 +66,7 @@ class Reading:
             "spring_stretch": s.values.tolist(),
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
-            "sigma_force": _finite(e.sigma_force), "sigma_torque": _finite(e.sigma_torque),
+            "sigma_force": e.sigma_force.tolist(), "sigma_torque": e.sigma_torque.tolist(),
             "residual_m": e.residual_m if math.isfinite(e.residual_m) else None,
             "status": int(s.status), "valid": self.valid, "reason": self.reason,
             "limits_exceeded": list(self.exceeded),

@@ -101,11 +101,16 @@ class Service:
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
 
+    @property
+    def sim_bench(self):
+        """The simulated bench behind the driver, or None on hardware."""
+        return getattr(self.pipeline.driver, "bench", None)
+
     def _add_rerun(self, target: str) -> None:
         from daq_service.sinks.rerun_sink import RerunSink, open_recording
 
         rec, where = open_recording(target)
-        bench = getattr(self.pipeline.driver, "bench", None)
+        bench = self.sim_bench
         applied = (lambda: bench.load_at(bench.seq / bench.rate_hz)) if bench is not None else None
         self.rerun_sink = RerunSink(rec, self.mechanism, self.settings.rate_hz, applied)
         self.pipeline.sinks.append(SinkRunner(self.rerun_sink, capacity=20_000))
@@ -117,7 +122,7 @@ class Service:
 
     def set_sim_load(self, force) -> None:
         """Hang a load on the simulated bench (N at P, B frame), or None for its schedule."""
-        bench = getattr(self.pipeline.driver, "bench", None)
+        bench = self.sim_bench
         if bench is None:
             raise NotSimulated(f"the driver is {self.settings.driver.type!r}, not the simulator: hang real weights")
         bench.set_load(None if force is None else np.asarray(force, float))

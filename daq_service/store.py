@@ -16,10 +16,6 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 
-class StoreError(RuntimeError):
-    pass
-
-
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

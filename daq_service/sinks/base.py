@@ -66,12 +66,9 @@ class LatestValue:
 
     def __init__(self) -> None:
         self.reading: Reading | None = None
-        self.last_valid: Reading | None = None
 
     def handle(self, reading: Reading) -> None:
         self.reading = reading
-        if reading.valid:
-            self.last_valid = reading
 
     def close(self) -> None:
         pass

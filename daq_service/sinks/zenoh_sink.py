@@ -37,7 +37,6 @@ TX_QUEUE = {"control": 2, "real_time": 16, "interactive_high": 2, "interactive_l
 CF = struct.Struct("<Qd3d3dB")  # seq, t (unix s), force (N), torque (N m about P), flags: 65 bytes
 CP = struct.Struct("<Qd3d4dB")  # seq, t, position of P (m), orientation xyzw, flags: 73 bytes
 JS_HEAD = struct.Struct("<QdH")  # seq, t, n; then n x (length m, elongation m, tension N) f64; then flags u8
-BINARY = {"measured_cf": CF, "measured_cp": CP}
 
 
 def key(device_id: str, topic: str = "") -> str:

@@ -12,13 +12,10 @@ from drivers.can.protocol import CYCLE_MODULO, ChannelFrame, SyncFrame
 
 @dataclass
 class CanCounters:
-    frames: int = 0
-    bad_frames: int = 0  # CRC, length
     foreign_frames: int = 0  # identifiers not ours, or nodes not configured
     late_frames: int = 0  # a data frame of another cycle
     incomplete_cycles: int = 0
     missing_frames: int = 0
-    bus_errors: int = 0
 
 
 @dataclass(frozen=True, slots=True)

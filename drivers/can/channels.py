@@ -10,7 +10,6 @@ their calibrated range.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -44,12 +43,6 @@ class ChannelConfig(BaseModel):
     @property
     def offset(self) -> float:
         return self.offset_m if self.kind == "spring" else 0.0
-
-
-@dataclass(frozen=True)
-class ChannelKey:
-    kind: str
-    node: int
 
 
 def default_channels(cable_names: tuple[str, ...]) -> list[ChannelConfig]:

@@ -43,8 +43,7 @@ def start(body: StartRequest, service: ServiceDep) -> dict:
                                  f"{service.mechanism.name}")
     if any(r.state == "running" for r in service.experiments.values()):
         raise HTTPException(409, "an experiment is already running")
-    simulated = hasattr(service.pipeline.driver, "bench")
-    operator = SimOperator(service) if simulated else RestOperator()
+    operator = SimOperator(service) if service.sim_bench is not None else RestOperator()
     run = ExperimentRun(protocol, service, operator, service.settings.data_dir, body.notes)
     service.experiments[run.id] = run
     threading.Thread(target=_run_quietly, args=(run,), daemon=True, name=f"experiment-{run.id}").start()

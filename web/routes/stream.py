@@ -38,7 +38,7 @@ def mechanism(service: ServiceDep) -> dict:
     m = service.mechanism
     return {"name": m.name, "model": m.model, "planar": m.planar, "cables": list(m.cable_names),
             "fixed": to3(m.fixed).tolist(), "mobile": to3(m.mobile).tolist(), "point_p": to3(m.point_p).tolist(),
-            "preload_n": m.preload.tolist(), "simulated": hasattr(service.pipeline.driver, "bench"),
+            "preload_n": m.preload.tolist(), "simulated": service.sim_bench is not None,
             "protocols": [p for p, proto in _protocols_for(m.name)]}
 
 
