@@ -15,25 +15,21 @@ import pytest
 from ..conftest import ROOT, daq_command
 
 pytestmark = pytest.mark.hil
-ROUTER = """
-import sys, time, zenoh, json
-c = zenoh.Config()
-c.insert_json5("mode", '"router"')
-c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-s = zenoh.open(c)
-print("router up", flush=True)
-time.sleep(float(sys.argv[2]))
-"""
-WATCHER = """
+SESSION = """
 import os, sys, time, json, zenoh
 c = zenoh.Config()
-c.insert_json5("mode", '"client"')
+c.insert_json5("mode", json.dumps(sys.argv[1]))
 c.insert_json5("scouting/multicast/enabled", "false")
-c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5(sys.argv[2] + "/endpoints", json.dumps([sys.argv[3]]))
 s = zenoh.open(c)
+"""
+ROUTER = SESSION + """
+print("router up", flush=True)
+time.sleep(float(sys.argv[4]))
+"""
+WATCHER = SESSION + """
 s.declare_subscriber("miri/*/measured_cf", lambda x: print(json.dumps([time.monotonic(), json.loads(x.payload.to_bytes())["seq"]]), flush=True))
-time.sleep(float(sys.argv[2]))
+time.sleep(float(sys.argv[4]))
 sys.stdout.flush()
 os._exit(0)  # no orderly zenoh shutdown to wait for: the test has what it needs
 """
@@ -69,14 +65,14 @@ def test_cut_and_restored_link(two_hosts, procs):
     a, b, vb = two_hosts
     ep = "tcp/10.213.7.1:7550"
     inside = lambda ns, *cmd: ["ip", "netns", "exec", ns, *cmd]
-    router = subprocess.Popen(inside(a, sys.executable, "-c", ROUTER, ep, "60"), stdout=subprocess.PIPE, text=True)
+    router = subprocess.Popen(inside(a, sys.executable, "-c", ROUTER, "router", "listen", ep, "60"), stdout=subprocess.PIPE, text=True)
     procs.procs.append(router)
     assert router.stdout.readline().strip() == "router up"
     service = subprocess.Popen(inside(a, *daq_command("run", "--rate", "500", "--duration", "30", "--no-api", "--quiet",
                                                       "--zenoh-mode", "client", "--zenoh-connect", ep)),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     procs.procs.append(service)
-    watcher = subprocess.Popen(inside(b, "timeout", "45", sys.executable, "-c", WATCHER, ep, "25"),
+    watcher = subprocess.Popen(inside(b, "timeout", "45", sys.executable, "-c", WATCHER, "client", "connect", ep, "25"),
                                stdout=subprocess.PIPE, text=True)
     procs.procs.append(watcher)
     lines = [watcher.stdout.readline() for _ in range(500)]
