@@ -7,6 +7,7 @@ is found as the root of the net wrench on A about B's origin, with SciPy's rotat
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,13 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from estimators.mechanism import Mechanism
+
+STEP_N = 2.0  # a load is walked up to at most this far (N, or N m) at a time
+MAX_STEPS = 1000  # beyond 2 kN from any balance known: no balance
+
+
+class NoBalance(RuntimeError):
+    """No rest pose under a load: the solver found none (a cable would go slack, or the load is absurd)."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +58,7 @@ class BenchPhysics:
         # MM3 turns about its revolute joint at O (A's and B's origin); the joint takes the forces.
         self.joint = mech.model == "MM3"
         self.n_coords = 1 if self.joint else 3 if mech.planar else 6
-        self._last = np.zeros(self.n_coords)
+        self._known: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=256)  # (wrench, coords) balanced
         self.unloaded = self.balance(np.zeros(3))
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
@@ -83,15 +91,47 @@ class BenchPhysics:
         return self.reduce(f, m)
 
     def balance(self, force: np.ndarray, moment: np.ndarray | None = None) -> Balance:
-        """The rest pose under a force at P (N, B frame) and a moment (N m); warm-started."""
-        force = _to3(force)
-        moment = np.zeros(3) if moment is None else _to3(moment)
-        sol = least_squares(self._net_wrench, self._last, args=(force, moment), method="lm",
-                            xtol=1e-15, ftol=1e-15, gtol=1e-15)
-        if np.max(np.abs(sol.fun)) > 1e-9:
-            raise RuntimeError(f"{self.mech.name}: no balance under force {force} N")
-        self._last = sol.x
-        return self.balance_at(sol.x)
+        """The rest pose under a force at P (N, B frame) and a moment (N m).
+
+        The load is walked up to from the nearest one already balanced, ``STEP_N`` at a time, as a
+        bench is loaded gradually; every balance is so reached from the unloaded pose, on the branch
+        connected to it. Far beyond the working loads a mechanism has more than one balance, and a
+        solver started anywhere else can land on another; this way the bench takes the same one
+        whatever was hung before."""
+        target = np.concatenate([_to3(force), np.zeros(3) if moment is None else _to3(moment)])
+        if not hasattr(self, "unloaded"):
+            x = self._solve(np.zeros(self.n_coords), target)
+        else:
+            with np.errstate(over="ignore", invalid="ignore"):  # an absurd load: an infinite walk, refused
+                start, coords = min(self._known, key=lambda k: np.linalg.norm(k[0] - target))
+                x = self._walk(start, coords, target, STEP_N)
+        if x is None:
+            raise NoBalance(f"{self.mech.name}: no balance under force {target[:3]} N")
+        self._known.append((target, x))
+        return self.balance_at(x)
+
+    def _walk(self, w0: np.ndarray, x: np.ndarray, w1: np.ndarray, step: float) -> np.ndarray | None:
+        """From the balance x under wrench w0 to the one under w1, in steps of at most ``step``; a step
+        the solver misses is walked again in quarter steps, down to 1/64 of ``STEP_N``."""
+        steps = np.linalg.norm(w1 - w0) / step
+        if not steps <= MAX_STEPS:  # NaN too
+            return None
+        n = int(np.ceil(steps))
+        for i in range(1, max(n, 1) + 1):
+            a, b = w0 + (i - 1) / max(n, 1) * (w1 - w0), w0 + i / max(n, 1) * (w1 - w0)
+            nxt = self._solve(x, b)
+            if nxt is None and step > STEP_N / 64:
+                nxt = self._walk(a, x, b, step / 4)
+            if nxt is None:
+                return None
+            x = nxt
+        return x
+
+    def _solve(self, start: np.ndarray, wrench: np.ndarray) -> np.ndarray | None:
+        with np.errstate(over="ignore", invalid="ignore"):  # an absurd load overflows: that is a None here
+            sol = least_squares(self._net_wrench, start, args=(wrench[:3], wrench[3:]), method="lm",
+                                xtol=1e-15, ftol=1e-15, gtol=1e-15)
+        return sol.x if np.all(np.isfinite(sol.fun)) and np.max(np.abs(sol.fun)) <= 1e-9 else None
 
     def balance_at(self, x: np.ndarray) -> Balance:
         """The bench's state at coordinates x (p and rotation vector; MM3: the angle)."""
