@@ -21,7 +21,7 @@ from daq_service.pipeline import Pipeline
 from daq_service.store import read_json, write_json
 from daq_service.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 
-COLLECT_TIMEOUT_S = 30.0
+STALL_S = 5.0  # a tare or a point fails when no sample arrives for this long, however many it wants
 
 
 class NotFound(KeyError):
@@ -39,7 +39,8 @@ class BenchState:
         self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
         self.dir = Path(data_dir) / mech.name
         self.warnings: list[str] = []
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # held briefly, while the state and its files change
+        self._collecting = threading.Lock()  # one average at a time; another is refused, not queued
         self.tare = model_tare(pipeline.model_offsets, self.cables)
         self.sessions: dict[str, Calibration] = {}
         self._load()
@@ -85,18 +86,22 @@ class BenchState:
         self.pipeline.estimator.reset()
 
     def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M) -> Tare:
+        readings = self._collect(samples)
+        tare = tare_from(readings, self.cables, max_spread_m)
         with self._lock:
-            readings = self._collect(samples)
-            tare = tare_from(readings, self.cables, max_spread_m)
             write_json(self.dir / "tare.json", tare.as_dict())
             self._apply_tare(tare)
-            return tare
+        return tare
 
     def _collect(self, samples: int):
+        if not self._collecting.acquire(blocking=False):
+            raise Conflict("a tare or a calibration point is being averaged: wait for it to finish")
         try:
-            return self.pipeline.collect(samples, COLLECT_TIMEOUT_S)
+            return self.pipeline.collect(samples, STALL_S)
         except TimeoutError as exc:
             raise Conflict(f"no samples to average: {exc}") from exc
+        finally:
+            self._collecting.release()
 
     # calibration
     def new_session(self) -> Calibration:
@@ -116,8 +121,10 @@ class BenchState:
         cal = self.session(cal_id)
         if cal.applied_at is not None:
             raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
+        readings = self._collect(samples)
         with self._lock:
-            readings = self._collect(samples)
+            if cal.applied_at is not None:
+                raise Conflict(f"calibration {cal_id} was applied while this point was averaged: not added")
             if any(not r.valid for r in readings):
                 raise Conflict(f"{sum(not r.valid for r in readings)} of {len(readings)} samples invalid: "
                                f"{next(r.reason for r in readings if not r.valid)}")
@@ -158,8 +165,8 @@ class BenchState:
     def active(self) -> Calibration | None:
         return self.sessions[self.applied[-1]] if self.applied else None
 
-    def history(self) -> list[dict]:
-        return [self.sessions[i].as_dict() for i in self.applied]
+    def history(self) -> list[Calibration]:
+        return [self.sessions[i] for i in self.applied]
 
     def rollback(self) -> Calibration | None:
         with self._lock:

@@ -122,13 +122,17 @@ class Pipeline:
             runner.offer(reading)
         return reading
 
-    def collect(self, n: int, timeout: float) -> list[Reading]:
-        """The next ``n`` readings, as the loop makes them (for tare, calibration and experiments)."""
+    def collect(self, n: int, stall_s: float) -> list[Reading]:
+        """The next ``n`` readings, as the loop makes them (for tare, calibration and experiments).
+        However long ``n`` takes at the device's rate, it fails only when no reading arrives for ``stall_s``."""
         entry: tuple[list, int, threading.Event] = ([], n, threading.Event())
         self._collectors = [*self._collectors, entry]
         try:
-            if not entry[2].wait(timeout):
-                raise TimeoutError(f"only {len(entry[0])} of {n} samples in {timeout:.1f} s")
+            got = -1
+            while not entry[2].wait(stall_s):
+                if len(entry[0]) == got:
+                    raise TimeoutError(f"only {got} of {n} samples, and none for {stall_s:.1f} s")
+                got = len(entry[0])
             return entry[0]
         finally:
             self._collectors = [c for c in self._collectors if c is not entry]

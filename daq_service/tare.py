@@ -20,6 +20,7 @@ import numpy as np
 from daq_service.reading import Reading
 
 DEFAULT_SAMPLES = 500
+MAX_SAMPLES = 10_000  # an average the request waits for: 10 s at 1 kHz, 2 s at 5 kHz
 MAX_SPREAD_M = 5e-6  # 1 sigma of any channel over the window: 5 um is a reading that moves
 
 

@@ -104,3 +104,59 @@ def test_the_bench_in_motion_runs_in_real_time_and_settles_on_the_load():
         pipe.stop()
     assert rate > 950
     assert reading.valid and np.linalg.norm(reading.estimate.force) == pytest.approx(3.25, rel=0.02)
+
+
+def test_an_average_may_outlast_the_stall_timeout_and_fails_only_on_a_stall():
+    mech = load_mechanism("mm2_bench_ii")
+    pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech))
+    pipe.start()
+    try:
+        t0 = time.monotonic()
+        readings = pipe.collect(1500, stall_s=0.5)  # 1.5 s of samples, three times the stall timeout
+        assert len(readings) == 1500 and time.monotonic() - t0 > 1.2
+        assert [r.seq for r in readings] == list(range(readings[0].seq, readings[0].seq + 1500))
+    finally:
+        pipe.stop()
+    est = Estimator(mech)
+    now = time.monotonic()
+    samples = [Sample(i, now, time.time(), i * 1e-3, est.T0 / mech.k_spring, Status(0)) for i in range(3)]
+    stalled = Pipeline(ScriptedDriver(mech.cable_names, samples), est)
+    stalled.start()
+    try:
+        with pytest.raises(TimeoutError, match=r"of 10 samples, and none for 0.3 s"):
+            stalled.collect(10, stall_s=0.3)
+    finally:
+        stalled.stop()
+
+
+def test_a_second_average_is_refused_at_once_and_nothing_else_waits_for_the_first(tmp_path):
+    import threading
+
+    from daq_service.bench_state import BenchState, Conflict
+
+    mech = load_mechanism("mm2_bench_ii")
+    pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech))
+    bench = BenchState(tmp_path, pipe)
+    pipe.start()
+    try:
+        first = threading.Thread(target=bench.take_tare, args=(2000,))
+        first.start()
+        assert wait_until_true(lambda: bench._collecting.locked(), 5)
+        t0 = time.monotonic()
+        with pytest.raises(Conflict, match="being averaged"):
+            bench.take_tare(100)
+        session = bench.new_session()
+        assert time.monotonic() - t0 < 0.5  # neither the refusal nor a new session waited the 2 s
+        first.join(10)
+        assert bench.describe_tare()["samples"] == 2000 and bench.session(session.id).points == []
+    finally:
+        pipe.stop()
+
+
+def wait_until_true(predicate, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
