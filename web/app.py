@@ -13,6 +13,7 @@ from fastapi.staticfiles import StaticFiles
 from daq_service import __version__
 from daq_service.service import Service
 from daq_service.settings import Settings
+from web.errors import api_fallback
 from web.limits import BodyLimit
 from web.routes import calibration, experiments, health, readings, sim, stream, tare
 
@@ -44,5 +45,6 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.include_router(sim.router, prefix="/api/v1")
     app.include_router(experiments.router, prefix="/api/v1")
     app.include_router(stream.router, prefix="/api/v1")
+    app.include_router(api_fallback("/api"))  # after every endpoint, before the dashboard
     app.mount("/", StaticFiles(directory=STATIC, html=True), name="dashboard")  # after the API: it takes the rest
     return app

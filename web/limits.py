@@ -1,10 +1,28 @@
-"""HTTP hardening: a cap on request bodies, and CORS only where configured."""
+"""HTTP hardening: strict request bodies, a cap on their size, and the exposure warning."""
 
 from __future__ import annotations
 
 import json
+from typing import Annotated
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict
 
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+class StrictBody(BaseModel):
+    """A request body: numbers are numbers (no ``true`` for 1.0, no ``"5"``), finite, and an unknown field
+    (a misspelt ``sample`` for ``samples``) gets 422 naming it instead of being ignored."""
+
+    model_config = ConfigDict(strict=True, allow_inf_nan=False, extra="forbid")
+
+
+def _whole(value):
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+Count = Annotated[int, BeforeValidator(_whole)]
+"""A count in a strict body: JSON Schema's integer, so 500.0 is 500, and 500.5 or ``true`` is refused."""
 
 
 class BodyLimit:

@@ -1,21 +1,38 @@
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from daq_service.bench_state import Conflict, NotFound
+from daq_service.calibration import Calibration, Fit, Point
+from daq_service.tare import MAX_SAMPLES
 from web.deps import Authorized, ServiceDep
+from web.errors import errors
+from web.limits import Count, StrictBody
 
 router = APIRouter(prefix="/calibration", tags=["calibration"])
 
+Newtons = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+Metres = Annotated[float, Field(ge=-1.0, le=1.0)]
 
-class PointRequest(BaseModel):
-    applied_force: list[float] = Field(min_length=2, max_length=3, description="the known load at P, N, B frame")
-    measured_displacement: list[float] | None = Field(None, min_length=2, max_length=3,
-                                                      description="the tip's measured displacement, m (for VD)")
-    samples: int = Field(500, ge=10, le=100_000)
-    max_spread_n: float = Field(0.05, gt=0, description="refuse while the force's 1 sigma exceeds this")
+
+class PointRequest(StrictBody):
+    applied_force: list[Newtons] = Field(min_length=2, max_length=3, description="the known load at P, N, B frame")
+    measured_displacement: list[Metres] | None = Field(None, min_length=2, max_length=3,
+                                                       description="the tip's measured displacement, m (for VD)")
+    samples: Count = Field(500, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
+    max_spread_n: float = Field(0.05, gt=0, le=1000.0, description="refuse while the force's 1 sigma exceeds this, N")
+
+
+class SessionId(BaseModel):
+    id: str
+
+
+class Active(BaseModel):
+    active: Calibration | None = Field(description="the calibration in use, null before any")
 
 
 def _call(fn, *args):
@@ -27,50 +44,54 @@ def _call(fn, *args):
         raise HTTPException(409, str(exc)) from exc
 
 
-@router.post("/sessions", dependencies=[Authorized], summary="Start a calibration session")
-def new_session(service: ServiceDep) -> dict:
-    return {"id": service.bench.new_session().id}
+@router.post("/sessions", response_model=SessionId, dependencies=[Authorized], responses=errors(401),
+             summary="Start a calibration session")
+def new_session(service: ServiceDep) -> SessionId:
+    return SessionId(id=service.bench.new_session().id)
 
 
-@router.get("/sessions/{session_id}", summary="A session: its points and fit")
-def get_session(session_id: str, service: ServiceDep) -> dict:
-    return _call(service.bench.session, session_id).as_dict()
+@router.get("/sessions/{session_id}", response_model=Calibration, responses=errors(404),
+            summary="A session: its points and fit")
+def get_session(session_id: str, service: ServiceDep) -> Calibration:
+    return _call(service.bench.session, session_id)
 
 
-@router.post("/sessions/{session_id}/points", dependencies=[Authorized],
+@router.post("/sessions/{session_id}/points", response_model=Point, dependencies=[Authorized],
+             responses=errors(401, 404, 409, body=True),
              summary="Record an averaged sample under a known load, with its spread")
-async def add_point(session_id: str, body: PointRequest, service: ServiceDep) -> dict:
+async def add_point(session_id: str, body: PointRequest, service: ServiceDep) -> Point:
     def pad(v):
         return None if v is None else [*v, 0.0][:3]
 
-    point = await run_in_threadpool(_call, service.bench.add_point, session_id, pad(body.applied_force),
-                                    pad(body.measured_displacement), body.samples, body.max_spread_n)
-    return point.__dict__
+    return await run_in_threadpool(_call, service.bench.add_point, session_id, pad(body.applied_force),
+                                   pad(body.measured_displacement), body.samples, body.max_spread_n)
 
 
-@router.post("/sessions/{session_id}/fit", dependencies=[Authorized],
+@router.post("/sessions/{session_id}/fit", response_model=Fit, dependencies=[Authorized],
+             responses=errors(401, 404, 409),
              summary="Fit the correction (a matrix by least squares, or the gain VF) and its residuals per axis")
-def fit(session_id: str, service: ServiceDep) -> dict:
-    return _call(service.bench.fit, session_id).__dict__
+def fit(session_id: str, service: ServiceDep) -> Fit:
+    return _call(service.bench.fit, session_id)
 
 
-@router.post("/sessions/{session_id}/apply", dependencies=[Authorized], summary="Make a fitted calibration active")
-def apply(session_id: str, service: ServiceDep) -> dict:
-    return _call(service.bench.apply, session_id).as_dict()
+@router.post("/sessions/{session_id}/apply", response_model=Calibration, dependencies=[Authorized],
+             responses=errors(401, 404, 409), summary="Make a fitted calibration active")
+def apply(session_id: str, service: ServiceDep) -> Calibration:
+    return _call(service.bench.apply, session_id)
 
 
-@router.get("", summary="The active calibration (null before any)")
-def active(service: ServiceDep) -> dict:
-    cal = service.bench.active()
-    return {"active": cal.as_dict() if cal else None}
+@router.get("", response_model=Active, summary="The active calibration (null before any)")
+def active(service: ServiceDep) -> Active:
+    return Active(active=service.bench.active())
 
 
-@router.get("/history", summary="Calibrations applied, oldest first; the last is active")
-def history(service: ServiceDep) -> list[dict]:
+@router.get("/history", response_model=list[Calibration],
+            summary="Calibrations applied, oldest first; the last is active")
+def history(service: ServiceDep) -> list[Calibration]:
     return service.bench.history()
 
 
-@router.post("/rollback", dependencies=[Authorized], summary="Go back to the calibration before the active one")
-def rollback(service: ServiceDep) -> dict:
-    cal = _call(service.bench.rollback)
-    return {"active": cal.as_dict() if cal else None}
+@router.post("/rollback", response_model=Active, dependencies=[Authorized], responses=errors(401, 409),
+             summary="Go back to the calibration before the active one")
+def rollback(service: ServiceDep) -> Active:
+    return Active(active=_call(service.bench.rollback))

@@ -4,6 +4,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 
 from web.deps import ServiceDep
+from web.errors import errors
 
 router = APIRouter(prefix="/readings", tags=["readings"])
 
@@ -33,7 +34,7 @@ class ReadingOut(BaseModel):
     reason: str
 
 
-@router.get("/latest", response_model=ReadingOut, summary="The latest reading")
+@router.get("/latest", response_model=ReadingOut, responses=errors(503), summary="The latest reading")
 def latest(service: ServiceDep) -> ReadingOut:
     reading = service.pipeline.latest.reading
     if reading is None:

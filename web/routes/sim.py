@@ -1,25 +1,42 @@
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, HTTPException
+from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from daq_service.service import NotSimulated
+from simulated_hw.physics import NoBalance
 from web.deps import Authorized, ServiceDep
+from web.errors import errors
+from web.limits import StrictBody
 
 router = APIRouter(prefix="/sim", tags=["simulator"])
 
-
-class LoadRequest(BaseModel):
-    force: list[float] | None = Field(min_length=2, max_length=3,
-                                      description="N at P, B frame: the bench's weights; null for the schedule")
+MAX_LOAD_N = 100.0  # per axis: far beyond a surgical instrument's working loads (a few N)
 
 
-@router.post("/load", dependencies=[Authorized], summary="Set the load the simulated bench applies")
-async def set_load(body: LoadRequest, service: ServiceDep) -> dict:
+class LoadRequest(StrictBody):
+    force: list[Annotated[float, Field(ge=-MAX_LOAD_N, le=MAX_LOAD_N)]] | None = Field(
+        min_length=2, max_length=3, description="N at P, B frame: the bench's weights; null for the schedule")
+
+
+class LoadOut(BaseModel):
+    force: list[float] | None = Field(description="the load now hung, N at P, B frame; null: the schedule's")
+
+
+@router.post("/load", response_model=LoadOut, dependencies=[Authorized],
+             responses=errors(401, 409, body=True),
+             summary="Set the load the simulated bench applies")
+async def set_load(body: LoadRequest, service: ServiceDep) -> LoadOut:
     force = None if body.force is None else [*body.force, 0.0][:3]
     try:
         await run_in_threadpool(service.set_sim_load, force)
     except NotSimulated as exc:
         raise HTTPException(409, str(exc)) from exc
-    return {"force": force}
+    except NoBalance as exc:  # in range, but the mechanism has no rest pose under it (a cable would go slack)
+        raise RequestValidationError([{"type": "value_error", "loc": ("body", "force"), "msg": str(exc),
+                                       "input": body.force}]) from exc
+    return LoadOut(force=force)

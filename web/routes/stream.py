@@ -8,13 +8,17 @@ import json
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
+from pydantic import BaseModel, Field
 
 from web.deps import ServiceDep
 
 router = APIRouter(tags=["stream"])
 
 
-@router.get("/stream", summary="Server-Sent Events: the latest reading and health, 1-60 times a second")
+@router.get("/stream", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}},
+                             "description": "`data: {\"reading\": ..., \"health\": ...}` per event"}},
+            summary="Server-Sent Events: the latest reading and health, 1-60 times a second")
 async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, ge=1.0, le=60.0)) -> StreamingResponse:
     cables = list(service.mechanism.cable_names)
 
@@ -31,15 +35,29 @@ async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, 
     return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/mechanism", summary="The mechanism's geometry in SI (for the dashboard's sketch)")
-def mechanism(service: ServiceDep) -> dict:
+class MechanismOut(BaseModel):
+    name: str
+    model: str = Field(description="the paper's model: MM1, MM2 or MM3")
+    planar: bool
+    cables: list[str]
+    fixed: list[list[float]] = Field(description="each cable's anchor on the base B, m, B frame")
+    mobile: list[list[float]] = Field(description="each cable's anchor on the mobile part A, m, A frame")
+    point_p: list[float] = Field(description="the tip P, m, A frame")
+    preload_n: list[float] = Field(description="each cable's preload, N")
+    simulated: bool = Field(description="the driver is the simulated bench")
+    protocols: list[str] = Field(description="packaged experiment protocols for this mechanism")
+
+
+@router.get("/mechanism", response_model=MechanismOut,
+            summary="The mechanism's geometry in SI (for the dashboard's sketch)")
+def mechanism(service: ServiceDep) -> MechanismOut:
     from estimators.statics import to3
 
     m = service.mechanism
-    return {"name": m.name, "model": m.model, "planar": m.planar, "cables": list(m.cable_names),
-            "fixed": to3(m.fixed).tolist(), "mobile": to3(m.mobile).tolist(), "point_p": to3(m.point_p).tolist(),
-            "preload_n": m.preload.tolist(), "simulated": service.sim_bench is not None,
-            "protocols": [p for p, proto in _protocols_for(m.name)]}
+    return MechanismOut(name=m.name, model=m.model, planar=m.planar, cables=list(m.cable_names),
+                        fixed=to3(m.fixed).tolist(), mobile=to3(m.mobile).tolist(), point_p=to3(m.point_p).tolist(),
+                        preload_n=m.preload.tolist(), simulated=service.sim_bench is not None,
+                        protocols=[p for p, proto in _protocols_for(m.name)])
 
 
 def _protocols_for(mechanism: str):

@@ -5,15 +5,17 @@ from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from daq_service.bench_state import Conflict
-from daq_service.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, TareRefused
+from daq_service.tare import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_SPREAD_M, TareRefused
 from web.deps import Authorized, ServiceDep
+from web.errors import errors
+from web.limits import Count, StrictBody
 
 router = APIRouter(prefix="/tare", tags=["tare"])
 
 
-class TareRequest(BaseModel):
-    samples: int = Field(DEFAULT_SAMPLES, ge=10, le=100_000, description="samples to average")
-    max_spread_m: float = Field(MAX_SPREAD_M, gt=0, description="refuse when a channel's 1 sigma exceeds this")
+class TareRequest(StrictBody):
+    samples: Count = Field(DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
+    max_spread_m: float = Field(MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m")
 
 
 class TareOut(BaseModel):
@@ -31,7 +33,7 @@ def get_tare(service: ServiceDep) -> TareOut:
     return TareOut(**service.bench.describe_tare())
 
 
-@router.post("", response_model=TareOut, dependencies=[Authorized],
+@router.post("", response_model=TareOut, dependencies=[Authorized], responses=errors(401, 409, body=True),
              summary="Average N samples at the current state and make them the zero (409 while it moves)")
 async def post_tare(service: ServiceDep, body: TareRequest | None = None) -> TareOut:
     body = body or TareRequest()

@@ -1,0 +1,98 @@
+"""The REST API fuzzed by schemathesis against its own OpenAPI, on a running service (a real uvicorn
+in another process, on the simulated bench at 5 kHz), with the token and without it.
+
+Every operation gets schema-valid and schema-violating requests (schemathesis's coverage and fuzzing
+phases), and every response is checked: no server error, a documented status, a body and headers
+that match the schema, invalid input refused, valid input accepted. The examples are bounded
+(``FUZZ_EXAMPLES`` per operation, 40 unless set) and derandomized in CI.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections import Counter
+
+import httpx
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+
+from daq_service.settings import Settings
+from web.app import create_app
+
+from ..conftest import Processes, free_port, get_json, wait_until
+
+pytestmark = pytest.mark.hil
+
+TOKEN = "fuzz-token-0123456789"
+EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "40"))
+SPEC = create_app(Settings()).openapi()
+# The stream is an endless response: it has its own test below, not the fuzzer's.
+schema = schemathesis.openapi.from_dict(SPEC).exclude(path="/api/v1/stream")
+fuzz_settings = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
+statuses: Counter = Counter()
+
+
+@pytest.fixture(scope="module")
+def server():
+    procs, port = Processes(), free_port()
+    try:
+        proc = procs.start("run", "--sim", "--rate", "5000", "--no-zenoh", "--api-port", str(port), "--token", TOKEN,
+                           "--schedule", "none", "--quiet")
+        base = f"http://127.0.0.1:{port}"
+        wait_until(lambda: proc.poll() is None and (get_json(f"{base}/api/v1/health") or {}).get(
+            "operating_state") == "ENABLED", timeout=60)
+        assert httpx.get(f"{base}/openapi.json").json() == SPEC  # the fuzzer reads what the service serves
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        session = httpx.post(f"{base}/api/v1/calibration/sessions", headers=auth).json()["id"]
+        yield {"base": base, "proc": proc, "session": session, "ids": itertools.cycle([True, False])}
+    finally:
+        procs.close()
+
+
+def _with_real_ids(case, server) -> None:
+    """Every other case names the real calibration session, so points, fit and apply get past 404."""
+    if "session_id" in (case.path_parameters or {}) and next(server["ids"]):
+        case.path_parameters["session_id"] = server["session"]
+
+
+@schema.parametrize()
+@fuzz_settings
+def test_fuzz_without_token(case, server):
+    _with_real_ids(case, server)
+    response = case.call_and_validate(base_url=server["base"], timeout=30)
+    statuses["no token", case.method, response.status_code] += 1
+    if case.method == case.operation.method.upper() == "POST":  # nothing changes without the token
+        assert response.status_code in (400, 401, 413, 422), (case.path, response.status_code, response.text)
+
+
+@schema.parametrize()
+@fuzz_settings
+def test_fuzz_with_token(case, server):
+    _with_real_ids(case, server)
+    response = case.call_and_validate(base_url=server["base"], timeout=30,
+                                      headers={"Authorization": f"Bearer {TOKEN}"})
+    statuses["token", case.method, response.status_code] += 1
+
+
+def test_stream_refuses_rates_out_of_range(server):
+    for hz in ("0", "61", "nan", "fast"):
+        r = httpx.get(f"{server['base']}/api/v1/stream", params={"hz": hz}, timeout=5)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "hz"], (hz, r.text)
+
+
+def test_acquisition_went_on_through_the_fuzz(server):
+    """After every fuzzed request: the process is up, ENABLED, sampling at its rate, and no server error."""
+    assert server["proc"].poll() is None
+    first = get_json(f"{server['base']}/api/v1/health")
+    wait_until(lambda: get_json(f"{server['base']}/api/v1/health")["counters"]["samples"]
+               > first["counters"]["samples"] + 2500, timeout=10)
+    health = get_json(f"{server['base']}/api/v1/health")
+    assert health["operating_state"] == "ENABLED" and health["counters"]["bad_frames"] == 0
+    assert 4500 < health["sample_rate_hz"] < 5500
+    print("fuzzed requests by (token, method, status):", dict(sorted(statuses.items())))
+    assert sum(statuses.values()) > 200 and not any(status >= 500 for _, _, status in statuses)
+    # Both sides were exercised: requests with the token got through (2xx), and none without it did.
+    assert any(who == "token" and method == "POST" and status == 200 for who, method, status in statuses)
+    assert not any(who == "no token" and method == "POST" and status < 300 for who, method, status in statuses)

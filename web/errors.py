@@ -1,0 +1,47 @@
+"""Error responses, declared in the OpenAPI so that clients (and the fuzzer) know every status they can get."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel
+from starlette.routing import compile_path
+
+
+class Problem(BaseModel):
+    detail: str
+
+
+_MEANING = {
+    400: "a body that is not JSON",
+    401: "no valid token: send Authorization: Bearer <token>",
+    404: "no such session, run or protocol",
+    409: "refused in the current state (the reading moves, a run is under way, nothing to roll back...)",
+    413: "request body over the cap (--max-body-bytes)",
+    503: "no reading yet: the driver has delivered no sample",
+}
+
+
+def errors(*codes: int, body: bool = False) -> dict:
+    """``responses=`` for a route: each status it can answer besides 200 and 422 (with a body: 400 and 413)."""
+    return {c: {"model": Problem, "description": _MEANING[c]} for c in (*codes, *((400, 413) if body else ()))}
+
+
+def api_fallback(prefix: str) -> APIRouter:
+    """Every path under ``prefix`` that no route takes: 405 with the methods the path does have, or 404.
+    Without it the dashboard, mounted at /, would answer 404 to a known path with a wrong method."""
+    router = APIRouter()
+
+    @router.api_route(prefix + "/{rest:path}", methods=["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"],
+                      include_in_schema=False)
+    def fallback(request: Request, rest: str):
+        path = request.scope["path"]
+        methods = {m.upper() for template, ops in request.app.openapi()["paths"].items()
+                   if compile_path(template)[0].match(path) for m in ops}
+        if not methods:
+            raise HTTPException(404, f"no endpoint {path}")
+        if "GET" in methods:
+            methods.add("HEAD")
+        raise HTTPException(405, f"{request.method} is not allowed on {path}",
+                            headers={"Allow": ", ".join(sorted(methods))})
+
+    return router
