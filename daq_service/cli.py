@@ -355,10 +355,10 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         service.stop()
     print(f"{'step':>4} {'MF (N)':>8} {'CF (N)':>8} {'err %':>7} {'MD (mm)':>8} {'CD (mm)':>8} {'err (mm)':>8}")
     for r in run.rows:
-        md = "-" if r.md_mm is None else f"{np.linalg.norm(r.md_mm):.3f}"
-        de = "-" if r.displacement_error_mm is None else f"{r.displacement_error_mm:.4f}"
+        md = "-" if r.md_m is None else f"{np.linalg.norm(r.md_m) * 1e3:.3f}"
+        de = "-" if r.displacement_error_m is None else f"{r.displacement_error_m * 1e3:.4f}"
         print(f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
-              f"{np.linalg.norm(r.cd_mm):8.3f} {de:>8}")
+              f"{np.linalg.norm(r.cd_m) * 1e3:8.3f} {de:>8}")
     print(f"run folder: {folder}")
     return 0
 

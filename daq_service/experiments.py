@@ -175,9 +175,9 @@ class Row:
     cf_magnitude_n: float
     force_error_pct: float
     cf_sigma_n: list[float]
-    md_mm: list[float] | None
-    cd_mm: list[float]
-    displacement_error_mm: float | None
+    md_m: list[float] | None  # the tip's measured displacement, m
+    cd_m: list[float]  # its computed displacement, m
+    displacement_error_m: float | None
     samples: int
 
 
@@ -240,8 +240,8 @@ class ExperimentRun:
         md = self.operator.measured_displacement()
         return Row(i + 1, step.label, mf.tolist(), cf.tolist(), float(np.linalg.norm(mf)), float(np.linalg.norm(cf)),
                    float(np.linalg.norm(cf - mf) / max(np.linalg.norm(mf), 1e-12) * 100), sigma.tolist(),
-                   None if md is None else (md * 1e3).tolist(), (cd * 1e3).tolist(),
-                   None if md is None else float(np.linalg.norm(cd - md) * 1e3), len(readings))
+                   None if md is None else md.tolist(), cd.tolist(),
+                   None if md is None else float(np.linalg.norm(cd - md)), len(readings))
 
     def _write(self) -> Path:
         import pyarrow as pa
@@ -257,8 +257,8 @@ class ExperimentRun:
                 "force_error_pct": d["force_error_pct"],
                 **{f"mf_{a}_n": v for a, v in zip("xyz", d["mf_n"])}, **{f"cf_{a}_n": v for a, v in zip("xyz", d["cf_n"])},
                 **{f"cf_sigma_{a}_n": v for a, v in zip("xyz", d["cf_sigma_n"])},
-                "md_mm": None if d["md_mm"] is None else float(np.linalg.norm(d["md_mm"])),
-                "cd_mm": float(np.linalg.norm(d["cd_mm"])), "displacement_error_mm": d["displacement_error_mm"],
+                "md_m": None if d["md_m"] is None else float(np.linalg.norm(d["md_m"])),
+                "cd_m": float(np.linalg.norm(d["cd_m"])), "displacement_error_m": d["displacement_error_m"],
                 "samples": d["samples"],
             })
         table = pa.Table.from_pylist(flat)

@@ -20,7 +20,7 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
     table = pq.read_table(folder / "table.parquet").to_pydict()
     assert table["mf_n"] == [6.46, 7.48, 8.49, 9.85, 10.94]
     assert all(e < 1.0 for e in table["force_error_pct"])
-    assert all(e < 0.01 for e in table["displacement_error_mm"])
+    assert all(e < 1e-5 for e in table["displacement_error_m"])
     assert (folder / "table.csv").read_text().startswith('"step"')
     assert (folder / "plot.png").stat().st_size > 10_000
     meta = json.loads((folder / "metadata.json").read_text())

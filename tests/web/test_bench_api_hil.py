@@ -127,7 +127,7 @@ def test_an_experiment_over_rest_on_the_simulator(procs, tmp_path):
                       timeout=120, interval=0.5)
     assert done["state"] == "done", done["error"]
     assert len(done["rows"]) == 7 and all(r["force_error_pct"] < 1.0 for r in done["rows"])
-    assert all(r["displacement_error_mm"] < 0.01 for r in done["rows"])
+    assert all(r["displacement_error_m"] < 1e-5 for r in done["rows"])
 
 
 def test_tare_and_calibration_from_the_cli(procs, tmp_path):
@@ -176,7 +176,7 @@ def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
                         headers=AUTH, timeout=10)
         assert ok.status_code == 200
     done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "done" and r, timeout=60)
-    assert len(done["rows"]) == 7 and done["rows"][0]["md_mm"] == [0.0, 0.0, -1.0]
+    assert len(done["rows"]) == 7 and done["rows"][0]["md_m"] == [0.0, 0.0, -0.001]
     assert done["folder"] and all(r["force_error_pct"] > 90 for r in done["rows"])  # nothing was hung
 
 

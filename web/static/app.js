@@ -179,7 +179,7 @@ async function pollExperiment() {
   $("exp-confirm").disabled = run.waiting_for_step === null;
   $("exp-table").innerHTML = "<tr><th>step</th><th>MF N</th><th>CF N</th><th>err %</th><th>CD mm</th></tr>" +
     run.rows.map((r) => `<tr><td>${r.step}</td><td>${fmt(r.mf_magnitude_n, 2)}</td><td>${fmt(r.cf_magnitude_n, 3)}</td>` +
-      `<td>${fmt(r.force_error_pct, 3)}</td><td>${fmt(Math.hypot(...r.cd_mm), 3)}</td></tr>`).join("");
+      `<td>${fmt(r.force_error_pct, 3)}</td><td>${fmt(Math.hypot(...r.cd_m) * 1e3, 3)}</td></tr>`).join("");
   drawExperiment(run.rows);
   if (run.state === "done") {
     $("exp-csv").href = `${API}/experiments/${experiment}/table.csv`;
