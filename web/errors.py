@@ -16,13 +16,14 @@ _MEANING = {
     401: "no valid token: send Authorization: Bearer <token>",
     404: "no such session, run or protocol",
     409: "refused in the current state (the reading moves, a run is under way, nothing to roll back...)",
-    413: "request body over the cap (--max-body-bytes)",
+    413: "request body over the cap (api.max_body_bytes, 64 KiB by default)",
     503: "no reading yet: the driver has delivered no sample",
 }
 
 
 def errors(*codes: int, body: bool = False) -> dict:
-    """``responses=`` for a route: each status it can answer besides 200 and 422 (with a body: 400 and 413)."""
+    """``responses=`` for a route: each status it can answer besides 200 and 422 (with a body: 400 and 413;
+    any POST can get 413, the cap being on every request)."""
     return {c: {"model": Problem, "description": _MEANING[c]} for c in (*codes, *((400, 413) if body else ()))}
 
 

@@ -82,6 +82,18 @@ def test_stream_refuses_rates_out_of_range(server):
         assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "hz"], (hz, r.text)
 
 
+def test_every_post_declares_and_answers_413_to_an_oversized_body(server):
+    big = b'{"notes": "' + b"x" * 70_000 + b'"}'
+    for path, ops in SPEC["paths"].items():
+        if "post" in ops:
+            assert "413" in ops["post"]["responses"], path
+            url = server["base"] + path.replace("{session_id}", server["session"]).replace("{run_id}", "r").replace(
+                "{index}", "0")
+            r = httpx.post(url, content=big, headers={"Authorization": f"Bearer {TOKEN}",
+                                                      "Content-Type": "application/json"}, timeout=10)
+            assert r.status_code == 413 and "larger than" in r.json()["detail"], (path, r.status_code)
+
+
 def test_acquisition_went_on_through_the_fuzz(server):
     """After every fuzzed request: the process is up, ENABLED, sampling at its rate, and no server error."""
     assert server["proc"].poll() is None

@@ -44,7 +44,7 @@ def _call(fn, *args):
         raise HTTPException(409, str(exc)) from exc
 
 
-@router.post("/sessions", response_model=SessionId, dependencies=[Authorized], responses=errors(401),
+@router.post("/sessions", response_model=SessionId, dependencies=[Authorized], responses=errors(401, 413),
              summary="Start a calibration session")
 def new_session(service: ServiceDep) -> SessionId:
     return SessionId(id=service.bench.new_session().id)
@@ -68,14 +68,14 @@ async def add_point(session_id: str, body: PointRequest, service: ServiceDep) ->
 
 
 @router.post("/sessions/{session_id}/fit", response_model=Fit, dependencies=[Authorized],
-             responses=errors(401, 404, 409),
+             responses=errors(401, 404, 409, 413),
              summary="Fit the correction (a matrix by least squares, or the gain VF) and its residuals per axis")
 def fit(session_id: str, service: ServiceDep) -> Fit:
     return _call(service.bench.fit, session_id)
 
 
 @router.post("/sessions/{session_id}/apply", response_model=Calibration, dependencies=[Authorized],
-             responses=errors(401, 404, 409), summary="Make a fitted calibration active")
+             responses=errors(401, 404, 409, 413), summary="Make a fitted calibration active")
 def apply(session_id: str, service: ServiceDep) -> Calibration:
     return _call(service.bench.apply, session_id)
 
@@ -91,7 +91,7 @@ def history(service: ServiceDep) -> list[Calibration]:
     return service.bench.history()
 
 
-@router.post("/rollback", response_model=Active, dependencies=[Authorized], responses=errors(401, 409),
+@router.post("/rollback", response_model=Active, dependencies=[Authorized], responses=errors(401, 409, 413),
              summary="Go back to the calibration before the active one")
 def rollback(service: ServiceDep) -> Active:
     return Active(active=_call(service.bench.rollback))
