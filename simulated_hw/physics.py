@@ -58,8 +58,11 @@ class BenchPhysics:
         # MM3 turns about its revolute joint at O (A's and B's origin); the joint takes the forces.
         self.joint = mech.model == "MM3"
         self.n_coords = 1 if self.joint else 3 if mech.planar else 6
-        self._known: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=256)  # (wrench, coords) balanced
-        self.unloaded = self.balance(np.zeros(3))
+        x0 = self._solve(np.zeros(self.n_coords), np.zeros(6))  # from the file's nominal pose
+        if x0 is None:
+            raise NoBalance(f"{mech.name}: no balance even unloaded")
+        self.unloaded = self.balance_at(x0)
+        self._known = deque([(np.zeros(6), x0)], maxlen=256)  # (wrench, coords) balanced, all on one branch
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, Rotation]:
         if self.joint:
@@ -99,12 +102,9 @@ class BenchPhysics:
         solver started anywhere else can land on another; this way the bench takes the same one
         whatever was hung before."""
         target = np.concatenate([_to3(force), np.zeros(3) if moment is None else _to3(moment)])
-        if not hasattr(self, "unloaded"):
-            x = self._solve(np.zeros(self.n_coords), target)
-        else:
-            with np.errstate(over="ignore", invalid="ignore"):  # an absurd load: an infinite walk, refused
-                start, coords = min(self._known, key=lambda k: np.linalg.norm(k[0] - target))
-                x = self._walk(start, coords, target, STEP_N)
+        with np.errstate(over="ignore", invalid="ignore"):  # an absurd load: an infinite walk, refused
+            start, coords = min(self._known, key=lambda k: np.linalg.norm(k[0] - target))
+            x = self._walk(start, coords, target, STEP_N)
         if x is None:
             raise NoBalance(f"{self.mech.name}: no balance under force {target[:3]} N")
         self._known.append((target, x))
