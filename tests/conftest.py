@@ -105,6 +105,24 @@ def zenoh_session_to(endpoint: str, proc: subprocess.Popen):
     return wait_until(try_open, timeout=30)
 
 
+def read_for(driver, seconds: float) -> list:
+    """The samples an open driver delivers in ``seconds``."""
+    samples, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        if (s := driver.read(0.2)) is not None:
+            samples.append(s)
+    return samples
+
+
+def open_and_read(driver, seconds: float) -> list:
+    """Open the driver, read it for ``seconds``, and close it whatever happens."""
+    driver.open()
+    try:
+        return read_for(driver, seconds)
+    finally:
+        driver.close()
+
+
 def wait_until(predicate, timeout: float, interval: float = 0.05):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

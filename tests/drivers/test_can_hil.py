@@ -21,19 +21,11 @@ from simulated_hw.bench import SimulatedBench
 from simulated_hw.can_device import CanFrameSource, VirtualCanDevice
 from simulated_hw.schedule import make_schedule
 
-from ..conftest import wait_until
+from ..conftest import open_and_read, read_for, wait_until
 
 pytestmark = pytest.mark.hil
 MECH = load_mechanism("mm2_bench_ii")
 TARE = BenchPhysics(MECH).unloaded.spring_stretch
-
-
-def read_for(driver, seconds):
-    out, end = [], time.monotonic() + seconds
-    while time.monotonic() < end:
-        if (s := driver.read(0.2)) is not None:
-            out.append(s)
-    return out
 
 
 def check_stream(samples, at_least):
@@ -76,23 +68,12 @@ def test_slcan_adapter_over_a_pseudo_terminal(procs):
     path = line.split(": ", 1)[1]
     driver = CanDriver({"interface": "slcan", "channel": path, "bitrate": 1_000_000, "sleep_after_open": 0.05},
                        MECH.cable_names)
-    driver.open()
-    try:
-        samples = read_for(driver, 1.5)
-    finally:
-        driver.close()
-    check_stream(samples, 600)
+    check_stream(open_and_read(driver, 1.5), 600)
 
 
 def test_socketcand_gateway_over_tcp(procs):
     _, line = start_device(procs, "socketcand", "--rate", "1000")
-    driver = CanDriver(socketcand_bus(line), MECH.cable_names)
-    driver.open()
-    try:
-        samples = read_for(driver, 1.5)
-    finally:
-        driver.close()
-    check_stream(samples, 1300)
+    check_stream(open_and_read(CanDriver(socketcand_bus(line), MECH.cable_names), 1.5), 1300)
 
 
 def command(p, **cmd):

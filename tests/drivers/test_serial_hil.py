@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -11,6 +9,8 @@ from drivers.base import DeviceNotFound, Status
 from drivers.serial.driver import SerialDriver
 from estimators import load_mechanism
 from simulated_hw import BenchPhysics
+
+from ..conftest import open_and_read
 
 pytestmark = pytest.mark.hil
 
@@ -22,24 +22,11 @@ def start_device(procs, *flags):
     return line.split(": ", 1)[1].strip()
 
 
-def read_for(driver, seconds):
-    samples = []
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
-        if (s := driver.read(0.2)) is not None:
-            samples.append(s)
-    return samples
-
-
 def test_clean_link_delivers_every_frame_in_si(procs):
     mech = load_mechanism("mm2_bench_ii")
     path = start_device(procs, "--rate", "1000")
     drv = SerialDriver(path, mech.cable_names)
-    drv.open()
-    try:
-        samples = read_for(drv, 1.5)
-    finally:
-        drv.close()
+    samples = open_and_read(drv, 1.5)
     assert len(samples) > 1000
     seqs = np.array([s.seq for s in samples])
     assert np.all(np.diff(seqs) == 1) and drv.counters.gaps == 0 and drv.counters.bad_frames == 0
@@ -53,11 +40,7 @@ def test_corrupted_and_dropped_frames_are_counted_and_the_driver_goes_on(procs):
     mech = load_mechanism("mm2_bench_ii")
     path = start_device(procs, "--rate", "1000", "--corrupt-rate", "0.05", "--drop-rate", "0.05")
     drv = SerialDriver(path, mech.cable_names)
-    drv.open()
-    try:
-        samples = read_for(drv, 2.0)
-    finally:
-        drv.close()
+    samples = open_and_read(drv, 2.0)
     c = drv.counters
     assert len(samples) > 1200
     assert 20 < c.bad_frames < 250, c
