@@ -128,11 +128,12 @@ class Pipeline:
         entry: tuple[list, int, threading.Event] = ([], n, threading.Event())
         self._collectors = [*self._collectors, entry]
         try:
-            got = -1
-            while not entry[2].wait(stall_s):
-                if len(entry[0]) == got:
+            got, since = 0, time.monotonic()
+            while not entry[2].wait(min(stall_s, 0.1)):
+                if len(entry[0]) != got:
+                    got, since = len(entry[0]), time.monotonic()
+                elif time.monotonic() - since >= stall_s:
                     raise TimeoutError(f"only {got} of {n} samples, and none for {stall_s:.1f} s")
-                got = len(entry[0])
             return entry[0]
         finally:
             self._collectors = [c for c in self._collectors if c is not entry]

@@ -123,8 +123,10 @@ def test_an_average_may_outlast_the_stall_timeout_and_fails_only_on_a_stall():
     stalled = Pipeline(ScriptedDriver(mech.cable_names, samples), est)
     stalled.start()
     try:
+        t0 = time.monotonic()
         with pytest.raises(TimeoutError, match=r"of 10 samples, and none for 0.3 s"):
             stalled.collect(10, stall_s=0.3)
+        assert 0.3 <= time.monotonic() - t0 < 1.0  # the stall timeout, not a multiple of it
     finally:
         stalled.stop()
 
