@@ -1,4 +1,12 @@
-"""The acquisition loop: driver -> tare offsets -> estimator -> sinks, on one thread of its own."""
+"""The acquisition loop: driver -> tare offsets -> estimator -> sinks, on one thread of its own.
+
+The loop is supervised: whatever a sample's path raises (a driver, a tare of the wrong shape, the
+estimator, a calibration, a sink's queue) becomes ``FAULT`` with the stage and the error as its
+reason, is logged once with its traceback (then counted), and the loop goes on with the next
+sample; a driver error reopens the driver. It returns to ``ENABLED`` when a sample goes through.
+The latest reading is never served alone: ``snapshot`` pairs it with the state and its age, and
+is stale (so not valid) when the state is not ``ENABLED`` or no sample came for ``STALL_S``.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +19,7 @@ from dataclasses import dataclass, field
 
 from daq_service.reading import Reading
 from daq_service.sinks.base import LatestValue, SinkRunner
-from drivers.base import Driver, DriverError, Sample, Status
+from drivers.base import Driver, DriverError, EndOfStream, Sample, Status
 from estimators.estimator import Estimator
 
 log = logging.getLogger(__name__)
@@ -34,6 +42,36 @@ class Counters:
     samples: int = 0
     invalid_estimates: int = 0
     unusable_samples: int = 0  # saturated or faulty channels reported by the device
+    loop_errors: int = 0  # exceptions in a sample's path, each a FAULT (the loop goes on)
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """The latest reading as every consumer must see it: with the state and how old it is."""
+
+    reading: Reading | None
+    state: OperatingState
+    fault: str
+    age_s: float  # since the latest reading was received (host monotonic clock)
+    stale: bool
+
+    @property
+    def valid(self) -> bool:
+        return self.reading is not None and self.reading.valid and not self.stale
+
+    @property
+    def reason(self) -> str:
+        if self.reading is None:
+            return "no reading yet"
+        if self.stale:
+            why = self.fault or f"no sample for {self.age_s:.2f} s"
+            return f"stale: {self.state.value}, {why}"
+        return self.reading.reason
+
+    def freshness(self) -> dict:
+        """What every "latest" answer carries beside the reading's own fields."""
+        return {"valid": self.valid, "reason": self.reason, "stale": self.stale, "age_s": self.age_s,
+                "operating_state": self.state.value}
 
 
 @dataclass
@@ -77,6 +115,15 @@ class Pipeline:
         self._collectors: list[tuple[list, int, threading.Event]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._stage = "driver"
+        self._logged: set[tuple[str, type]] = set()
+
+    def snapshot(self, now: float | None = None) -> Snapshot:
+        reading, state, fault = self.latest.reading, self.state, self.fault
+        now = time.monotonic() if now is None else now
+        age = now - reading.sample.t_mono if reading is not None else float("inf")
+        stale = state is not OperatingState.ENABLED or age > STALL_S
+        return Snapshot(reading, state, fault, age, stale)
 
     def start(self) -> None:
         self.driver.open()
@@ -94,20 +141,30 @@ class Pipeline:
         self.state = OperatingState.DISABLED
 
     def process(self, sample: Sample) -> Reading:
-        """One sample through the estimator to every sink."""
+        """One sample through the estimator to every sink. ``_stage`` names the step under way,
+        for the fault's reason when one raises."""
+        self._stage = "tare"
         if sample.status & Status.GAP_BEFORE:
             self.estimator.reset()
-        estimate = self.estimator.update(sample.values - self.offsets)
+        elongation = sample.values - self.offsets
+        if elongation.shape != sample.values.shape:
+            raise ValueError(f"the tare has {self.offsets.shape} offsets for {sample.values.shape} channels")
+        self._stage = "estimator"
+        estimate = self.estimator.update(elongation)
         valid, reason = estimate.valid, estimate.reason
         if sample.status.unusable:
             self.counters.unusable_samples += 1
             valid, reason = False, f"device status {sample.status!r}"
         elif not valid:
             self.counters.invalid_estimates += 1
+        self._stage = "calibration"
         force, displacement = estimate.force, estimate.displacement
         if (fit := self.correction) is not None:
             force, displacement = fit.correct_force(force), fit.correct_displacement(displacement)
-        exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None else ()
+        self._stage = "limits"
+        # Limits judge valid readings only: a garbage wrench crossing a threshold is no event.
+        exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None and valid else ()
+        self._stage = "sinks"
         reading = Reading(sample, estimate, valid, reason, force, displacement, exceeded)
         self.counters.samples += 1
         for collector in self._collectors:
@@ -140,25 +197,52 @@ class Pipeline:
 
     def _run(self) -> None:
         last = time.monotonic()
+        bad_before = self.driver.counters.bad_frames
         while not self._stop.is_set():
+            self._stage = "driver"
             try:
                 sample = self.driver.read(timeout=0.1)
+            except EndOfStream as exc:
+                self.state, self.fault = OperatingState.DISABLED, str(exc)
+                self._stop.wait()
+                return
             except DriverError as exc:
                 self._fault(str(exc))
                 self._reconnect()
                 continue
+            except Exception as exc:
+                self._failed(exc)
+                self._reconnect()
+                continue
             now = time.monotonic()
             if sample is None:
-                if getattr(self.driver, "finished", False):
-                    self.state, self.fault = OperatingState.DISABLED, "replay finished: the log has no more samples"
-                elif now - last > STALL_S:
-                    self._fault(f"no sample for {now - last:.1f} s")
+                if now - last > STALL_S:
+                    bad = self.driver.counters.bad_frames - bad_before
+                    why = f"no sample for {now - last:.1f} s"
+                    if bad:
+                        why += (f", and {bad} bad frames (CRC or framing) in that time: is this the bench's"
+                                " device, at the right baud rate?")
+                    self._fault(why)
                 continue
-            last = now
+            last, bad_before = now, self.driver.counters.bad_frames
+            try:
+                self.process(sample)
+            except Exception as exc:
+                self._failed(exc)
+                continue
             if self.state is OperatingState.FAULT:
                 log.warning("samples again: ENABLED")
                 self.state, self.fault = OperatingState.ENABLED, ""
-            self.process(sample)
+
+    def _failed(self, exc: Exception) -> None:
+        """An exception in a sample's path: FAULT with its stage, the traceback logged once per kind."""
+        self.counters.loop_errors += 1
+        kind = (self._stage, type(exc))
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.error("the %s stage failed on a sample (logged once; counted in loop_errors)", self._stage,
+                      exc_info=exc)
+        self._fault(f"{self._stage} failed: {type(exc).__name__}: {exc}")
 
     def _fault(self, why: str) -> None:
         if self.state is not OperatingState.FAULT:

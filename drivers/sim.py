@@ -4,20 +4,19 @@ from __future__ import annotations
 
 import time
 
-from drivers.base import DriverCounters, Sample, Status
+from drivers.base import DriverBase, Sample, Status
 from estimators.mechanism import Mechanism
 from simulated_hw.bench import SimulatedBench
 from simulated_hw.schedule import make_schedule
 
 
-class SimDriver:
+class SimDriver(DriverBase):
     def __init__(self, mechanism: Mechanism, rate_hz: float = 1000.0, schedule: str = "bench_ii",
                  noise_m: float = 1e-6, seed: int | None = 0, damping_n_s_per_m: float | None = None,
                  ramp_s: float = 0.0, stiffness_scale: float = 1.0) -> None:
+        super().__init__(mechanism.cable_names)
         self.bench = SimulatedBench(mechanism, make_schedule(schedule, mechanism.planar, ramp_s), rate_hz, noise_m,
                                     seed=seed, damping_n_s_per_m=damping_n_s_per_m, stiffness_scale=stiffness_scale)
-        self.channel_names = mechanism.cable_names
-        self.counters = DriverCounters()
         self._t0: float | None = None
 
     def open(self) -> None:
@@ -26,7 +25,7 @@ class SimDriver:
     def close(self) -> None:
         self._t0 = None
 
-    def read(self, timeout: float) -> Sample | None:
+    def _read_once(self, timeout: float) -> Sample | None:
         due = self._t0 + self.bench.seq / self.bench.rate_hz
         wait = due - time.monotonic()
         if wait > timeout:

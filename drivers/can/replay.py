@@ -8,7 +8,7 @@ from pathlib import Path
 
 import can
 
-from drivers.base import DeviceNotFound, DriverCounters, Sample
+from drivers.base import DeviceNotFound, DriverCounters, EndOfStream, Sample
 from drivers.can.channels import ChannelConfig
 from drivers.can.driver import CanDriver
 
@@ -40,7 +40,6 @@ class ReplayDriver:
         self.counters: DriverCounters = self._decoder.counters
         self._samples: Iterator[Sample] | None = None
         self._t0 = self._log_t0 = 0.0
-        self.finished = False
 
     def open(self) -> None:
         self._samples = log_samples(self.path, self.channel_names, decoder=self._decoder)
@@ -50,13 +49,9 @@ class ReplayDriver:
         self._samples = None
 
     def read(self, timeout: float) -> Sample | None:
-        if self.finished:
-            time.sleep(timeout)
-            return None
         sample = next(self._samples, None)
         if sample is None:
-            self.finished = True
-            return None
+            raise EndOfStream(f"replay finished: {self.path} has no more samples")
         if self._log_t0 is None:
             self._log_t0 = sample.t_mono
         wait = self._t0 + (sample.t_mono - self._log_t0) - time.monotonic()

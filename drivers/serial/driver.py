@@ -9,23 +9,23 @@ from collections.abc import Sequence
 import numpy as np
 import serial
 
-from drivers.base import WIRE_STATUS_MASK, ChannelScale, DeviceNotFound, DriverCounters, DriverError, Sample, Status
+from drivers.base import WIRE_STATUS_MASK, ChannelScale, DeviceNotFound, DriverBase, DriverError, Sample, Status
 from drivers.serial.codec import SEQ_MODULO, Frame, StreamDecoder
 
 
-class SerialDriver:
+class SerialDriver(DriverBase):
+    seq_modulo = SEQ_MODULO  # the frame's device time is u64 us: it does not wrap
+
     def __init__(self, port: str, channel_names: Sequence[str], scales: Sequence[ChannelScale] | None = None,
                  baudrate: int = 921600) -> None:
+        super().__init__(channel_names)
         self.port, self.baudrate = port, baudrate
-        self.channel_names = tuple(channel_names)
         scales = list(scales) if scales else [ChannelScale()] * len(self.channel_names)
         self._scale = np.array([s.scale for s in scales])
         self._offset = np.array([s.offset for s in scales])
-        self.counters = DriverCounters()
         self._serial: serial.SerialBase | None = None
         self._decoder = StreamDecoder()
         self._pending: deque[tuple[Frame, float, float]] = deque()
-        self._last_seq: int | None = None
 
     def open(self) -> None:
         try:
@@ -38,27 +38,24 @@ class SerialDriver:
             self._serial.close()
             self._serial = None
 
-    def read(self, timeout: float) -> Sample | None:
-        deadline = time.monotonic() + timeout
-        while True:
-            while self._pending:
-                sample = self._to_sample(*self._pending.popleft())
-                if sample is not None:
-                    return sample
-            if self._serial is None:
-                raise DriverError(f"serial device {self.port!r} is not open")
-            try:
-                data = self._serial.read(max(1, self._serial.in_waiting))
-            except (serial.SerialException, OSError) as exc:
-                raise DeviceNotFound(f"serial device {self.port!r} went away: {exc}") from exc
-            if data:
-                t_mono, t_wall = time.monotonic(), time.time()
-                before = self._decoder.bad_frames
-                for frame in self._decoder.feed(data):
-                    self._pending.append((frame, t_mono, t_wall))
-                self.counters.bad_frames += self._decoder.bad_frames - before
-            elif time.monotonic() >= deadline:
-                return None
+    def _read_once(self, timeout: float) -> Sample | None:
+        """A decoded sample, or None after one read of the port (at most its 20 ms timeout)."""
+        while self._pending:
+            if (sample := self._to_sample(*self._pending.popleft())) is not None:
+                return sample
+        if self._serial is None:
+            raise DriverError(f"serial device {self.port!r} is not open")
+        try:
+            data = self._serial.read(max(1, self._serial.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceNotFound(f"serial device {self.port!r} went away: {exc}") from exc
+        if data:
+            t_mono, t_wall = time.monotonic(), time.time()
+            before = self._decoder.bad_frames
+            for frame in self._decoder.feed(data):
+                self._pending.append((frame, t_mono, t_wall))
+            self.counters.bad_frames += self._decoder.bad_frames - before
+        return None
 
     def _to_sample(self, frame: Frame, t_mono: float, t_wall: float) -> Sample | None:
         status = Status(frame.status & WIRE_STATUS_MASK)
@@ -66,11 +63,5 @@ class SerialDriver:
             self.counters.bad_frames += 1
             return None
         self.counters.frames += 1
-        if self._last_seq is not None:
-            missing = (frame.seq - self._last_seq - 1) % SEQ_MODULO
-            if missing:
-                self.counters.gaps += missing
-                status |= Status.GAP_BEFORE
-        self._last_seq = frame.seq
         values = frame.counts * self._scale + self._offset
         return Sample(frame.seq, t_mono, t_wall, frame.t_device_us * 1e-6, values, status)
