@@ -117,6 +117,7 @@ class Pipeline:
         self._thread: threading.Thread | None = None
         self._stage = "driver"
         self._logged: set[tuple[str, type]] = set()
+        self._offsets_seen = self.offsets
 
     def snapshot(self, now: float | None = None) -> Snapshot:
         reading, state, fault = self.latest.reading, self.state, self.fault
@@ -146,7 +147,11 @@ class Pipeline:
         self._stage = "tare"
         if sample.status & Status.GAP_BEFORE:
             self.estimator.reset()
-        elongation = sample.values - self.offsets
+        offsets = self.offsets
+        if offsets is not self._offsets_seen:  # a new tare: the residuals before it say nothing of after
+            self.estimator.consistency.reset()
+            self._offsets_seen = offsets
+        elongation = sample.values - offsets
         if elongation.shape != sample.values.shape:
             raise ValueError(f"the tare has {self.offsets.shape} offsets for {sample.values.shape} channels")
         self._stage = "estimator"
@@ -268,6 +273,12 @@ class Pipeline:
             "operating_state": self.state.value,
             "fault": self.fault,
             "sample_rate_hz": self.rate.rate(time.monotonic()),
+            "validity": {
+                "redundancy": self.estimator.redundancy,
+                "note": self.estimator.redundancy_note,
+                "false_alarm_rate": self.estimator.validity.alpha,
+                "sensor_noise_m": self.estimator.noise_m.tolist(),
+            },
             "counters": {
                 **vars(self.counters),
                 **self.driver.counters.as_dict(),

@@ -22,6 +22,7 @@ from drivers.base import ChannelScale, Driver
 from drivers.registry import create_driver
 from estimators.estimator import Estimator
 from estimators.mechanism import Mechanism, load_mechanism
+from estimators.validity import ValidityConfig
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +42,29 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
         raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
     scales = [ChannelScale(d.scale_m_per_count)] * mech.n_cables
     return create_driver("serial", port=d.port, channel_names=mech.cable_names, scales=scales, baudrate=d.baudrate)
+
+
+def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.ndarray]:
+    """Each channel's declared noise and resolution (m): the noise from settings, the resolution
+    from the driver's scale (one count)."""
+    d, n = settings.driver, mech.n_cables
+    noise = np.asarray(d.sensor_noise_m, float)
+    if noise.ndim and noise.shape != (n,):
+        raise ValueError(f"driver.sensor_noise_m has {noise.size} values for {n} cables: give one, or one per cable")
+    if not np.all(np.isfinite(noise) & (noise >= 0)):
+        raise ValueError("driver.sensor_noise_m must be finite and not negative (m, 1 sigma)")
+    if d.type == "serial":
+        resolution = np.full(n, d.scale_m_per_count)
+    elif d.type in ("can", "replay"):
+        from drivers.can.channels import default_channels
+
+        by_cable = {c.cable: c for c in settings.channel or default_channels(mech.cable_names)}
+        resolution = np.array([by_cable[c].m_per_count if c in by_cable else 1e-7 for c in mech.cable_names])
+    else:
+        from drivers.base import ChannelScale
+
+        resolution = np.full(n, ChannelScale().scale)  # the simulated bench's sensors
+    return np.broadcast_to(noise, (n,)).copy(), resolution
 
 
 def simulated_can_device(settings: Settings, mech: Mechanism, driver):
@@ -73,7 +97,10 @@ class Service:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.mechanism = load_mechanism(settings.mechanism)
-        self.estimator = Estimator(self.mechanism, settings.model)
+        noise, resolution = declared_noise(settings, self.mechanism)
+        v = settings.validity
+        self.estimator = Estimator(self.mechanism, settings.model, noise, resolution,
+                                   ValidityConfig(v.alpha, tuple(v.windows), v.max_condition))
         self.session: zenoh.Session | None = None
         self.zenoh_config_file = None
         self.status: StatusLine | None = None
@@ -87,9 +114,10 @@ class Service:
             z = settings.zenoh
             self.zenoh_config_file = z.config_file or _env_config()
             self.session = zenoh.open(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
-            lowpass = LowPass(z.lowpass_hz, settings.rate_hz) if z.lowpass_hz else None
+            # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
+            lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
             self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
-                                              z.encoding, lowpass, self._state)))
+                                              z.encoding, lowpass, self._state, snapshot=self.pipeline.snapshot)))
         self.bench = BenchState(settings.data_dir, self.pipeline)
         self.rerun_sink = None
         if settings.rerun:
@@ -112,7 +140,7 @@ class Service:
         rec, where = open_recording(target)
         bench = self.sim_bench
         applied = (lambda: bench.load_at(bench.seq / bench.rate_hz)) if bench is not None else None
-        self.rerun_sink = RerunSink(rec, self.mechanism, self.settings.rate_hz, applied)
+        self.rerun_sink = RerunSink(rec, self.mechanism, applied)  # decimated on device time, at any rate
         self.pipeline.sinks.append(SinkRunner(self.rerun_sink, capacity=20_000))
         print(f"rerun: {where}", file=sys.stderr)
 

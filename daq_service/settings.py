@@ -36,6 +36,15 @@ class DriverSettings(_Section):
                                 description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)")
     simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
     stuck_after: int = Field(200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off")
+    sensor_noise_m: float | list[float] = Field(
+        1e-6, description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
+                          "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity")
+
+
+class ValiditySettings(_Section):
+    alpha: float = Field(1e-3, gt=0, lt=0.1, description="false-alarm rate of each consistency test on a clean bench")
+    windows: list[int] = Field([8, 256], min_length=1, description="sliding windows of the noise-level test, samples")
+    max_condition: float = Field(1e3, gt=1, description="Q's condition number above which a reading is invalid")
 
 
 class ApiSettings(_Section):
@@ -77,6 +86,7 @@ class Settings(BaseSettings):
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
     limits: LimitSettings = LimitSettings()
+    validity: ValiditySettings = ValiditySettings()
     rerun: str | None = Field(None, description="save:FILE, spawn, connect:URL or serve")
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 

@@ -11,6 +11,10 @@ torque stays eq. 5's. With the paper's model, a mechanism's amplification values
 CF = VF x F and CD = VD x displacement (Fig. 15). MM3 is read from the moment balance about its
 joint (``mm3``).
 Every estimate carries a 1-sigma per axis from the sensors' noise (``kernels.wrench_sigma``).
+The same declared noise (per channel: noise and resolution) calibrates validity (``validity``):
+an estimate is valid only when forward kinematics converged with every cable taut, the cable
+lengths agree within that noise (per sample and over sliding windows), Q is well conditioned, and
+the model's last step (MM1's closed form, MM3's lever) is well conditioned.
 The arithmetic is in ``kernels``; this module holds the state and the shapes.
 """
 
@@ -26,6 +30,7 @@ from estimators.mechanism import Mechanism
 from estimators.mm1 import MM1ClosedForm
 from estimators.mm3 import mm3_from_moment
 from estimators.statics import Model, solve_unloaded_balance
+from estimators.validity import ConsistencyTest, ValidityConfig, redundancy_note
 
 WrenchModel = Literal["exact", "paper"]
 WRENCH_MODELS: tuple[str, ...] = ("exact", "paper")
@@ -49,6 +54,7 @@ class Estimate:
     sigma_force: np.ndarray | None = None
     sigma_torque: np.ndarray | None = None
     lengths: np.ndarray | None = None  # cable lengths, anchor to exit, m
+    chi2: float = float("nan")  # of the cable-length residual against the declared noise
 
 
 @dataclass
@@ -68,6 +74,8 @@ class BatchEstimate:
     sigma_force: np.ndarray
     sigma_torque: np.ndarray
     consistent: np.ndarray
+    chi2: np.ndarray
+    reason: list[str]
 
     @property
     def valid(self) -> np.ndarray:
@@ -77,8 +85,8 @@ class BatchEstimate:
 class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
-    def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float = 1e-6,
-                 resolution_m: float = 1e-7, residual_sigmas: float = 20.0) -> None:
+    def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float | np.ndarray = 1e-6,
+                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = ValidityConfig()) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
@@ -87,13 +95,19 @@ class Estimator:
         self.Q0, self.l0 = self.m.cables(self.p0, self.S0)
         self.T0 = self.m.tensions(self.l0)
         self.tip0 = self.m.tip(self.p0, self.S0)
-        self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0])
+        size = float(np.sqrt(np.mean(np.sum(self.m.mobile**2, axis=1)))) or 1.0
+        self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0, [size, 0.0, 0.0]])
+        if mech.n_cables > K.MAX_CABLES:
+            raise ValueError(f"{mech.name}: {mech.n_cables} cables, the estimator handles at most {K.MAX_CABLES}")
         # Quantisation adds the variance of a uniform error over one count.
-        noise = np.full(mech.n_cables, np.sqrt(sensor_noise_m**2 + resolution_m**2 / 12.0))
-        # With more cables than degrees of freedom the lengths over-determine the pose: a residual
-        # far beyond the sensors' noise means a sensor disagrees with the others (a burst, a fault).
-        self.max_residual_m = residual_sigmas * float(noise[0]) if mech.n_cables > mech.dof else np.inf
-        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, noise])
+        sensor = np.broadcast_to(np.asarray(sensor_noise_m, float), (mech.n_cables,))
+        resolution = np.broadcast_to(np.asarray(resolution_m, float), (mech.n_cables,))
+        self.noise_m = np.sqrt(sensor**2 + resolution**2 / 12.0)
+        self.validity = validity
+        self.redundancy = mech.n_cables - mech.dof
+        self.redundancy_note = redundancy_note(self.redundancy)
+        self.consistency = ConsistencyTest(self.redundancy, mech.cable_names, validity)
+        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m])
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
         self._names = np.array(mech.cable_names)
@@ -101,6 +115,7 @@ class Estimator:
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
+        self.consistency.reset()
 
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""
@@ -112,30 +127,39 @@ class Estimator:
         row = self._row
         valid = K.estimate_one(*self._args, elongation, self._p, self._S, row)
         tensions = self.T0 + self.mech.k_spring * elongation
-        reason = ""
-        if valid and row[K.RESIDUAL] > self.max_residual_m:
-            valid = False
-            self.reset()
-            reason = (f"cable lengths disagree: residual {row[K.RESIDUAL] * 1e6:.1f} um, more than "
-                      f"{self.max_residual_m * 1e6:.1f} um of sensor noise allows")
-        elif not valid:
+        n = self.mech.n_cables
+        reason = self.consistency.check(row[K.CHI2], row[K.W_TEST][:n])
+        out, model_ok, model_reason = self._finish(row[None, :], elongation[None, :])
+        if not valid:
             if row[K.SLACK]:
                 reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
             else:
                 reason = f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
-        out = self._finish(row[None, :], elongation[None, :])
+        elif reason:
+            valid = False
+            self.reset()
+        elif not row[K.COND] <= self.validity.max_condition:
+            valid, reason = False, self._condition_reason(row[K.COND])
+        elif not model_ok[0]:
+            valid, reason = False, model_reason
         return Estimate(
             force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
             elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
             valid=bool(valid), reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
-            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq,
+            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq, chi2=float(row[K.CHI2]),
         )
 
-    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> np.ndarray:
+    def _condition_reason(self, cond: float) -> str:
+        return (f"structure matrix ill-conditioned at this pose: cond(Q) {cond:.3g} above "
+                f"{self.validity.max_condition:g}, the wrench would amplify the sensors' noise beyond use")
+
+    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
         """The model-specific last step on kernel rows (a copy): MM1's closed form, MM3's moment
-        balance, VF and VD."""
+        balance, VF and VD; with the rows where that step is well conditioned, and why not."""
         out = rows.copy()
+        ok = np.ones(len(out), dtype=bool)
+        reason = ""
         if self._closed_form is not None:
             out[:, K.FORCE] = self._closed_form.force(elongation)
         if self.mech.model == "MM3":
@@ -148,19 +172,33 @@ class Estimator:
                 out[:, K.SIGMA_TORQUE] *= self.mech.vf
             if self.mech.vd is not None:
                 out[:, K.DISPLACEMENT] *= self.mech.vd
-        return out
+        return out, ok, reason
 
     def estimate_batch(self, elongation: np.ndarray, chunk: int = 4096) -> BatchEstimate:
         """Rows of elongations (N, n) in m relative to the tare, in parallel chunks of rows."""
         elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
         out = np.empty((len(elongation), K.ROW))
         K.estimate_rows(*self._args, elongation, chunk, out)
-        out = self._finish(out, elongation)
+        out, model_ok, model_reason = self._finish(out, elongation)
+        n = self.mech.n_cables
+        reasons = ConsistencyTest(self.redundancy, self.mech.cable_names, self.validity).check_rows(
+            out[:, K.CHI2], out[:, K.W_TEST][:, :n])
+        converged, slack = out[:, K.CONVERGED] > 0, out[:, K.SLACK] > 0
+        tensions = self.T0 + self.mech.k_spring * elongation
+        for i in np.flatnonzero(~converged | slack | ~(out[:, K.COND] <= self.validity.max_condition) | ~model_ok):
+            if slack[i]:
+                reasons[i] = "slack cable: " + ", ".join(self._names[tensions[i] <= 0.0])
+            elif not converged[i]:
+                reasons[i] = f"forward kinematics did not converge in {int(out[i, K.ITERATIONS])} iterations"
+            elif not reasons[i]:
+                bad_condition = not out[i, K.COND] <= self.validity.max_condition
+                reasons[i] = self._condition_reason(out[i, K.COND]) if bad_condition else model_reason
+        consistent = np.array([not r for r in reasons], dtype=bool) if len(reasons) else np.zeros(0, bool)
         return BatchEstimate(
             force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
             displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
             tensions=self.T0 + self.mech.k_spring * elongation, residual_m=out[:, K.RESIDUAL],
             iterations=out[:, K.ITERATIONS].astype(np.int64), converged=out[:, K.CONVERGED] > 0,
-            slack=out[:, K.SLACK] > 0, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
-            consistent=out[:, K.RESIDUAL] <= self.max_residual_m,
+            slack=slack, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
+            consistent=consistent, chi2=out[:, K.CHI2], reason=reasons,
         )

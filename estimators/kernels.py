@@ -7,8 +7,17 @@ are [force x y z, moment x y z]; a planar Q is the same matrix's rows 0, 1 and 5
 Forward kinematics (eq. 1) is Gauss-Newton on the cable lengths. With the twist (dp, omega) in B's
 frame, dl_i = -r_i . dp - ((S p_Ai) x r_i) . omega, so the Jacobian of the lengths is exactly -Q^T:
 the structure matrix of eq. 2 serves both the statics and the kinematics. The step solves
-(Q Q^T) step = Q (l - l_measured), the least-squares step when there are more cables than degrees
-of freedom; the remaining length residual is reported.
+(Q W Q^T) step = Q W (l - l_measured), the weighted least-squares step when there are more cables
+than degrees of freedom, W the inverse variance of each cable's measured length (its spring
+sensor's noise times k_spring / k_eq).
+
+What is left over is a test of the sensors (``consistency``): with r_i the length residuals and
+sigma_i their noise, chi2 = sum (r_i / sigma_i)^2 follows a chi-square distribution with
+n - dof degrees of freedom when the sensors are as noisy as declared and no more; and Baarda's
+normalised residual w_i = r_i / (sigma_i sqrt(1 - H_ii)), H the weighted hat matrix, is a
+standard normal per channel under the same hypothesis: the channel with the largest |w_i| is the
+one that best explains a failed test (data snooping). Q's condition number, its moment rows
+scaled by the mechanism's size, is reported with them.
 """
 
 from __future__ import annotations
@@ -22,7 +31,10 @@ from numba import njit, prange
 FORCE, TORQUE, POSITION, DISPLACEMENT, QUAT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 16)
 RESIDUAL, ITERATIONS, CONVERGED, SLACK = 16, 17, 18, 19
 SIGMA_FORCE, SIGMA_TORQUE, SIGMA_U = slice(20, 23), slice(23, 26), slice(26, 32)
-ROW = 32
+CHI2, COND = 32, 33
+MAX_CABLES = 16
+W_TEST = slice(34, 34 + MAX_CABLES)  # per cable; 0 where a cable has no redundancy to be tested by
+ROW = 34 + MAX_CABLES
 
 MAX_ITERATIONS = 30
 # Gauss-Newton converges quadratically on consistent lengths and, with sensor noise, linearly at a
@@ -127,8 +139,8 @@ def solve_spd(A, b, x):
 
 
 @njit(cache=True)
-def solve_pose(fixed, mobile, target, p, S, dofs, Q, length):
-    """Gauss-Newton from (p, S), updated in place; returns (iterations, converged).
+def solve_pose(fixed, mobile, target, weight, p, S, dofs, Q, length):
+    """Weighted Gauss-Newton from (p, S), updated in place; returns (iterations, converged).
 
     Q and length are left evaluated at the final pose."""
     nd = dofs.shape[0]
@@ -141,11 +153,11 @@ def solve_pose(fixed, mobile, target, p, S, dofs, Q, length):
         for a in range(nd):
             g[a] = 0.0
             for i in range(length.shape[0]):
-                g[a] += Q[dofs[a], i] * (length[i] - target[i])
+                g[a] += Q[dofs[a], i] * weight[i] * (length[i] - target[i])
             for b in range(nd):
                 s = 0.0
                 for i in range(length.shape[0]):
-                    s += Q[dofs[a], i] * Q[dofs[b], i]
+                    s += Q[dofs[a], i] * weight[i] * Q[dofs[b], i]
                 A[a, b] = s
         if not solve_spd(A, g, step) or not np.all(np.isfinite(step)):
             return it, False
@@ -279,24 +291,33 @@ def wrench_sigma(J, sigma, arm_p, out):
 
 
 @njit(cache=True)
-def noise_jacobian(Q, G, dofs, k_spring, k_eq):
-    """dU/d elongation for the exact model: U = -Q T - U_G with T = T_0 + k_s d and the pose moving
-    by dx = -(Q_d Q_d^T)^-1 Q_d dl, dl = k_s d / k_eq, so J = [-Q + G (Q_d Q_d^T)^-1 Q_d / k_eq] k_s."""
+def normal_matrix(Q, weight, dofs):
+    """Q_d W Q_d^T, the normal matrix of the weighted least squares, (nd, nd)."""
     nd, n = dofs.shape[0], Q.shape[1]
     A = np.empty((nd, nd))
     for x in range(nd):
         for y in range(nd):
             v = 0.0
             for i in range(n):
-                v += Q[dofs[x], i] * Q[dofs[y], i]
+                v += Q[dofs[x], i] * weight[i] * Q[dofs[y], i]
             A[x, y] = v
+    return A
+
+
+@njit(cache=True)
+def noise_jacobian(Q, G, dofs, k_spring, k_eq, weight):
+    """dU/d elongation for the exact model: U = -Q T - U_G with T = T_0 + k_s d and the pose moving
+    by dx = -(Q_d W Q_d^T)^-1 Q_d W dl, dl = k_s d / k_eq, so
+    J = [-Q + G (Q_d W Q_d^T)^-1 Q_d W / k_eq] k_s."""
+    nd, n = dofs.shape[0], Q.shape[1]
+    A = normal_matrix(Q, weight, dofs)
     X = np.empty((nd, n))
     col = np.empty(nd)
     rhs = np.empty(nd)
     cholesky_in_place(A)  # non-singular: forward kinematics has just solved with it
     for i in range(n):
         for x in range(nd):
-            rhs[x] = Q[dofs[x], i] / k_eq[i]
+            rhs[x] = Q[dofs[x], i] * weight[i] / k_eq[i]
         cholesky_solve(A, rhs, col)
         X[:, i] = col
     J = np.empty((6, n))
@@ -310,25 +331,59 @@ def noise_jacobian(Q, G, dofs, k_spring, k_eq):
 
 
 @njit(cache=True)
+def consistency(Q, dofs, residual, sigma_l, weight, size, out):
+    """chi2 of the length residuals, Baarda's w per cable, and Q's scaled condition number."""
+    nd, n = dofs.shape[0], Q.shape[1]
+    chi2 = 0.0
+    for i in range(n):
+        chi2 += (residual[i] / sigma_l[i]) ** 2
+    out[CHI2] = chi2
+    A = normal_matrix(Q, weight, dofs)
+    out[W_TEST] = 0.0
+    if cholesky_in_place(A):
+        col = np.empty(nd)
+        q = np.empty(nd)
+        for i in range(n):
+            for x in range(nd):
+                q[x] = Q[dofs[x], i]
+            cholesky_solve(A, q, col)
+            h = 0.0
+            for x in range(nd):
+                h += q[x] * col[x]
+            free = 1.0 - weight[i] * h
+            if free > 1e-9:  # a cable the others can check
+                out[W_TEST][i] = residual[i] / (sigma_l[i] * math.sqrt(free))
+    Qs = np.empty((nd, n))
+    for x in range(nd):
+        scale = 1.0 if dofs[x] < 3 else 1.0 / size
+        for i in range(n):
+            Qs[x, i] = Q[dofs[x], i] * scale
+    ev = np.linalg.eigvalsh(Qs @ Qs.T)
+    out[COND] = math.sqrt(ev[-1] / ev[0]) if ev[0] > 0 else np.inf
+
+
+@njit(cache=True)
 def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongation, p, S, out):
     """One sample, warm-started from (p, S) (updated in place when the estimate is valid).
 
-    vectors rows: com, point_p, weight (m g), tip0, p0; springs rows: k_spring, k_eq, T0, l0,
-    sensor noise (m, 1 sigma).
+    vectors rows: com, point_p, weight (m g), tip0, p0, (size L, 0, 0); springs rows: k_spring,
+    k_eq, T0, l0, sensor noise (m, 1 sigma).
     Tensions: T_1 = T_0 + dT with dT = k_spring * elongation; lengths l = l_0 + dT / k_eq.
     Wrench, paper (eq. 5): U_P = -Q_0 dT; exact: U_P = -Q_1 T_1 - U_G(pose_1). Moments are about
     A's origin G, and the torque reported is about P.
     """
     n = fixed.shape[0]
-    com, point_p, weight, tip0 = vectors[0], vectors[1], vectors[2], vectors[3]
+    com, point_p, mg, tip0 = vectors[0], vectors[1], vectors[2], vectors[3]
     k_spring, k_eq, T0, l0, noise = springs[0], springs[1], springs[2], springs[3], springs[4]
     dT = k_spring * elongation
     T1 = T0 + dT
     target = l0 + dT / k_eq
+    sigma_l = np.maximum(noise * k_spring / k_eq, 1e-15)
+    weight = (np.min(sigma_l) / sigma_l) ** 2
     Q = np.empty((6, n))
     length = np.empty(n)
     pw, Sw = p.copy(), S.copy()
-    iterations, converged = solve_pose(fixed, mobile, target, pw, Sw, dofs, Q, length)
+    iterations, converged = solve_pose(fixed, mobile, target, weight, pw, Sw, dofs, Q, length)
     U = np.zeros(6)
     arm_g = np.empty(3)
     arm_p = np.empty(3)
@@ -342,8 +397,8 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
         for k in range(6):
             U[k] = -np.sum(Q[k] * T1)
         arm_g[:] = Sw @ com
-        cross(arm_g, weight, tmp)
-        U[:3] -= weight
+        cross(arm_g, mg, tmp)
+        U[:3] -= mg
         U[3:] -= tmp
     arm_p[:] = Sf @ point_p
     force = U[:3]
@@ -359,11 +414,16 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
     if paper:
         J = -Q0 * k_spring
     elif converged:
-        J = noise_jacobian(Q, balance_jacobian(fixed, mobile, com, weight, pw, Sw, T1, dofs), dofs, k_spring, k_eq)
+        J = noise_jacobian(Q, balance_jacobian(fixed, mobile, com, mg, pw, Sw, T1, dofs), dofs, k_spring, k_eq,
+                           weight)
     else:
         J = np.full((6, n), np.nan)
     wrench_sigma(J, noise, arm_p, out)
     out[RESIDUAL] = math.sqrt(np.mean((length - target) ** 2))
+    if converged:
+        consistency(Q, dofs, length - target, sigma_l, weight, vectors[5, 0], out)
+    else:
+        out[CHI2], out[COND], out[W_TEST] = np.nan, np.nan, 0.0
     out[ITERATIONS] = iterations
     slack = np.any(T1 <= 0.0)
     out[SLACK] = 1.0 if slack else 0.0
