@@ -90,6 +90,9 @@ def _add_estimate(sub) -> None:
     p.add_argument("--input", type=Path, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--model", choices=["exact", "paper"], default="exact")
+    p.add_argument("--sensor-noise-m", type=float, default=1e-6,
+                   help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests)")
+    p.add_argument("--resolution-m", type=float, default=1e-7, help="one count of the spring sensors, m")
 
 
 def _add_client(p) -> None:
@@ -150,6 +153,12 @@ def parser() -> argparse.ArgumentParser:
     so.add_argument("--sse-clients", type=int, default=0, help="dashboard streams attached")
     so.add_argument("--rest-rps", type=float, default=0.0, help="REST requests a second")
     so.add_argument("--json", action="store_true")
+    cp = sub.add_parser("campaign", help="the fault campaign on the simulator: readings published valid against the truth")
+    cp.add_argument("--samples", type=int, default=6000, help="device samples per fault (the fault in the middle third)")
+    cp.add_argument("--mechanism", default="mm2_bench_ii")
+    cp.add_argument("--only", action="append", metavar="TEXT", help="only faults whose name contains TEXT")
+    cp.add_argument("--out", type=Path, help="write each fault's elongations and truth as CSV, and campaign.json")
+    cp.add_argument("--json", action="store_true", help="the outcomes as JSON instead of a table")
     b = sub.add_parser("bench", help="benchmark: estimator rates and zenoh latencies, side by side")
     b.add_argument("--seconds", type=float, default=5.0, help="length of each latency run")
     return ap
@@ -313,7 +322,10 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
 def cmd_estimate(a: argparse.Namespace) -> int:
     from daq_service.offline import estimate_file
 
-    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model)
+    if not (np.isfinite(a.sensor_noise_m) and a.sensor_noise_m >= 0 and np.isfinite(a.resolution_m)
+            and a.resolution_m >= 0):
+        raise CliError("--sensor-noise-m and --resolution-m must be finite and not negative (m)")
+    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, a.sensor_noise_m, a.resolution_m)
     print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
     return 0
 
@@ -442,6 +454,22 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_campaign(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.tools.campaign import run_campaign, table
+
+    if a.samples < 300:
+        raise CliError(f"--samples {a.samples}: at least 300, so that each third holds a fault")
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+    logging.getLogger("daq_service.pipeline").setLevel(logging.CRITICAL)  # the faults are the point here
+    outcomes = run_campaign(a.mechanism, a.samples, a.out, a.only,
+                            progress=None if a.json else lambda name: print(f"fault: {name}", file=sys.stderr))
+    print(json.dumps([o.as_dict() for o in outcomes], indent=1) if a.json else table(outcomes))
+    return 0
+
+
 def cmd_console(a: argparse.Namespace) -> int:
     from daq_service.console import run_console
 
@@ -465,7 +493,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
+COMMANDS = {"campaign": cmd_campaign, "run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
             "experiment": cmd_experiment, "tare": cmd_tare, "calibrate": cmd_calibrate,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
             "reproduce": cmd_reproduce, "console": cmd_console, "soak": cmd_soak,

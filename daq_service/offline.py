@@ -46,7 +46,9 @@ def write_estimates(b, dst: Path, first: dict | None = None, valid: np.ndarray |
         out[f"sigma_f{axis}"] = b.sigma_force[:, i]
     out["slack"] = b.slack
     out["residual_m"] = b.residual_m
+    out["chi2"] = b.chi2
     out["iterations"] = b.iterations
+    out["reason"] = list(b.reason)
     pacsv.write_csv(pa.table(out), dst)
 
 
@@ -70,9 +72,11 @@ def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact
     return len(samples), decoder.counters.as_dict()
 
 
-def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact") -> tuple[int, float]:
-    """Estimate every row; returns (rows, seconds spent estimating, I/O excluded)."""
-    est = Estimator(load_mechanism(mechanism), model)
+def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact", sensor_noise_m: float = 1e-6,
+                  resolution_m: float = 1e-7) -> tuple[int, float]:
+    """Estimate every row, with the live service's validity tests in row order; returns (rows,
+    seconds spent estimating, I/O excluded)."""
+    est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m)
     table, elong = read_elongations(src, est.mech.cable_names)
     t0 = time.perf_counter()
     b = est.estimate_batch(elong)

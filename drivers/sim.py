@@ -20,7 +20,8 @@ class SimDriver(DriverBase):
         self._t0: float | None = None
 
     def open(self) -> None:
-        self._t0 = time.monotonic()
+        # Reopened, the device goes on from where its clock is now, not from a burst of catch-up.
+        self._t0 = time.monotonic() - self.bench.seq / self.bench.rate_hz
 
     def close(self) -> None:
         self._t0 = None

@@ -119,9 +119,10 @@ class ConsistencyTest:
         order = np.argsort(-np.abs(w))
         if self.r < 2 or abs(w[order[0]]) == 0.0:
             return head + "; the channel cannot be told with one redundant cable" if self.r == 1 else head
-        first, second = order[0], order[1]
-        if abs(w[second]) >= TIE * abs(w[first]):
-            return head + f"; {self.names[first]} or {self.names[second]} (cannot tell which)"
+        first = order[0]
+        tied = [self.names[j] for j in sorted(order) if abs(w[j]) >= TIE * abs(w[first])]
+        if len(tied) > 1:
+            return head + f"; one of {', '.join(tied)} (cannot tell which)"
         return head + f"; most likely {self.names[first]} (w = {w[first]:+.1f})"
 
     def _window_reason(self, n: int, total: float, limit: float) -> str:

@@ -1,0 +1,1 @@
+"""Tools around the service, off its hot path: the fault campaign."""

@@ -1,0 +1,204 @@
+"""The supervised loop: an exception at any stage of a sample's path is FAULT with its stage, logged
+once, and the loop goes on; the latest value goes stale with it; a port of garbage still FAULTs."""
+
+from __future__ import annotations
+
+import logging
+import os
+import pty
+import threading
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from daq_service.pipeline import OperatingState, Pipeline, wait_for_samples
+from daq_service.sinks.base import SinkRunner
+from daq_service.sinks.filters import Limits
+from drivers.serial.driver import SerialDriver
+from drivers.sim import SimDriver
+from estimators import Estimator, load_mechanism
+
+from ..conftest import wait_until
+
+MECH = load_mechanism("mm2_bench_ii")
+
+
+class Faulty:
+    """Raises on the readings whose number is in ``when`` (a set it shares with the test)."""
+
+    def __init__(self, when: set[int], counter: list[int]):
+        self.when, self.counter = when, counter
+
+    def hit(self):
+        self.counter[0] += 1
+        if self.counter[0] in self.when:
+            raise RuntimeError(f"injected failure {self.counter[0]}")
+
+
+class FaultyDriver(SimDriver):
+    def __init__(self, hit):
+        super().__init__(MECH, 1000.0, "none")
+        self.hit = hit
+
+    def _read_once(self, timeout):
+        self.hit()
+        return super()._read_once(timeout)
+
+
+class FaultyEstimator:
+    def __init__(self, inner, hit):
+        self._inner, self.hit = inner, hit
+
+    def update(self, elongation):
+        self.hit()
+        return self._inner.update(elongation)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+class FaultyCorrection:
+    def __init__(self, hit):
+        self.hit = hit
+
+    def correct_force(self, f):
+        self.hit()
+        return f
+
+    def correct_displacement(self, d):
+        return d
+
+
+class FaultyLimits(Limits):
+    def __init__(self, hit):
+        super().__init__()
+        object.__setattr__(self, "hit", hit)
+
+    def exceeded(self, force, torque):
+        self.hit()
+        return ()
+
+
+class FaultyRunner(SinkRunner):
+    def __init__(self, hit):
+        class Null:
+            name = "null"
+
+            def handle(self, r):
+                pass
+
+            def close(self):
+                pass
+
+        super().__init__(Null())
+        self.hit = hit
+
+    def offer(self, reading):
+        self.hit()
+        super().offer(reading)
+
+
+def build(stage: str, hit):
+    est = Estimator(MECH)
+    if stage == "driver":
+        return Pipeline(FaultyDriver(hit), est)
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), FaultyEstimator(est, hit) if stage == "estimator" else est)
+    if stage == "calibration":
+        pipe.correction = FaultyCorrection(hit)
+    elif stage == "limits":
+        pipe.limits = FaultyLimits(hit)
+    elif stage == "sinks":
+        pipe.sinks.append(FaultyRunner(hit))
+    return pipe
+
+
+@pytest.mark.parametrize("stage", ["driver", "estimator", "calibration", "limits", "sinks"])
+def test_an_exception_at_each_stage_is_a_fault_logged_once_and_the_loop_goes_on(stage, caplog):
+    counter = [0]
+    when = set(range(300, 310))  # ten failures in a row, then none
+    pipe = build(stage, Faulty(when, counter).hit)
+    states: list[tuple[str, str]] = []
+    caplog.set_level(logging.ERROR, logger="daq_service.pipeline")
+    pipe.start()
+    try:
+        def watch():
+            while pipe.counters.samples < 800:
+                states.append((pipe.state.value, pipe.fault))
+                time.sleep(0.0005)
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        assert wait_for_samples(pipe, 800, 60), pipe.fault
+        watcher.join(10)
+    finally:
+        pipe.stop()
+    assert pipe.counters.loop_errors == 10
+    faults = [f for s, f in states if s == "FAULT"]
+    assert faults and all(f.startswith(f"{stage} failed: RuntimeError: injected failure") for f in faults)
+    assert states[-1][0] == "ENABLED"  # back once samples go through
+    tracebacks = [r for r in caplog.records if r.exc_info and "stage failed" in r.getMessage()]
+    assert len(tracebacks) == 1 and stage in tracebacks[0].getMessage()
+
+
+def test_a_tare_of_the_wrong_shape_is_a_fault_not_a_dead_thread():
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 50, 30)
+        good = pipe.offsets
+        pipe.offsets = good[:-1]  # 7 offsets for 8 cables, as a hand-edited tare.json
+        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=10)
+        assert "tare failed" in pipe.fault and "(7,)" in pipe.fault
+        snap = pipe.snapshot()
+        wait_until(lambda: pipe.snapshot().stale, timeout=10)
+        assert not pipe.snapshot().valid and "stale: FAULT" in pipe.snapshot().reason
+        assert pipe._thread.is_alive()
+        n = pipe.counters.samples
+        pipe.offsets = good
+        wait_until(lambda: pipe.counters.samples > n + 100 and pipe.state is OperatingState.ENABLED, timeout=20)
+        assert pipe.snapshot().valid and not pipe.snapshot().stale
+        assert snap.reading is not None
+    finally:
+        pipe.stop()
+
+
+def test_a_port_of_garbage_returns_from_read_and_faults_with_the_bad_frame_count():
+    """Bytes keep coming and none is a frame (the wrong baud rate, another device): the deadline is
+    the driver base's, so read returns, and the loop says why it has no sample."""
+    master, slave = pty.openpty()
+    stop = threading.Event()
+    rng = np.random.default_rng(5)
+
+    def babble():
+        while not stop.is_set():
+            try:
+                os.write(master, rng.integers(0, 256, 512, dtype=np.uint8).tobytes())
+            except OSError:
+                return
+            time.sleep(0.001)
+
+    writer = threading.Thread(target=babble, daemon=True)
+    writer.start()
+    driver = SerialDriver(os.ttyname(slave), MECH.cable_names)
+    pipe = Pipeline(driver, Estimator(MECH))
+    try:
+        driver.open()
+        returned = []
+        reader = threading.Thread(target=lambda: returned.append(driver.read(0.2)), daemon=True)
+        reader.start()
+        reader.join(30)  # generous: only "it returns at all" is asserted
+        assert not reader.is_alive() and returned == [None]
+        assert driver.counters.bad_frames > 0
+        driver.close()
+        pipe.start()
+        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=30)
+        assert "bad frames" in pipe.fault and "no sample" in pipe.fault
+        assert pipe.snapshot().stale and not pipe.snapshot().valid
+    finally:
+        stop.set()
+        pipe.stop()
+        writer.join(2)
+        os.close(master)
+        os.close(slave)
+    assert isinstance(serial.SerialException("x"), Exception)

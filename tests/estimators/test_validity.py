@@ -1,0 +1,86 @@
+"""Validity as a statistical test: calibrated on a clean bench, blind to nothing the redundancy sees."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from estimators import Estimator, load_mechanism
+from estimators.validity import ConsistencyTest, ValidityConfig
+
+MECH = load_mechanism("mm2_bench_ii")
+
+
+@pytest.fixture(scope="module")
+def est():
+    return Estimator(MECH)
+
+
+def zero_load(rng, n, noise):
+    return rng.normal(0.0, noise, (n, MECH.n_cables))
+
+
+def test_chi2_follows_its_distribution_and_false_alarms_stay_under_one_percent(est):
+    b = est.estimate_batch(zero_load(np.random.default_rng(11), 40_000, 1e-6))
+    assert abs(np.mean(b.chi2) - est.redundancy) < 0.05  # E[chi2(r)] = r: the declared noise is the noise
+    assert np.mean(~b.valid) < 0.01
+    assert np.mean(b.chi2 > est.consistency.sample_limit) == pytest.approx(1e-3, abs=7e-4)
+
+
+@pytest.mark.parametrize("noise", [5e-6, 20e-6, 200e-6])
+def test_noise_beyond_its_declared_level_invalidates_the_stretch(est, noise):
+    """The issue's figures: with the old residual threshold, 20 um gave 1,915 of 2,000 rows valid with
+    |F| up to 0.5 N and 200 um gave 51 valid with |F| up to 2.5 N."""
+    b = est.estimate_batch(zero_load(np.random.default_rng(12), 2000, noise))
+    assert b.valid.sum() <= 2
+    off = np.abs(b.force) > 5 * b.sigma_force
+    assert not np.any(off[b.valid].any(axis=1))
+
+
+def test_streaming_and_rows_apply_the_same_tests(est):
+    e = zero_load(np.random.default_rng(13), 3000, 1e-6)
+    e[1000:1300] += np.random.default_rng(14).normal(0, 4e-6, (300, MECH.n_cables))
+    rows = est.estimate_batch(e)
+    est.consistency.reset()
+    est.reset()
+    live = [est.update(x) for x in e]
+    assert [r.valid for r in live] == rows.valid.tolist()
+    assert [r.reason for r in live] == rows.reason
+    assert rows.valid[1000:1300].sum() <= 3  # the stretch goes invalid within a few samples
+    assert rows.valid[1600:].mean() > 0.98  # and valid again once the windows hold clean samples
+
+
+def test_an_offset_channel_is_invalid_and_named_where_the_redundancy_can_tell(est):
+    rng = np.random.default_rng(15)
+    named = {}
+    for j, name in enumerate(MECH.cable_names):
+        e = zero_load(rng, 200, 1e-6)
+        e[:, j] += 50e-6
+        b = est.estimate_batch(e)
+        assert not b.valid.any()
+        named[name] = b.reason[-1]
+    for name, reason in named.items():
+        suspects = [c for c in MECH.cable_names if c in reason.split(";")[-1]]
+        assert name in suspects, reason  # never the wrong channel named
+        assert len(suspects) <= MECH.n_cables // 2, reason  # bench II's symmetry: four channels look alike
+
+
+def test_no_redundancy_detects_nothing_and_says_so():
+    t = ConsistencyTest(0, ("a", "b", "c"))
+    assert not t.enabled and t.check(1e9, np.zeros(3)) == ""
+    planar_one = ConsistencyTest(1, ("a", "b"))
+    assert "cannot be told" in planar_one.check(1e6, np.array([3.0, -3.0]))
+
+
+def test_window_false_alarm_is_scaled_by_its_length():
+    t = ConsistencyTest(2, tuple("abcdefgh"), ValidityConfig(alpha=1e-3, windows=(8, 256)))
+    from scipy import stats
+
+    assert t.window_limits[0] == pytest.approx(stats.chi2.ppf(1 - 1e-3, 16))
+    assert t.window_limits[1] == pytest.approx(stats.chi2.ppf(1 - 1e-3 * 8 / 256, 512))
+
+
+def test_an_ill_conditioned_structure_matrix_is_invalid_with_the_reason():
+    tight = Estimator(MECH, validity=ValidityConfig(max_condition=2.0))  # bench II sits at about 24
+    r = tight.update(np.zeros(MECH.n_cables))
+    assert not r.valid and "ill-conditioned" in r.reason
