@@ -52,8 +52,13 @@ class BenchState:
         doc, warning = read_json(self.dir / "tare.json")
         self._warn(warning)
         if doc is not None:
-            if doc.get("cables") == list(self.cables):
+            offsets = doc.get("offsets_m")
+            if doc.get("cables") == list(self.cables) and isinstance(offsets, list) and len(offsets) == len(self.cables) \
+                    and all(isinstance(x, int | float) and np.isfinite(x) for x in offsets):
                 self._apply_tare(Tare(**doc))
+            elif doc.get("cables") == list(self.cables):
+                self._warn(f"{self.dir / 'tare.json'}: offsets_m must be {len(self.cables)} finite numbers, one per "
+                           f"cable: ignored, the model's zero is used (take a new tare)")
             else:
                 self._warn(f"{self.dir / 'tare.json'} is for cables {doc.get('cables')}: ignored")
         for path in sorted((self.dir / "calibrations").glob("*.json")):

@@ -202,3 +202,18 @@ def test_a_port_of_garbage_returns_from_read_and_faults_with_the_bad_frame_count
         os.close(master)
         os.close(slave)
     assert isinstance(serial.SerialException("x"), Exception)
+
+
+def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_path):
+    import json
+
+    from daq_service.bench_state import BenchState
+
+    (tmp_path / MECH.name).mkdir()
+    doc = {"offsets_m": [0.001] * 7, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
+           "samples": 100, "spread_m": [0.0] * 7, "source": "measured"}
+    (tmp_path / MECH.name / "tare.json").write_text(json.dumps(doc))
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
+    bench = BenchState(tmp_path, pipe)
+    assert any("offsets_m must be 8 finite numbers" in w for w in bench.warnings)
+    assert pipe.offsets.shape == (8,) and bench.tare.source == "model"
