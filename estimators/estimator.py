@@ -20,16 +20,17 @@ The arithmetic is in ``kernels``; this module holds the state and the shapes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from estimators import kernels as K
-from estimators.mechanism import Mechanism
+from estimators.mechanism import Mechanism, validate_tare
 from estimators.mm1 import MM1ClosedForm
-from estimators.mm3 import mm3_from_moment
-from estimators.statics import Model, solve_unloaded_balance
+from estimators.mm3 import mm3_from_moment, mm3_reason
+from estimators.statics import Model
 from estimators.validity import ConsistencyTest, ValidityConfig, redundancy_note
 
 WrenchModel = Literal["exact", "paper"]
@@ -91,7 +92,7 @@ class Estimator:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
         self.m = Model(mech)
-        self.p0, self.S0 = solve_unloaded_balance(self.m)
+        self.p0, self.S0 = validate_tare(mech)  # refuses a geometry that is singular at its tare
         self.Q0, self.l0 = self.m.cables(self.p0, self.S0)
         self.T0 = self.m.tensions(self.l0)
         self.tip0 = self.m.tip(self.p0, self.S0)
@@ -111,7 +112,7 @@ class Estimator:
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
         self._names = np.array(mech.cable_names)
-        self._closed_form = MM1ClosedForm(mech, self.l0) if mech.model == "MM1" and model == "paper" else None
+        self._closed_form = MM1ClosedForm(mech, self.l0, (self.p0, self.S0)) if mech.model == "MM1" and model == "paper" else None
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
@@ -129,7 +130,7 @@ class Estimator:
         tensions = self.T0 + self.mech.k_spring * elongation
         n = self.mech.n_cables
         reason = self.consistency.check(row[K.CHI2], row[K.W_TEST][:n])
-        out, model_ok, model_reason = self._finish(row[None, :], elongation[None, :])
+        out, model_ok, model_why = self._finish(row[None, :], elongation[None, :])
         if not valid:
             if row[K.SLACK]:
                 reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
@@ -141,7 +142,7 @@ class Estimator:
         elif not row[K.COND] <= self.validity.max_condition:
             valid, reason = False, self._condition_reason(row[K.COND])
         elif not model_ok[0]:
-            valid, reason = False, model_reason
+            valid, reason = False, model_why(0)
         return Estimate(
             force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
@@ -154,16 +155,21 @@ class Estimator:
         return (f"structure matrix ill-conditioned at this pose: cond(Q) {cond:.3g} above "
                 f"{self.validity.max_condition:g}, the wrench would amplify the sensors' noise beyond use")
 
-    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[int], str]]:
         """The model-specific last step on kernel rows (a copy): MM1's closed form, MM3's moment
-        balance, VF and VD; with the rows where that step is well conditioned, and why not."""
+        balance, VF and VD; with the rows where that step is well conditioned, and why row i is not."""
         out = rows.copy()
         ok = np.ones(len(out), dtype=bool)
-        reason = ""
+        mech = self.mech
         if self._closed_form is not None:
-            out[:, K.FORCE] = self._closed_form.force(elongation)
-        if self.mech.model == "MM3":
-            mm3_from_moment(out, self.mech.load_direction)
+            out[:, K.FORCE], ok = self._closed_form.force(elongation)
+        if mech.model == "MM3":
+            ok = ok & mm3_from_moment(out, mech.load_direction, mech.min_arm_m)
+
+        def why(i: int) -> str:
+            if self._closed_form is not None and not self._closed_form.force(elongation[i : i + 1])[1][0]:
+                return self._closed_form.reason(elongation[i : i + 1])
+            return mm3_reason(out[i], mech.load_direction, mech.min_arm_m)
         if self.model == "paper":
             if self.mech.vf is not None:
                 out[:, K.FORCE] *= self.mech.vf
@@ -172,14 +178,14 @@ class Estimator:
                 out[:, K.SIGMA_TORQUE] *= self.mech.vf
             if self.mech.vd is not None:
                 out[:, K.DISPLACEMENT] *= self.mech.vd
-        return out, ok, reason
+        return out, ok, why
 
     def estimate_batch(self, elongation: np.ndarray, chunk: int = 4096) -> BatchEstimate:
         """Rows of elongations (N, n) in m relative to the tare, in parallel chunks of rows."""
         elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
         out = np.empty((len(elongation), K.ROW))
         K.estimate_rows(*self._args, elongation, chunk, out)
-        out, model_ok, model_reason = self._finish(out, elongation)
+        out, model_ok, model_why = self._finish(out, elongation)
         n = self.mech.n_cables
         reasons = ConsistencyTest(self.redundancy, self.mech.cable_names, self.validity).check_rows(
             out[:, K.CHI2], out[:, K.W_TEST][:, :n])
@@ -192,7 +198,7 @@ class Estimator:
                 reasons[i] = f"forward kinematics did not converge in {int(out[i, K.ITERATIONS])} iterations"
             elif not reasons[i]:
                 bad_condition = not out[i, K.COND] <= self.validity.max_condition
-                reasons[i] = self._condition_reason(out[i, K.COND]) if bad_condition else model_reason
+                reasons[i] = self._condition_reason(out[i, K.COND]) if bad_condition else model_why(i)
         consistent = np.array([not r for r in reasons], dtype=bool) if len(reasons) else np.zeros(0, bool)
         return BatchEstimate(
             force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],

@@ -11,6 +11,14 @@ optional ``load_direction`` (B frame) is the direction of the load at P, when th
 
 Optional: ``[amplification] vf, vd``, the paper's force and displacement amplification values
 (Fig. 15), applied by the paper's estimator only.
+
+Geometries that are singular where the estimator works are refused when loaded, cheaply, at the
+nominal pose: a structure matrix Q (eq. 2) whose rows over the degrees of freedom (moments scaled by
+the size L below) have a singular value under ``RANK_TOL`` (the cables cannot resist some motion of
+A); and for MM3, a tip P within ``min_arm_m`` of O, or a ``load_direction`` whose lever about O,
+(p_P x d)_z, is under ``min_arm_m`` (the moment balance about O cannot give the load; see
+``estimators/mm3.py``). ``validate_tare`` repeats the checks at the unloaded balance, which costs a
+solve and so is not done by the loader.
 """
 
 from __future__ import annotations
@@ -27,6 +35,17 @@ import numpy as np
 MODELS = ("MM1", "MM2", "MM3")
 MM = 1e-3
 N_PER_MM = 1e3
+# MM3's force is its moment about O over a lever arm (estimators/mm3.py): the smallest arm accepted,
+# as a fraction of the mechanism's size L (``Mechanism.size_m``, the rms distance of the anchors from
+# A's origin, the arm through which the cables sense that moment). The force's sigma grows as L / arm
+# over a spring's own k x noise, and an error e in the geometry of P or of the load's direction, which
+# no sigma shows, is a relative error e / arm of the force: at 1e-2 L the first is at most 100x and
+# the second 1 % for a geometry good to 1e-4 L (2 um on mm3_planar). Below it, the reading is refused.
+MIN_ARM_FRACTION = 1e-2
+# Q over the degrees of freedom, moment rows divided by L, is dimensionless with singular values of
+# order 1 (0.09-2 in the packaged files). One below 1e-6 is zero to the file's own precision (4
+# decimals of a mm on a ~20 mm mechanism is 5e-6): Q is rank-deficient for its degrees of freedom.
+RANK_TOL = 1e-6
 
 
 class MechanismError(ValueError):
@@ -86,6 +105,21 @@ class Mechanism:
     @property
     def l_nominal(self) -> np.ndarray:
         return np.linalg.norm(self.fixed - self.mobile, axis=1)
+
+    @property
+    def size_m(self) -> float:
+        """The mechanism's size L: the rms distance of the anchors from A's origin (that of the exits
+        if every anchor sits at the origin), the length scale of ``estimators/stability.py``."""
+        for points in (self.mobile, self.fixed):
+            size = float(np.sqrt(np.mean(np.sum(points**2, axis=1))))
+            if size > 0:
+                return size
+        return 1.0
+
+    @property
+    def min_arm_m(self) -> float:
+        """MM3's smallest usable lever arm of the load at P about O: ``MIN_ARM_FRACTION`` of L."""
+        return MIN_ARM_FRACTION * self.size_m
 
 
 def packaged_mechanisms() -> dict[str, Path]:
@@ -167,12 +201,68 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
             r.fail("load_direction", "must not be zero")
         load_direction = load_direction / np.linalg.norm(load_direction)
     extra = {k: v for k, v in doc.items() if k not in _KNOWN}
-    return Mechanism(
+    mech = Mechanism(
         name=name, model=model, planar=planar, mass_kg=mass, com=com, point_p=point_p, gravity=gravity,
         cable_names=tuple(names), fixed=np.array(fixed), mobile=np.array(mobile), k_spring=np.array(ks),
         k_cable=np.array(kc), preload=np.array(pre), source=source, vf=vf, vd=vd,
         load_direction=load_direction, extra=extra,
     )
+    if model == "MM1" and "pulley_radius_mm" in doc:
+        radius = r.number("pulley_radius_mm", minimum=0.0) * MM
+        shortest = int(np.argmin(mech.l_nominal))
+        if not radius < mech.l_nominal[shortest]:
+            r.fail("pulley_radius_mm", f"{radius / MM:g} mm is not less than the "
+                   f"{mech.l_nominal[shortest] / MM:.4g} mm of cable '{names[shortest]}' from anchor to pulley: MM1's "
+                   "closed form needs a tangent length a_10 >= R (eq. 11-16); give the radius in mm, or move that "
+                   "exit point")
+    _check_geometry(mech, np.zeros(3), np.eye(3), "the nominal pose")
+    return mech
+
+
+def validate_tare(mech: Mechanism) -> tuple[np.ndarray, np.ndarray]:
+    """The loader's checks repeated at the unloaded balance under gravity (a solve: not done when
+    loading); returns that balance (p, S), as ``estimators.statics.solve_unloaded_balance`` does."""
+    from estimators.statics import Model, solve_unloaded_balance
+
+    p, S = solve_unloaded_balance(Model(mech))
+    _check_geometry(mech, p, S, "the unloaded balance")
+    return p, S
+
+
+def _check_geometry(mech: Mechanism, p: np.ndarray, S: np.ndarray, where: str) -> None:
+    """Refuses a pose (3-D p and S) at which Q is rank-deficient for the degrees of freedom, or MM3's
+    lever arm of the load about O is under ``min_arm_m``."""
+    r = _Reader({}, mech.source)
+    pad = (lambda v: np.concatenate([v, np.zeros(v.shape[:-1] + (3 - v.shape[-1],))], -1))
+    anchors = pad(mech.mobile) @ S.T
+    lines = pad(mech.fixed) - p - anchors
+    unit = lines / np.linalg.norm(lines, axis=1)[:, None]
+    Q = np.vstack([unit.T, np.cross(anchors, unit).T / mech.size_m])[list(mech.dofs)]
+    smallest = float(np.linalg.svd(Q, compute_uv=False).min())
+    if not smallest >= RANK_TOL:
+        rank = int(np.sum(np.linalg.svd(Q, compute_uv=False) >= RANK_TOL))
+        fix = ("move anchors (mobile_mm) or exits (fixed_mm) so that not every cable line passes through O"
+               if mech.model == "MM3" else
+               "move anchors (mobile_mm) or exits (fixed_mm) so that the cable lines are neither all "
+               "parallel nor all through one point")
+        r.fail("cable", f"the structure matrix Q has rank {rank} for {mech.dof} degree(s) of freedom at {where} "
+               f"(smallest singular value {smallest:.1e}, moments scaled by {mech.size_m / MM:.4g} mm): the "
+               f"cables cannot resist every motion of A; {fix}")
+    if mech.model != "MM3":
+        return
+    tip = S @ pad(mech.point_p)
+    arm, least = float(np.hypot(tip[0], tip[1])), mech.min_arm_m
+    if not arm >= least:
+        r.fail("point_p_mm", f"P is {arm / MM:.3g} mm from the joint O at {where}, within the {least / MM:.3g} mm "
+               f"lever arm MM3's moment balance needs ({MIN_ARM_FRACTION:g} of the size {mech.size_m / MM:.4g} mm):"
+               " the moment about O cannot give the load at P; put P farther from O")
+    if mech.load_direction is not None:
+        d = mech.load_direction
+        lever = abs(float(tip[0] * d[1] - tip[1] * d[0]))
+        if not lever >= least:
+            r.fail("load_direction", f"{d.round(6).tolist()} is parallel to OP at {where} (lever arm "
+                   f"{lever / MM:.3g} mm, under the {least / MM:.3g} mm MM3's moment balance needs): a load "
+                   "along OP has no moment about O; give the bench's direction across OP, or remove the key")
 
 
 _KNOWN = {"name", "model", "planar", "mass_kg", "com_mm", "point_p_mm", "gravity", "cable", "amplification",

@@ -87,3 +87,16 @@ def test_not_toml_and_unknown_name(tmp_path):
 def test_extra_keys_are_kept(tmp_path):
     m = load_mechanism(planar_file(tmp_path, **{'name = "tri"': 'name = "tri"\npulley_radius_mm = 3.46'}))
     assert m.extra == {"pulley_radius_mm": 3.46}
+
+
+def test_mm1_pulley_larger_than_a_cable_is_refused(tmp_path):
+    path = tmp_path / "mm1.toml"
+    path.write_text(packaged_mechanisms()["mm1_reduced"].read_text().replace("pulley_radius_mm = 2.0",
+                                                                            "pulley_radius_mm = 18.5"))
+    with pytest.raises(MechanismError, match="key 'pulley_radius_mm': 18.5 mm is not less than the 18 mm of cable 'a'"):
+        load_mechanism(path)
+
+
+def test_size_and_mm3_minimum_arm():
+    m = load_mechanism("mm2_bench_i")
+    assert m.size_m == pytest.approx(0.030) and m.min_arm_m == pytest.approx(3e-4)
