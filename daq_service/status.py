@@ -1,4 +1,6 @@
-"""The live line in the terminal: force, tip displacement, sample rate and state."""
+"""The live line in the terminal: force, tip displacement, sample rate and state. It reads the
+pipeline's snapshot: a stale reading (state not ENABLED, or no sample for 0.5 s) says so in
+front, with its age and the fault, rather than passing its old numbers off as live."""
 
 from __future__ import annotations
 
@@ -9,18 +11,30 @@ import numpy as np
 
 from daq_service.pipeline import Pipeline
 
+RED, RESET = "\x1b[1;31m", "\x1b[0m"
 
-def format_line(pipeline: Pipeline) -> str:
+
+def format_line(pipeline: Pipeline, color: bool = False) -> str:
+    snap = pipeline.snapshot()
     h = pipeline.health()
-    r = pipeline.latest.reading
     c = h["counters"]
-    tail = f"{h['sample_rate_hz']:7.1f} Hz  {h['operating_state']}  bad={c['bad_frames']} gaps={c['gaps']} invalid={c['invalid_estimates']}"
+    state = snap.state.value
+    if color and state != "ENABLED":
+        state = f"{RED}{state}{RESET}"
+    tail = (f"{h['sample_rate_hz']:7.1f} Hz  {state}  bad={c['bad_frames']} gaps={c['gaps']} "
+            f"invalid={c['invalid_estimates']}")
+    r = snap.reading
     if r is None:
-        return f"waiting for samples  {tail}"
+        return f"waiting for samples  {tail}" + (f"  ({snap.fault})" if snap.fault else "")
     f, d = r.estimate.force, r.estimate.displacement * 1e3
-    flag = "" if r.valid else f"  INVALID ({r.reason})"
-    return (f"F=[{f[0]:+6.3f} {f[1]:+6.3f} {f[2]:+6.3f}] N |F|={np.linalg.norm(f):6.3f} N  "
-            f"tip=[{d[0]:+6.3f} {d[1]:+6.3f} {d[2]:+6.3f}] mm  {tail}{flag}")
+    values = (f"F=[{f[0]:+6.3f} {f[1]:+6.3f} {f[2]:+6.3f}] N |F|={np.linalg.norm(f):6.3f} N  "
+              f"tip=[{d[0]:+6.3f} {d[1]:+6.3f} {d[2]:+6.3f}] mm")
+    if snap.stale:
+        head = f"STALE {snap.age_s:5.1f} s old"
+        head = f"{RED}{head}{RESET}" if color else head
+        return f"{head}  {values}  {tail}  ({snap.reason})"
+    flag = "" if snap.valid else f"  INVALID ({snap.reason})"
+    return f"{values}  {tail}{flag}"
 
 
 class StatusLine:
@@ -39,7 +53,7 @@ class StatusLine:
     def _run(self) -> None:
         period = 0.1 if self._tty else 1.0
         while not self._stop.wait(period):
-            line = format_line(self.pipeline)
+            line = format_line(self.pipeline, color=self._tty)
             self.stream.write(f"\r\x1b[2K{line}" if self._tty else line + "\n")
             self.stream.flush()
 

@@ -9,12 +9,15 @@
     tip/{x,y,z}        displacement of P from the tare, mm
     tension/<cable>    N;  elongation/<cable>, mm
 
-Scalars go in columns, batched every 0.25 s, on the timelines ``seq`` and ``device_time``; the
-geometry at about 30 Hz. The recording stream is the sink's own, never rerun's global one.
+Scalars go in columns, batched every 0.25 s of device time, on the timelines ``seq`` and
+``device_time``; the geometry at 30 Hz of device time (on a grid of 1/30 s: the same points a
+second at 500 Hz as at 1 kHz or 5 kHz, whatever rate the simulator was configured for). The
+recording stream is the sink's own, never rerun's global one.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 import numpy as np
@@ -26,6 +29,7 @@ from estimators.statics import to3
 
 GEOMETRY_HZ = 30.0
 SCALAR_BATCH_S = 0.25  # each send_columns is a chunk: few, large chunks keep the SDK's memory flat
+SCALAR_BATCH_MAX = 20_000  # rows: a flush even when the device's time does not move
 ARROW_M_PER_N = 2e-3
 TRAIL = 300
 
@@ -75,25 +79,36 @@ def _rotation(q: np.ndarray) -> np.ndarray:
 class RerunSink:
     name = "rerun"
 
-    def __init__(self, rec: rr.RecordingStream, mech, rate_hz: float, applied_load=None) -> None:
+    def __init__(self, rec: rr.RecordingStream, mech, applied_load=None, geometry_hz: float = GEOMETRY_HZ) -> None:
         self.rec, self.mech = rec, mech
         self.cables = mech.cable_names
         self.fixed, self.mobile, self.point_p = to3(mech.fixed), to3(mech.mobile), to3(mech.point_p)
         self.preload = float(np.mean(mech.preload)) or 1.0
         self.applied_load = applied_load
-        self.batch = max(1, round(rate_hz * SCALAR_BATCH_S))
-        self.geometry_every = max(1, round(rate_hz / GEOMETRY_HZ))
+        self.geometry_period_s = 1.0 / geometry_hz
+        self._next_geometry = -math.inf  # device time of the next geometry point
+        self._batch_start = math.nan  # device time of the first row in the batch
         self._rows: list[Reading] = []
         self._trail: deque = deque(maxlen=TRAIL)
         self.samples = 0
+        self.geometry_points = 0
         rec.log("bench/B", rr.Points3D(self.fixed, radii=0.0006, labels=list(self.cables), colors=[120, 120, 120]),
                 static=True)
 
     def handle(self, reading: Reading) -> None:
+        t = reading.sample.t_device
+        if not self._rows:
+            self._batch_start = t
         self._rows.append(reading)
-        if reading.seq % self.geometry_every == 0:
+        # Decimated on the device's clock, not by counting samples: a grid of 1/geometry_hz,
+        # restarted when the clock jumps back (a new epoch) or far ahead (a gap).
+        if t >= self._next_geometry or t < self._next_geometry - 2 * self.geometry_period_s:
             self._geometry(reading)
-        if len(self._rows) >= self.batch:
+            self.geometry_points += 1
+            step = self.geometry_period_s
+            following = self._next_geometry + step
+            self._next_geometry = following if t < following <= t + step else t + step
+        if not abs(t - self._batch_start) < SCALAR_BATCH_S or len(self._rows) >= SCALAR_BATCH_MAX:
             self._flush()
 
     def _flush(self) -> None:

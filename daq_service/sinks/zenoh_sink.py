@@ -8,9 +8,18 @@
     miri/<device>/events                 limit crossings, with the sample that crossed
     miri/<device>                        liveliness token, while the device runs
 
-Each key but events also answers ``get`` with its latest value. JSON by default; with
-``encoding = "binary"`` the streams are packed little-endian structs (``BINARY``), declared in
-each sample's encoding as ``application/octet-stream;miri/<key>/v1``.
+Each key but events also answers ``get`` with its latest value, and says how fresh it is: in
+JSON with ``stale``, ``age_s`` (since the frame was received) and ``operating_state`` added, and
+when it is stale (the state is not ENABLED, or no sample for ``STALL_S``) ``valid`` false and a
+``reason``; in binary with the valid flag cleared and the stale flag set. Published samples are
+fresh by construction (each is sent as it is made) and carry none of these fields; a subscriber
+tells a stall from ``operating_state`` (on change and every second) and from samples that stop.
+JSON by default; with ``encoding = "binary"`` the streams are packed little-endian structs,
+declared in each sample's encoding as ``application/octet-stream;miri/<key>/v1``.
+
+The low-pass sees valid samples only (``LowPass``: reset by an invalid one, valid once settled),
+and a limit event fires on valid readings only; an invalid reading leaves the edge detector as
+it was, so one bad sample inside a crossing does not make a second event.
 """
 
 from __future__ import annotations
@@ -19,21 +28,29 @@ import json
 import struct
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
 
+from daq_service.pipeline import STALL_S
 from daq_service.reading import Reading
 from daq_service.sinks.filters import LowPass
+
+if TYPE_CHECKING:
+    from daq_service.pipeline import Snapshot
 
 KEY_PREFIX = "miri"
 STATE_PERIOD_S = 1.0
 TX_QUEUE = {"control": 2, "real_time": 16, "interactive_high": 2, "interactive_low": 2, "data_high": 16, "data": 16,
             "data_low": 16, "background": 4}
 
-# Binary layouts, little-endian; flags: bit 0 valid, bit 1 a limit exceeded.
+# Binary layouts, little-endian; flags (the last byte of each): bit 0 valid, bit 1 a limit
+# exceeded, bit 2 stale (set only in a get's answer: the state is not ENABLED or no sample came
+# for STALL_S; bit 0 is then clear).
+FLAG_VALID, FLAG_LIMIT, FLAG_STALE = 1, 2, 4
 CF = struct.Struct("<Qd3d3dB")  # seq, t (unix s), force (N), torque (N m about P), flags: 65 bytes
 CP = struct.Struct("<Qd3d4dB")  # seq, t, position of P (m), orientation xyzw, flags: 73 bytes
 JS_HEAD = struct.Struct("<QdH")  # seq, t, n; then n x (length m, elongation m, tension N) f64; then flags u8
@@ -69,14 +86,19 @@ def binary_encoding(topic: str) -> zenoh.Encoding:
     return zenoh.Encoding(f"application/octet-stream;{KEY_PREFIX}/{topic}/v1")
 
 
-def _flags(r: Reading) -> int:
-    return (1 if r.valid else 0) | (2 if r.exceeded else 0)
+def _flags(r: Reading, valid: bool | None = None) -> int:
+    return (FLAG_VALID if (r.valid if valid is None else valid) else 0) | (FLAG_LIMIT if r.exceeded else 0)
 
 
-def pack_cf(r: Reading, force=None, torque=None) -> bytes:
+def pack_cf(r: Reading, force=None, torque=None, valid: bool | None = None) -> bytes:
     f = r.force if force is None else force
     m = r.estimate.torque if torque is None else torque
-    return CF.pack(r.seq, r.sample.t_wall, *f, *m, _flags(r))
+    return CF.pack(r.seq, r.sample.t_wall, *f, *m, _flags(r, valid))
+
+
+def mark_stale(payload: bytes) -> bytes:
+    """A binary sample with its valid flag cleared and its stale flag set (flags are the last byte)."""
+    return payload[:-1] + bytes([(payload[-1] & ~FLAG_VALID) | FLAG_STALE])
 
 
 def pack_cp(r: Reading) -> bytes:
@@ -91,18 +113,20 @@ def pack_js(r: Reading) -> bytes:
 
 def unpack_cf(payload: bytes) -> dict:
     seq, t, fx, fy, fz, mx, my, mz, flags = CF.unpack(payload)
-    return {"seq": seq, "t": t, "force": [fx, fy, fz], "torque": [mx, my, mz], "valid": bool(flags & 1),
-            "limit": bool(flags & 2)}
+    return {"seq": seq, "t": t, "force": [fx, fy, fz], "torque": [mx, my, mz], "valid": bool(flags & FLAG_VALID),
+            "limit": bool(flags & FLAG_LIMIT), "stale": bool(flags & FLAG_STALE)}
 
 
 class ZenohSink:
     name = "zenoh"
 
     def __init__(self, session: zenoh.Session, device_id: str, cable_names: Sequence[str], encoding: str = "json",
-                 lowpass: LowPass | None = None, state=None) -> None:
+                 lowpass: LowPass | None = None, state=None, snapshot: Callable[[], Snapshot] | None = None) -> None:
+        """``snapshot`` (``Pipeline.snapshot``) gives a get's answer the state and the staleness;
+        without it, a value is stale when it is older than ``STALL_S`` and no state is named."""
         self.session, self.device_id, self.cables = session, device_id, tuple(cable_names)
         self.binary = encoding == "binary"
-        self.lowpass, self._state_fn = lowpass, state
+        self.lowpass, self._state_fn, self._snapshot = lowpass, state, snapshot
         # Reliable and blocking: every sample reaches every subscriber that keeps up. A stalled
         # network holds this sink's thread, never the acquisition loop, whose queue in front of the
         # sink drops (and counts) what cannot be sent. A subscriber that cannot keep up subscribes
@@ -116,7 +140,8 @@ class ZenohSink:
                                                   priority=zenoh.Priority.REAL_TIME if t == "measured_cf" else
                                                   zenoh.Priority.DATA, **common)
                      for t in [*topics, "operating_state", "events"]}
-        self._latest: dict[str, bytes] = {}
+        # topic -> (payload as published, its reading, its JSON message); swapped whole
+        self._latest: dict[str, tuple[bytes, Reading | None, dict | None]] = {}
         self._queryables = [session.declare_queryable(key(device_id, t), self._answer(t))
                             for t in [*topics, "operating_state"]]
         self._token = session.liveliness().declare_token(key(device_id))
@@ -134,37 +159,69 @@ class ZenohSink:
 
     def _answer(self, topic: str):
         def reply(query: zenoh.Query) -> None:
-            if (payload := self._latest.get(topic)) is not None:
-                query.reply(key(self.device_id, topic), payload, encoding=self._enc[topic])
+            if (entry := self._latest.get(topic)) is not None:
+                query.reply(key(self.device_id, topic), self._answer_payload(*entry), encoding=self._enc[topic])
 
         return reply
 
-    def _put(self, topic: str, payload: bytes) -> None:
-        self._latest[topic] = payload
+    def freshness(self, reading: Reading) -> dict:
+        """How fresh the latest value of a topic is: its age, and stale when the pipeline's
+        snapshot is (state not ENABLED, or no sample for STALL_S) or the value itself is older
+        than STALL_S (this sink behind the pipeline)."""
+        age = time.monotonic() - reading.sample.t_mono
+        snap = self._snapshot() if self._snapshot is not None else None
+        stale = age > STALL_S or (snap is not None and snap.stale)
+        out = {"stale": stale, "age_s": age}
+        if snap is not None:
+            out["operating_state"] = snap.state.value
+        if stale:
+            out["reason"] = snap.reason if snap is not None and snap.stale else f"stale: no sample for {age:.2f} s"
+        return out
+
+    def _answer_payload(self, payload: bytes, reading: Reading | None, message: dict | None) -> bytes:
+        if reading is None:  # operating_state: always current
+            return payload
+        fresh = self.freshness(reading)
+        if self.binary:
+            return mark_stale(payload) if fresh["stale"] else payload
+        return json.dumps({**message, **fresh, **({"valid": False} if fresh["stale"] else {})}).encode()
+
+    def _put(self, topic: str, payload: bytes, reading: Reading | None = None, message: dict | None = None) -> None:
+        self._latest[topic] = (payload, reading, message)
         self._pub[topic].put(payload)
+
+    def _put_json(self, topic: str, message: dict, reading: Reading) -> None:
+        self._put(topic, json.dumps(message).encode(), reading, message)
 
     def handle(self, reading: Reading) -> None:
         if self.binary:
-            self._put("measured_cf", pack_cf(reading))
-            self._put("measured_cp", pack_cp(reading))
-            self._put("measured_js", pack_js(reading))
+            self._put("measured_cf", pack_cf(reading), reading)
+            self._put("measured_cp", pack_cp(reading), reading)
+            self._put("measured_js", pack_js(reading), reading)
         else:
-            self._put("measured_cf", json.dumps(reading.measured_cf()).encode())
-            self._put("measured_cp", json.dumps(reading.measured_cp()).encode())
-            self._put("measured_js", json.dumps(reading.measured_js(self.cables)).encode())
+            self._put_json("measured_cf", reading.measured_cf(), reading)
+            self._put_json("measured_cp", reading.measured_cp(), reading)
+            self._put_json("measured_js", reading.measured_js(self.cables), reading)
         if self.lowpass is not None:
-            w = self.lowpass(np.concatenate([reading.force, reading.estimate.torque]))
+            s = reading.sample
+            w, valid = self.lowpass.update(np.concatenate([reading.force, reading.estimate.torque]), reading.valid,
+                                           s.t_device, s.t_mono)
             if self.binary:
-                payload = pack_cf(reading, w[:3], w[3:])
+                self._put("measured_cf_filtered", pack_cf(reading, w[:3], w[3:], valid), reading)
             else:
-                payload = json.dumps({**reading.measured_cf(), "force": w[:3].tolist(), "torque": w[3:].tolist(),
-                                      "cutoff_hz": self.lowpass.cutoff_hz, "delay_s": self.lowpass.delay_s}).encode()
-            self._put("measured_cf_filtered", payload)
-        if reading.exceeded and not set(reading.exceeded) <= set(self._exceeded):
-            event = {"type": "limit", "t": reading.sample.t_wall, "seq": reading.seq,
-                     "axes": [a for a in reading.exceeded if a not in self._exceeded], "sample": reading.measured_cf()}
-            self._pub["events"].put(json.dumps(event).encode())
-        self._exceeded = reading.exceeded
+                self._put_json("measured_cf_filtered",
+                               {**reading.measured_cf(), "force": w[:3].tolist(), "torque": w[3:].tolist(),
+                                "valid": valid, "cutoff_hz": self.lowpass.cutoff_hz, "delay_s": self.lowpass.delay_s},
+                               reading)
+        # Events on valid readings only (the pipeline computes limits for those alone; this holds
+        # whatever a reading says). An invalid reading does not move the edge detector.
+        if reading.valid:
+            if reading.exceeded and not set(reading.exceeded) <= set(self._exceeded):
+                event = {"type": "limit", "t": reading.sample.t_wall, "seq": reading.seq,
+                         "axes": [a for a in reading.exceeded if a not in self._exceeded],
+                         "sample": reading.measured_cf()}
+                self._pub["events"].put(json.dumps(event).encode())
+            self._exceeded = reading.exceeded
 
     def _publish_states(self) -> None:
         last, last_t = None, 0.0

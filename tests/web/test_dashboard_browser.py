@@ -32,6 +32,10 @@ def text(page, testid):
     return page.get_by_test_id(testid).inner_text()
 
 
+def classes(locator) -> list[str]:
+    return (locator.get_attribute("class") or "").split()
+
+
 def number(page, testid):
     return float(text(page, testid))
 
@@ -132,6 +136,60 @@ def test_the_experiment_runner_on_the_page(procs, tmp_path):
         finally:
             browser.close()
     assert errors == []
+
+
+def test_a_dead_device_turns_the_page_to_fault_and_its_values_stale(procs, tmp_path):
+    """The bench over a serial link (a simulator process): killing the device makes the service
+    FAULT; the page, fed every 1/30 s whatever happens, shows it and strikes the old values."""
+    from playwright.sync_api import sync_playwright
+
+    dev = procs.start("sim", "--serial-link", "--schedule", "none", "--rate", "500")
+    line = dev.stdout.readline()
+    assert line.startswith("serial device: "), line + dev.stderr.read()
+    port = free_port()
+    svc = procs.start("run", "--serial", line.split(": ", 1)[1].strip(), "--api-port", str(port), "--no-zenoh",
+                      "--quiet", "--duration", "120", "--data-dir", str(tmp_path), "--token", TOKEN)
+    base = f"http://127.0.0.1:{port}"
+    wait_until(lambda: _up(base), timeout=40)
+    errors = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=FLAGS)
+        try:
+            page = browser.new_page()
+            page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(base + "/")
+            wait_until(lambda: text(page, "state") == "ENABLED" and text(page, "valid") == "valid", timeout=20)
+            state = page.get_by_test_id("state")
+            force = page.get_by_test_id("force-x")
+            assert "ENABLED" in classes(state) and "stale" not in classes(force)
+            assert not page.get_by_test_id("banner").is_visible()
+
+            dev.kill()
+            dev.wait(10)
+            wait_until(lambda: text(page, "state") == "FAULT", timeout=15)
+            assert "FAULT" in classes(state)
+            red = state.evaluate("e => getComputedStyle(e).backgroundColor")
+            assert red == "rgb(211, 47, 47)", red
+            wait_until(lambda: text(page, "valid").startswith("STALE ("), timeout=5)
+            for testid in ("force-x", "force-y", "force-z", "force-magnitude", "torque", "tip", "tensions"):
+                el = page.get_by_test_id(testid)
+                assert "stale" in classes(el), testid
+                assert "line-through" in el.evaluate("e => getComputedStyle(e).textDecorationLine"), testid
+            assert page.get_by_test_id("banner").is_visible() and "STALE" in text(page, "banner")
+            # The age goes on counting: the page is fed while nothing arrives.
+            age = float(text(page, "valid").split("(")[1].split(" s)")[0])
+            wait_until(lambda: float(text(page, "valid").split("(")[1].split(" s)")[0]) > age, timeout=10)
+            assert errors == []
+
+            # The service itself gone: the page says so rather than freezing on its last event.
+            # (SIGKILL: uvicorn's graceful shutdown would wait for the page's open stream.)
+            svc.kill()
+            svc.wait(15)
+            wait_until(lambda: text(page, "state") == "NO LINK", timeout=15)
+            assert "FAULT" in classes(state) and "stale" in classes(force)
+        finally:
+            browser.close()
 
 
 def _up(base):

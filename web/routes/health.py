@@ -1,7 +1,9 @@
 from __future__ import annotations
 
+import math
+
 from fastapi import APIRouter
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from web.deps import ServiceDep
 
@@ -30,9 +32,14 @@ class Health(BaseModel):
     mechanism: str
     model: str
     counters: HealthCounters
+    stale: bool = Field(description="the latest reading is stale: the state is not ENABLED, or no sample for 0.5 s")
+    last_sample_age_s: float | None = Field(description="since the latest sample was received, s; null before any")
 
 
 @router.get("", response_model=Health, summary="Operating state (CRTK), sample rate and counters")
 def get_health(service: ServiceDep) -> Health:
     s = service.settings
-    return Health(device_id=s.device_id, mechanism=service.mechanism.name, model=s.model, **service.pipeline.health())
+    snap = service.pipeline.snapshot()
+    return Health(**{**service.pipeline.health(), "device_id": s.device_id, "mechanism": service.mechanism.name,
+                     "model": s.model, "stale": snap.stale,
+                     "last_sample_age_s": snap.age_s if math.isfinite(snap.age_s) else None})

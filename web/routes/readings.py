@@ -30,13 +30,16 @@ class ReadingOut(BaseModel):
     residual_m: float | None = Field(description="rms cable-length residual of forward kinematics, m")
     limits_exceeded: list[str] = Field(description="axes beyond the configured force and torque limits")
     status: int
-    valid: bool
-    reason: str
+    valid: bool = Field(description="the estimate is valid and fresh: false when stale, whatever the estimate was")
+    reason: str = Field(description="why not valid: the estimator's reason, or 'stale: STATE, fault' when stale")
+    stale: bool = Field(description="the state is not ENABLED, or no sample came for 0.5 s: an old reading")
+    age_s: float = Field(description="since this reading was received (host monotonic clock), s")
+    operating_state: str = Field(description="CRTK state when answered: DISABLED, ENABLED or FAULT")
 
 
-@router.get("/latest", response_model=ReadingOut, responses=errors(503), summary="The latest reading")
+@router.get("/latest", response_model=ReadingOut, responses=errors(503), summary="The latest reading, and how fresh")
 def latest(service: ServiceDep) -> ReadingOut:
-    reading = service.pipeline.latest.reading
-    if reading is None:
+    snap = service.pipeline.snapshot()
+    if snap.reading is None:
         raise HTTPException(503, "no reading yet: the driver has delivered no sample")
-    return ReadingOut(cables=list(service.mechanism.cable_names), **reading.as_dict())
+    return ReadingOut(cables=list(service.mechanism.cable_names), **{**snap.reading.as_dict(), **snap.freshness()})

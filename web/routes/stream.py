@@ -1,10 +1,13 @@
-"""The dashboard's live data: Server-Sent Events at a decimated rate, read from the latest value,
-so that no browser can slow acquisition."""
+"""The dashboard's live data: Server-Sent Events at a decimated rate, read from the pipeline's
+snapshot, so that no browser can slow acquisition. An event goes out every 1/hz s whatever
+happens: when samples stop, the events go on with the same reading marked stale and the state
+(FAULT), so the page cannot freeze on the last good forces."""
 
 from __future__ import annotations
 
 import asyncio
 import json
+import math
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
@@ -15,21 +18,34 @@ from web.deps import ServiceDep
 router = APIRouter(tags=["stream"])
 
 
+def event(service, snapshot, reading_fields: dict | None) -> dict:
+    """One event: the reading (null before the first) with its freshness, the freshness alone
+    (``valid``, ``reason``, ``stale``, ``age_s``, ``operating_state``) and the health."""
+    fresh = snapshot.freshness()
+    if not math.isfinite(fresh["age_s"]):
+        fresh["age_s"] = None  # no reading yet: JSON has no infinity
+    health = {**service.pipeline.health(), "stale": snapshot.stale, "last_sample_age_s": fresh["age_s"]}
+    return {"reading": None if reading_fields is None else {**reading_fields, **fresh}, "freshness": fresh,
+            "health": health}
+
+
 @router.get("/stream", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}},
-                             "description": "`data: {\"reading\": ..., \"health\": ...}` per event"}},
-            summary="Server-Sent Events: the latest reading and health, 1-60 times a second")
+                             "description": "`data: {\"reading\": ... or null, \"freshness\": {\"valid\", "
+                                            "\"reason\", \"stale\", \"age_s\", \"operating_state\"}, "
+                                            "\"health\": ...}` every 1/hz s, fresh or stale"}},
+            summary="Server-Sent Events: the latest reading, how fresh it is, and health, 1-60 times a second")
 async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, ge=1.0, le=60.0)) -> StreamingResponse:
     cables = list(service.mechanism.cable_names)
 
     async def events():
-        last_seq = None
+        last, fields = None, None  # the reading behind ``fields``: as_dict once per reading, not per event
         while not await request.is_disconnected():
-            reading = service.pipeline.latest.reading
-            if reading is not None and reading.seq != last_seq:
-                last_seq = reading.seq
-                payload = {"reading": {**reading.as_dict(), "cables": cables}, "health": service.pipeline.health()}
-                yield f"data: {json.dumps(payload)}\n\n"
+            snap = service.pipeline.snapshot()
+            if snap.reading is not last:
+                last = snap.reading
+                fields = None if last is None else {**last.as_dict(), "cables": cables}
+            yield f"data: {json.dumps(event(service, snap, fields))}\n\n"
             await asyncio.sleep(1.0 / hz)
 
     return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})

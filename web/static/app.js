@@ -25,8 +25,46 @@ async function call(method, path, body) {
 }
 
 // ---- live view --------------------------------------------------------------------------------
+// An event comes every 1/30 s whatever happens; when the samples stop it carries the same reading
+// marked stale, with the state. Values are shown struck through and grey when stale, grey when
+// invalid; the state is a badge (red for FAULT), and a banner says what is wrong.
+const VALUE_IDS = ["force-x", "force-y", "force-z", "force-magnitude", "torque", "tip", "tensions"];
+const LINK_TIMEOUT_MS = 2000; // no event for this long: the service itself is gone
+let lastSeq = null;
+let lastEvent = 0;
+let quality = "";
+
+function setState(state, cls) {
+  $("state").textContent = state;
+  $("state").className = `state ${cls || state}`;
+}
+
+function setQuality(q) { // "", "invalid" or "stale"
+  quality = q;
+  VALUE_IDS.forEach((id) => { $(id).classList.toggle("stale", q === "stale"); $(id).classList.toggle("invalid", q === "invalid"); });
+}
+
+function banner(text) {
+  $("banner").textContent = text || "";
+  $("banner").hidden = !text;
+}
+
 function show(msg) {
-  const r = msg.reading, h = msg.health;
+  lastEvent = Date.now();
+  const r = msg.reading, h = msg.health, fresh = msg.freshness;
+  const state = fresh.operating_state;
+  setState(state);
+  $("rate").textContent = fmt(h.sample_rate_hz, 0);
+  const c = h.counters;
+  $("counters").innerHTML = ["samples", "frames", "bad_frames", "gaps", "invalid_estimates", "unusable_samples",
+    "missing_frames", "bus_errors", "reconnects"].map((k) => `<tr><th>${k}</th><td>${c[k]}</td></tr>`).join("");
+  if (!r) {
+    $("valid").textContent = `no reading yet${h.fault ? `: ${h.fault}` : ""}`;
+    $("valid").className = "invalid";
+    setQuality("stale");
+    banner(state === "FAULT" ? `FAULT: ${h.fault}` : "");
+    return;
+  }
   const f = r.force;
   $("force-x").textContent = fmt(f[0]);
   $("force-y").textContent = fmt(f[1]);
@@ -34,22 +72,42 @@ function show(msg) {
   $("force-magnitude").textContent = fmt(Math.hypot(...f));
   $("torque").textContent = r.torque.map((v) => fmt(v, 4)).join(" ");
   $("tip").textContent = r.displacement.map((v) => fmt(v * 1e3, 3)).join(" ");
-  $("state").textContent = h.operating_state;
-  $("state").className = h.operating_state;
-  $("rate").textContent = fmt(h.sample_rate_hz, 0);
-  $("valid").textContent = r.valid ? "valid" : `INVALID: ${r.reason}`;
-  $("valid").className = r.valid ? "" : "invalid";
+  if (fresh.stale) {
+    $("valid").textContent = `STALE (${fmt(fresh.age_s, 1)} s)`; // the reason is in the banner
+    $("valid").title = fresh.reason;
+    $("valid").className = "stale-label";
+    setQuality("stale");
+    banner(`${state}${h.fault ? `: ${h.fault}` : ""}: the values shown are STALE (${fmt(fresh.age_s, 1)} s old)`);
+  } else {
+    $("valid").textContent = fresh.valid ? "valid" : `INVALID: ${fresh.reason}`;
+    $("valid").title = "";
+    $("valid").className = fresh.valid ? "" : "invalid";
+    setQuality(fresh.valid ? "" : "invalid");
+    banner("");
+  }
   const max = Math.max(...r.tensions, 1);
   $("tensions").innerHTML = r.cables.map((c, i) =>
     `<div>${c} <span class="bar" style="width:${(120 * r.tensions[i]) / max}px"></span> ${fmt(r.tensions[i], 2)}</div>`).join("");
-  const c = h.counters;
-  $("counters").innerHTML = ["samples", "frames", "bad_frames", "gaps", "invalid_estimates", "unusable_samples",
-    "missing_frames", "bus_errors", "reconnects"].map((k) => `<tr><th>${k}</th><td>${c[k]}</td></tr>`).join("");
-  history.push(f.slice());
-  if (history.length > HISTORY) history.shift();
+  if (r.seq !== lastSeq && !fresh.stale) { // the chart takes fresh readings once each
+    lastSeq = r.seq;
+    history.push(f.slice());
+    if (history.length > HISTORY) history.shift();
+  }
   drawChart();
   drawSketch(r);
 }
+
+// The stream itself gone (the service stopped, the network): say so rather than freeze.
+setInterval(() => {
+  if (lastEvent && Date.now() - lastEvent > LINK_TIMEOUT_MS) {
+    setState("NO LINK", "FAULT");
+    setQuality("stale");
+    $("valid").textContent = `STALE (${fmt((Date.now() - lastEvent) / 1000, 1)} s)`;
+    $("valid").className = "stale-label";
+    banner("no data from the service: the values shown are STALE");
+    drawChart();
+  }
+}, 500);
 
 function drawChart() {
   const cv = $("force-chart"), g = cv.getContext("2d");
@@ -70,6 +128,11 @@ function drawChart() {
   });
   g.fillStyle = "#666";
   g.fillText(`±${fmt(span, 2)} N, last ${HISTORY / 30} s: x red, y green, z blue`, 6, 12);
+  if (quality === "stale") {
+    g.fillStyle = "#0003"; g.fillRect(0, 0, cv.width, cv.height);
+    g.fillStyle = "#c0392b"; g.font = "bold 28px system-ui, sans-serif";
+    g.fillText("STALE", cv.width / 2 - 45, cv.height / 2 + 10); g.font = "10px sans-serif";
+  }
 }
 
 function rotate(q, v) { // quaternion xyzw applied to a 3-vector
@@ -93,7 +156,7 @@ function drawSketch(r) {
   const anchors = mech.mobile.map((m) => { const v = rotate(r.orientation, m); return [origin[0] + v[0], origin[1] + v[1], origin[2] + v[2]]; });
   anchors.forEach((a, i) => {
     const heat = Math.min(1, r.tensions[i] / (2 * mech.preload_n[i]));
-    g.strokeStyle = `rgb(${Math.round(255 * heat)},60,${Math.round(255 * (1 - heat))})`;
+    g.strokeStyle = quality ? "#aaa" : `rgb(${Math.round(255 * heat)},60,${Math.round(255 * (1 - heat))})`;
     const [x0, y0] = s(a), [x1, y1] = s(mech.fixed[i]);
     g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke();
   });
