@@ -22,6 +22,22 @@ from daq_service.store import read_json, write_json
 from daq_service.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 
 STALL_S = 5.0  # a tare or a point fails when no sample arrives for this long, however many it wants
+# An average may lose a few samples to the validity tests' false alarms (about 0.2 % on a clean
+# bench): it is refused only when more than this share is invalid, and averages the valid ones.
+MAX_INVALID_FRACTION = 0.02
+
+
+class TooManyInvalid(RuntimeError):
+    pass
+
+
+def valid_only(readings: list) -> list:
+    """The valid readings of an average, or TooManyInvalid naming how many were not and why."""
+    bad = [r for r in readings if not r.valid]
+    if len(bad) > MAX_INVALID_FRACTION * len(readings):
+        raise TooManyInvalid(f"{len(bad)} of {len(readings)} samples invalid (at most "
+                             f"{MAX_INVALID_FRACTION:.0%} may be): {bad[0].reason}")
+    return [r for r in readings if r.valid]
 
 
 class NotFound(KeyError):
@@ -130,9 +146,10 @@ class BenchState:
         with self._lock:
             if cal.applied_at is not None:
                 raise Conflict(f"calibration {cal_id} was applied while this point was averaged: not added")
-            if any(not r.valid for r in readings):
-                raise Conflict(f"{sum(not r.valid for r in readings)} of {len(readings)} samples invalid: "
-                               f"{next(r.reason for r in readings if not r.valid)}")
+            try:
+                readings = valid_only(readings)
+            except TooManyInvalid as exc:
+                raise Conflict(str(exc)) from exc
             forces = np.array([r.estimate.force for r in readings])
             spread = forces.std(axis=0)
             if np.any(spread > max_spread_n):

@@ -57,6 +57,10 @@ def _add_run(sub) -> None:
     p.add_argument("--token", help="bearer token for mutating endpoints (or DAQ_TOKEN); random when unset")
     p.add_argument("--sim-stiffness-scale", type=float, metavar="S",
                    help="the simulated springs are S times as stiff as the mechanism file says")
+    p.add_argument("--stiffness-uncertainty", type=float, metavar="U",
+                   help="declared uncertainty of the springs' rates, relative 1 sigma (0.1 for +-10 %%): widens sigma "
+                        "and the consistency tests under load")
+    p.add_argument("--sensor-noise", type=float, metavar="M", help="declared spring-sensor noise, 1 sigma, m")
     p.add_argument("--rerun", metavar="TARGET", help="the bench in rerun: save:FILE, spawn, connect:URL or serve")
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
@@ -117,6 +121,7 @@ def parser() -> argparse.ArgumentParser:
     ex.add_argument("--model", choices=["exact", "paper"])
     ex.add_argument("--notes", default="")
     ex.add_argument("--sim-stiffness-scale", type=float, metavar="S")
+    ex.add_argument("--stiffness-uncertainty", type=float, metavar="U")
     ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
     ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare)")
     ta.add_argument("--samples", type=int, default=500)
@@ -184,6 +189,10 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["ramp_s"] = a.sim_ramp
     if a.sim_stiffness_scale is not None:
         driver["stiffness_scale"] = a.sim_stiffness_scale
+    if a.stiffness_uncertainty is not None:
+        driver["stiffness_uncertainty"] = a.stiffness_uncertainty
+    if a.sensor_noise is not None:
+        driver["sensor_noise_m"] = a.sensor_noise
     api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port), ("cors_origins", a.cors_origin)) if v is not None}
     if a.no_api:
         api["enabled"] = False
@@ -341,6 +350,8 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         driver = {"type": "serial", "port": a.serial}
     if a.sim_stiffness_scale:
         driver["stiffness_scale"] = a.sim_stiffness_scale
+    if a.stiffness_uncertainty is not None:
+        driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sim_damping:
         driver["damping_n_s_per_m"] = a.sim_damping
     over = {"mechanism": protocol.mechanism, "status_line": False, "zenoh": {"enabled": False}}

@@ -21,6 +21,7 @@ from typing import Protocol as TypingProtocol
 import numpy as np
 
 from daq_service import __version__
+from daq_service.bench_state import TooManyInvalid, valid_only
 from daq_service.store import write_json
 
 SETTLE_WINDOW = 100
@@ -225,11 +226,15 @@ class ExperimentRun:
         deadline = time.monotonic() + SETTLE_TIMEOUT_S
         while time.monotonic() < deadline:
             window = pipeline.collect(SETTLE_WINDOW, 10.0)
-            forces = np.array([r.force for r in window if r.valid])
-            if len(forces) == len(window) and forces.std(axis=0).max() < self.protocol.settle_spread_n:
-                readings = pipeline.collect(self.protocol.window_samples, 30.0)
-                if all(r.valid for r in readings):
-                    return readings
+            try:
+                forces = np.array([r.force for r in valid_only(window)])
+            except TooManyInvalid:
+                continue
+            if forces.std(axis=0).max() < self.protocol.settle_spread_n:
+                try:
+                    return valid_only(pipeline.collect(self.protocol.window_samples, 30.0))
+                except TooManyInvalid:
+                    continue
         raise ExperimentError(f"the reading did not settle within {SETTLE_TIMEOUT_S:.0f} s")
 
     def _row(self, i: int, step: Step, readings) -> Row:

@@ -67,6 +67,16 @@ def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.
     return np.broadcast_to(noise, (n,)).copy(), resolution
 
 
+def declared_stiffness_uncertainty(settings: Settings, mech: Mechanism) -> np.ndarray:
+    u = np.asarray(settings.driver.stiffness_uncertainty, float)
+    if u.ndim and u.shape != (mech.n_cables,):
+        raise ValueError(f"driver.stiffness_uncertainty has {u.size} values for {mech.n_cables} cables: give one, "
+                         "or one per cable")
+    if not np.all(np.isfinite(u) & (u >= 0) & (u < 1)):
+        raise ValueError("driver.stiffness_uncertainty must be between 0 and 1 (relative, 1 sigma)")
+    return np.broadcast_to(u, (mech.n_cables,)).copy()
+
+
 def simulated_can_device(settings: Settings, mech: Mechanism, driver):
     """The simulated bench on python-can's virtual bus, beside the driver, in this process."""
     from simulated_hw.bench import SimulatedBench
@@ -100,7 +110,8 @@ class Service:
         noise, resolution = declared_noise(settings, self.mechanism)
         v = settings.validity
         self.estimator = Estimator(self.mechanism, settings.model, noise, resolution,
-                                   ValidityConfig(v.alpha, tuple(v.windows), v.max_condition))
+                                   ValidityConfig(v.alpha, tuple(v.windows), v.max_condition),
+                                   declared_stiffness_uncertainty(settings, self.mechanism))
         self.session: zenoh.Session | None = None
         self.zenoh_config_file = None
         self.status: StatusLine | None = None

@@ -39,6 +39,9 @@ class DriverSettings(_Section):
     sensor_noise_m: float | list[float] = Field(
         1e-6, description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
                           "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity")
+    stiffness_uncertainty: float | list[float] = Field(
+        0.0, description="declared uncertainty of each spring's rate against the mechanism file, relative, 1 sigma "
+                         "(0.1 for stock springs of +-10 %): it widens sigma and the consistency tests under load")
 
 
 class ValiditySettings(_Section):

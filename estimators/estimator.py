@@ -87,7 +87,8 @@ class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
     def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float | np.ndarray = 1e-6,
-                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = ValidityConfig()) -> None:
+                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = ValidityConfig(),
+                 stiffness_uncertainty: float | np.ndarray = 0.0) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
@@ -104,11 +105,13 @@ class Estimator:
         sensor = np.broadcast_to(np.asarray(sensor_noise_m, float), (mech.n_cables,))
         resolution = np.broadcast_to(np.asarray(resolution_m, float), (mech.n_cables,))
         self.noise_m = np.sqrt(sensor**2 + resolution**2 / 12.0)
+        self.stiffness_uncertainty = np.broadcast_to(np.asarray(stiffness_uncertainty, float), (mech.n_cables,)).copy()
         self.validity = validity
         self.redundancy = mech.n_cables - mech.dof
         self.redundancy_note = redundancy_note(self.redundancy)
         self.consistency = ConsistencyTest(self.redundancy, mech.cable_names, validity)
-        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m])
+        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m,
+                                  self.stiffness_uncertainty])
         self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
                       model == "paper")
         self._names = np.array(mech.cable_names)

@@ -8,8 +8,10 @@ Forward kinematics (eq. 1) is Gauss-Newton on the cable lengths. With the twist 
 frame, dl_i = -r_i . dp - ((S p_Ai) x r_i) . omega, so the Jacobian of the lengths is exactly -Q^T:
 the structure matrix of eq. 2 serves both the statics and the kinematics. The step solves
 (Q W Q^T) step = Q W (l - l_measured), the weighted least-squares step when there are more cables
-than degrees of freedom, W the inverse variance of each cable's measured length (its spring
-sensor's noise times k_spring / k_eq).
+than degrees of freedom, W the inverse variance of each cable's measured length: its spring
+sensor's noise times k_spring / k_eq, and the declared uncertainty u of the spring rate, which
+puts u k_s e / k_cable into the length (the cable's own stretch follows the tension) and u k_s e
+into the tension.
 
 What is left over is a test of the sensors (``consistency``): with r_i the length residuals and
 sigma_i their noise, chi2 = sum (r_i / sigma_i)^2 follows a chi-square distribution with
@@ -367,18 +369,21 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
     """One sample, warm-started from (p, S) (updated in place when the estimate is valid).
 
     vectors rows: com, point_p, weight (m g), tip0, p0, (size L, 0, 0); springs rows: k_spring,
-    k_eq, T0, l0, sensor noise (m, 1 sigma).
+    k_eq, T0, l0, sensor noise (m, 1 sigma), spring-rate uncertainty (relative, 1 sigma).
     Tensions: T_1 = T_0 + dT with dT = k_spring * elongation; lengths l = l_0 + dT / k_eq.
     Wrench, paper (eq. 5): U_P = -Q_0 dT; exact: U_P = -Q_1 T_1 - U_G(pose_1). Moments are about
     A's origin G, and the torque reported is about P.
     """
     n = fixed.shape[0]
     com, point_p, mg, tip0 = vectors[0], vectors[1], vectors[2], vectors[3]
-    k_spring, k_eq, T0, l0, noise = springs[0], springs[1], springs[2], springs[3], springs[4]
+    k_spring, k_eq, T0, l0, noise, u = springs[0], springs[1], springs[2], springs[3], springs[4], springs[5]
     dT = k_spring * elongation
     T1 = T0 + dT
     target = l0 + dT / k_eq
-    sigma_l = np.maximum(noise * k_spring / k_eq, 1e-15)
+    ratio = k_spring / k_eq
+    spread = u * elongation  # a spring-rate error u reads as if the elongation were off by u e
+    sigma_e = np.sqrt(noise**2 + spread**2)
+    sigma_l = np.maximum(np.sqrt((noise * ratio) ** 2 + (spread * (ratio - 1.0)) ** 2), 1e-15)
     weight = (np.min(sigma_l) / sigma_l) ** 2
     Q = np.empty((6, n))
     length = np.empty(n)
@@ -418,7 +423,7 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
                            weight)
     else:
         J = np.full((6, n), np.nan)
-    wrench_sigma(J, noise, arm_p, out)
+    wrench_sigma(J, sigma_e, arm_p, out)
     out[RESIDUAL] = math.sqrt(np.mean((length - target) ** 2))
     if converged:
         consistency(Q, dofs, length - target, sigma_l, weight, vectors[5, 0], out)

@@ -84,3 +84,22 @@ def test_an_ill_conditioned_structure_matrix_is_invalid_with_the_reason():
     tight = Estimator(MECH, validity=ValidityConfig(max_condition=2.0))  # bench II sits at about 24
     r = tight.update(np.zeros(MECH.n_cables))
     assert not r.valid and "ill-conditioned" in r.reason
+
+
+def test_a_declared_spring_rate_uncertainty_covers_a_stiffness_error_and_widens_sigma():
+    """Springs 10 % stiffer than the file: undeclared, heavy loads are invalid (the lengths bend beyond
+    1 um); declared as u = 0.1, they are valid and their error within their (wider) sigma."""
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.schedule import make_schedule
+
+    bench = SimulatedBench(MECH, make_schedule("none", False, 0.0), 1000.0, 1e-6, stiffness_scale=1.1)
+    tare = np.mean([bench.tick().counts * 1e-7 for _ in range(300)], axis=0)
+    load = np.array([2.0, 1.0, -9.57])
+    bench.set_load(load)
+    e = np.array([bench.tick().counts * 1e-7 for _ in range(300)]) - tare
+    undeclared = Estimator(MECH).estimate_batch(e)
+    declared = Estimator(MECH, stiffness_uncertainty=0.1).estimate_batch(e)
+    assert undeclared.valid.mean() < 0.05
+    assert declared.valid.all()
+    assert np.max(np.abs(declared.force - load) / declared.sigma_force) < 3.0
+    assert np.all(declared.sigma_force.mean(axis=0) > 20 * undeclared.sigma_force.mean(axis=0))

@@ -65,7 +65,7 @@ def error_pct(measured, applied):
 
 
 def test_tare_round_trip_and_refusals(procs, tmp_path):
-    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1", "--stiffness-uncertainty", "0.1")
     assert b.get("/tare")["source"] == "model"
     untared = b.get("/readings/latest")  # stiffer springs sit elsewhere at rest than the model says
     assert not untared["valid"] and untared["reason"]  # lengths that disagree, or no pose that fits them
@@ -79,12 +79,14 @@ def test_tare_round_trip_and_refusals(procs, tmp_path):
     h1 = b.get("/health")["counters"]
     b.force(200)
     h2 = b.get("/health")["counters"]
-    assert h2["gaps"] == 0 and h2["invalid_estimates"] == h1["invalid_estimates"]  # no hole, no glitch after
+    # No hole and no glitch after: what is invalid is the validity tests' false alarms (about 0.2 %).
+    assert h2["gaps"] == 0
+    assert h2["invalid_estimates"] - h1["invalid_estimates"] <= 0.01 * (h2["samples"] - h1["samples"])
     assert b.get("/tare")["offsets_m"] == tare["offsets_m"]
 
 
 def test_calibration_finds_the_stiffness_error_and_survives_a_restart(procs, tmp_path):
-    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1", "--stiffness-uncertainty", "0.1")
     b.post("/tare", {"samples": 300})
     check = np.array([1.2, -0.8, -5.0])  # not among the fit's loads
     b.load(check.tolist())
@@ -106,7 +108,7 @@ def test_calibration_finds_the_stiffness_error_and_survives_a_restart(procs, tmp
     assert calibrated < 1.0
     b.stop()
 
-    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1")
+    b = Bench(procs, tmp_path, "--sim-stiffness-scale", "1.1", "--stiffness-uncertainty", "0.1")
     active = b.get("/calibration")["active"]
     assert active["id"] == sid and len(active["points"]) == 6 and active["software_version"]
     assert active["mechanism"] == "mm2_bench_ii"

@@ -22,7 +22,8 @@ TOKEN = "browser-token"
 def service(procs, tmp_path):
     port = free_port()
     procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
-                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN, "--sim-stiffness-scale", "1.1")
+                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN, "--sim-stiffness-scale", "1.1",
+                "--stiffness-uncertainty", "0.1")
     base = f"http://127.0.0.1:{port}"
     wait_until(lambda: _up(base), timeout=40)
     return base
