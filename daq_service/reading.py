@@ -59,7 +59,8 @@ class Reading:
 
     def _fields(self, e, s) -> dict:
         return {
-            "t": s.t_wall, "t_device": s.t_device, "seq": s.seq, "frame": "B",
+            "t": s.t_wall, "t_device": s.t_device,
+            "t_device_host": s.t_device_host if math.isfinite(s.t_device_host) else None, "seq": s.seq, "frame": "B",
             "force": self.force.tolist(), "torque": e.torque.tolist(),
             "position": e.position.tolist(), "displacement": self.displacement.tolist(),
             "force_uncalibrated": e.force.tolist(), "displacement_uncalibrated": e.displacement.tolist(),
@@ -68,6 +69,7 @@ class Reading:
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
             "sigma_force": e.sigma_force.tolist(), "sigma_torque": e.sigma_torque.tolist(),
             "residual_m": e.residual_m if math.isfinite(e.residual_m) else None,
+            "chi2": e.chi2 if math.isfinite(e.chi2) else None,
             "status": int(s.status), "valid": self.valid, "reason": self.reason,
             "limits_exceeded": list(self.exceeded),
         }

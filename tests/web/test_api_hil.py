@@ -31,8 +31,13 @@ def test_health_latest_and_docs(procs):
     assert h["operating_state"] == "ENABLED" and h["mechanism"] == "mm2_bench_ii" and h["device_id"] == "bench"
     assert 450 < h["sample_rate_hz"] < 550
     assert h["counters"]["samples"] > h1["counters"]["samples"]
-    assert h["counters"]["bad_frames"] == 0 and h["counters"]["invalid_estimates"] == 0
-    r = httpx.get(f"{base}/api/v1/readings/latest").json()
+    # What is invalid on a clean bench is the validity tests' false alarms (about 0.2 %).
+    assert h["counters"]["bad_frames"] == 0 and h["counters"]["invalid_estimates"] <= 0.01 * h["counters"]["samples"]
+    assert h["validity"]["redundancy"] == 2 and "named" in h["validity"]["note"]
+    assert h["counters"]["loop_errors"] == 0 and h["counters"]["restarts"] == 0
+    r = wait_until(lambda: (x := httpx.get(f"{base}/api/v1/readings/latest").json())["valid"] and x, timeout=10)
+    assert r["chi2"] is not None
+    assert r["t_device_host"] is None or abs(r["t_device_host"] - r["t"]) < 1.0  # the device's clock on the host's
     assert r["valid"] and r["frame"] == "B" and len(r["tensions"]) == 8 and len(r["cables"]) == 8
     assert np.linalg.norm(r["force"]) < 0.05  # unloaded: zero within the sensors' noise
     assert len(r["sigma_force"]) == 3 and all(0 < s < 0.05 for s in r["sigma_force"])

@@ -21,7 +21,18 @@ class HealthCounters(BaseModel):
     missing_frames: int
     bus_errors: int
     stuck: int
+    restarts: int = Field(description="the device's sequence started again (a reset)")
+    overruns: int = Field(description="samples the device flagged DEVICE_OVERRUN (it dropped some of its own)")
+    duplicates: int = Field(description="samples that repeated the previous sequence number, dropped")
+    loop_errors: int = Field(description="exceptions in a sample's path, each a FAULT; the loop went on")
     dropped_by_sinks: dict[str, int]
+
+
+class Validity(BaseModel):
+    redundancy: int = Field(description="cables - degrees of freedom: what the consistency tests have to work with")
+    note: str = Field(description="what that redundancy can and cannot detect")
+    false_alarm_rate: float = Field(description="of each consistency test on a clean bench")
+    sensor_noise_m: list[float] = Field(description="declared noise per channel with the resolution's share, m")
 
 
 class Health(BaseModel):
@@ -32,6 +43,7 @@ class Health(BaseModel):
     mechanism: str
     model: str
     counters: HealthCounters
+    validity: Validity
     stale: bool = Field(description="the latest reading is stale: the state is not ENABLED, or no sample for 0.5 s")
     last_sample_age_s: float | None = Field(description="since the latest sample was received, s; null before any")
 

@@ -11,7 +11,9 @@ router = APIRouter(prefix="/readings", tags=["readings"])
 
 class ReadingOut(BaseModel):
     t: float = Field(description="unix time the frame was received, s")
-    t_device: float = Field(description="device clock, s")
+    t_device: float = Field(description="device clock, s: unwrapped, continuous across device restarts")
+    t_device_host: float | None = Field(description="the device's clock mapped onto the host's unix clock (offset and "
+                                                    "drift fitted online), s; null until mapped")
     seq: int
     frame: str = Field(description="frame of force, torque and positions")
     force: list[float | None] = Field(description="N, at P (null where an invalid estimate has no number)")
@@ -27,6 +29,7 @@ class ReadingOut(BaseModel):
     spring_stretch: list[float] = Field(description="raw: each spring's stretch from its free length, m")
     sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise, N")
     sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, N m")
+    chi2: float | None = Field(description="the cable-length residual's chi-square against the declared noise")
     residual_m: float | None = Field(description="rms cable-length residual of forward kinematics, m")
     limits_exceeded: list[str] = Field(description="axes beyond the configured force and torque limits")
     status: int
