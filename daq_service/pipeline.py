@@ -43,6 +43,7 @@ class Counters:
     invalid_estimates: int = 0
     unusable_samples: int = 0  # saturated or faulty channels reported by the device
     loop_errors: int = 0  # exceptions in a sample's path, each a FAULT (the loop goes on)
+    faults: int = 0  # times the state entered FAULT
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,6 +253,7 @@ class Pipeline:
     def _fault(self, why: str) -> None:
         if self.state is not OperatingState.FAULT:
             log.error("FAULT: %s", why)
+            self.counters.faults += 1
         self.state, self.fault = OperatingState.FAULT, why
 
     def _reconnect(self) -> None:

@@ -33,6 +33,7 @@ from daq_service.pipeline import OperatingState, Pipeline
 from daq_service.reading import Reading
 from daq_service.sinks.base import SinkRunner
 from drivers.base import DeviceNotFound, DriverBase, EndOfStream, Sample, Status
+from drivers.serial.codec import SEQ_MODULO, Frame, StreamDecoder, encode
 from estimators.estimator import Estimator
 from estimators.mechanism import MM, Mechanism, load_mechanism
 from simulated_hw.bench import SimulatedBench
@@ -54,11 +55,13 @@ class Fault:
     restart: bool = False  # the device's sequence and clock start again from 0 at ``start``
     overrun: bool = False  # the device skips 50 samples of its own at ``start`` and says so
     drop_rate: float = 0.0  # samples lost on the way
+    corrupt_rate: float = 0.0  # bytes of the serial frames corrupted on the way (the real codec decodes them)
     silent_s: float = 0.0  # at ``start`` the device sends nothing (garbage only) for this long
     garbage: bool = False  # ... and what it sends meanwhile is bytes that decode to no frame
     dies_s: float = 0.0  # at ``start`` the device goes away for this long (reads raise)
     bad_tare: bool = False  # a tare of the wrong shape is swapped in between start and stop
     stiffness_scale: float = 1.0  # the springs stiffer than the file says: a model error
+    declared_stiffness_uncertainty: float = 0.0  # what the device configuration declares of it
     detectable: bool = True  # the redundancy (or the state) can see it; else a figure is stated
     note: str = ""
 
@@ -75,11 +78,14 @@ def faults(samples: int) -> tuple[list[Fault], tuple[int, int]]:
         Fault("device restart (sequence back to 0)", restart=True),
         Fault("device overrun (50 samples skipped)", overrun=True),
         Fault("5 % of samples lost", drop_rate=0.05),
+        Fault("serial: 1 % of bytes corrupted", corrupt_rate=0.01),
         Fault("garbage on the line for 1.5 s", silent_s=1.5, garbage=True),
         Fault("device killed for 1.5 s", dies_s=1.5),
         Fault("exception in the loop (a 7-offset tare)", bad_tare=True),
         Fault("springs 10 % stiffer than the file (model error, tared)", stiffness_scale=1.1, detectable=False,
               note="a model error, not a sensor fault: calibration's job; seen only where it bends the lengths"),
+        Fault("springs 10 % stiffer, declared (stiffness_uncertainty 0.1)", stiffness_scale=1.1,
+              declared_stiffness_uncertainty=0.1),
     ]
     return base, (a, b)
 
@@ -100,7 +106,7 @@ class FaultyBench(DriverBase):
         self._pause_until = 0.0
         self._dead_until = 0.0
         self._paused_once = False
-        self._seq_shift = 0
+        self._decoder = StreamDecoder()
 
     def open(self) -> None:
         if time.monotonic() < self._dead_until:
@@ -151,9 +157,20 @@ class FaultyBench(DriverBase):
             status |= Status.DEVICE_OVERRUN
         if f.restart and i >= self.a:
             seq, t = seq - self.a, t - self.a / RATE_HZ
-        values = np.rint(stretch / self.bench.scale.scale) * self.bench.scale.scale
+        counts = np.rint(stretch / self.bench.scale.scale).astype(np.int64)
         if f.drop_rate and inside and self._rng.random() < f.drop_rate:
             return None
+        if f.corrupt_rate and inside:
+            wire = bytearray(encode(Frame(seq, round(t * 1e6), int(status), counts)))
+            hit = self._rng.random(len(wire)) < f.corrupt_rate
+            wire = bytes(b ^ int(self._rng.integers(1, 256)) if h else b for b, h in zip(wire, hit, strict=True))
+            before = self._decoder.bad_frames
+            frames = self._decoder.feed(wire)
+            self.counters.bad_frames += self._decoder.bad_frames - before
+            if len(frames) != 1 or frames[0].seq != seq % SEQ_MODULO:
+                return None
+            counts = frames[0].counts
+        values = counts * self.bench.scale.scale
         t_mono = time.monotonic()
         load = self.bench.load_at(i / RATE_HZ)
         self.truth[t_mono] = load
@@ -197,7 +214,8 @@ def _reason_kind(reason: str) -> str:
 
 def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, int], seed: int = 0,
               record: Path | None = None, estimator_factory: Callable[[], Estimator] | None = None) -> Outcome:
-    estimator = estimator_factory() if estimator_factory else Estimator(mech)
+    estimator = estimator_factory() if estimator_factory else Estimator(
+        mech, stiffness_uncertainty=fault.declared_stiffness_uncertainty)
     driver = FaultyBench(mech, fault, samples, window, seed)
     collect = _Collect()
     pipeline = Pipeline(driver, estimator, [SinkRunner(collect, capacity=samples + 1000)])
@@ -235,6 +253,7 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
     stop.set()
     poller.join(1.0)
     pipeline.stop()
+    out.fault_seen = out.fault_seen or pipeline.counters.faults > 0
     for r in collect.readings:
         out.published += 1
         kind = _reason_kind(r.reason)

@@ -25,6 +25,7 @@ class HealthCounters(BaseModel):
     overruns: int = Field(description="samples the device flagged DEVICE_OVERRUN (it dropped some of its own)")
     duplicates: int = Field(description="samples that repeated the previous sequence number, dropped")
     loop_errors: int = Field(description="exceptions in a sample's path, each a FAULT; the loop went on")
+    faults: int = Field(description="times the state entered FAULT")
     dropped_by_sinks: dict[str, int]
 
 
