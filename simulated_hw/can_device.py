@@ -1,6 +1,11 @@
 """The simulated bench as a CAN device: the frames of ``drivers/can/miri.dbc`` on python-can's
 virtual bus, as a USB-CAN adapter speaking slcan (Lawicel) over a pseudo-terminal, or as a
 socketcand gateway on TCP loopback (channel ``can0``). Faults are injected on request.
+
+A cycle goes out in identifier order (springs, encoders, then Sync, as one controller sending by
+priority would), or shuffled (the ``shuffle`` fault: nodes sending on their own). The socketcand
+gateway stamps each frame with its own clock when it sends it, as a real one stamps the time its
+SocketCAN received the frame; frames on the virtual bus get python-can's send time.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import can
 import numpy as np
 
 from drivers.can.channels import ChannelConfig
-from drivers.can.protocol import encoder_frame, spring_frame, sync_frame
+from drivers.can.protocol import COUNT_LIMIT, encoder_frame, spring_frame, sync_frame
 from simulated_hw.bench import SimulatedBench
 
 
@@ -32,6 +37,7 @@ class CanFaults:
     burst_until_s: float = 0.0  # until then, noise of burst_sigma_m on every channel
     burst_sigma_m: float = 0.0
     silent_until_s: float = 0.0  # until then, nothing at all: a disconnected cable or gateway
+    shuffle: bool = False  # each cycle's frames in a random order
     sent: int = 0
     dropped: int = 0
     corrupted: int = 0
@@ -53,21 +59,27 @@ class CanFaults:
             self.burst_until_s = now_s + float(command["seconds"])
         elif name == "disconnect":
             self.silent_until_s = now_s + float(command["seconds"])
+        elif name == "shuffle":
+            self.shuffle = bool(command.get("on", True))
         elif name == "clear":
             self.loss_rate = self.corrupt_rate = self.bus_error_rate = 0.0
             self.stuck_channel, self.burst_until_s, self.silent_until_s = None, 0.0, 0.0
+            self.shuffle = False
         else:
             raise ValueError(f"unknown fault {name!r}")
 
 
 @dataclass
 class CanFrameSource:
-    """The bench's cycle as CAN messages: one per channel, then Sync."""
+    """The bench's cycle as CAN messages: one per channel, then Sync. ``counter_offset`` and
+    ``device_time_offset_us`` start the device's counters elsewhere than 0 (near a wrap, say)."""
 
     bench: SimulatedBench
     channels: list[ChannelConfig]
     faults: CanFaults = field(default_factory=CanFaults)
     seed: int = 2
+    counter_offset: int = 0
+    device_time_offset_us: int = 0
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -89,19 +101,25 @@ class CanFrameSource:
         self._last_counts = counts.copy()
         velocity = np.clip(counts - self._previous, -32768, 32767).astype(np.int64)
         self._previous = counts
+        saturated = np.abs(counts) > COUNT_LIMIT  # beyond the frame's int28: clipped, and flagged (status bit 0)
+        counts = np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT)
         frames = []
-        for ch, c, v in zip(self.channels, counts, velocity):
+        counter = seq + self.counter_offset
+        for ch, c, v, sat in zip(self.channels, counts, velocity, saturated):
             if ch.kind == "spring":
-                frames.append(spring_frame(ch.node, int(c), 0, seq))
+                frames.append(spring_frame(ch.node, int(c), int(sat), counter))
             else:
-                frames.append(encoder_frame(ch.node, int(c), int(v), 0, seq))
-        frames.append(sync_frame(seq, round(t * 1e6)))
+                frames.append(encoder_frame(ch.node, int(c), int(v), int(sat), counter))
+        frames.append(sync_frame(counter, round(t * 1e6) + self.device_time_offset_us))
+        frames.sort(key=lambda frame: frame[0])  # by priority: the lowest identifier wins arbitration
+        if f.shuffle:
+            frames = [frames[i] for i in self._rng.permutation(len(frames))]
         out = []
         for can_id, data in frames:
             if self._rng.random() < f.loss_rate:
                 f.dropped += 1
                 continue
-            if can_id != 0x080 and self._rng.random() < f.corrupt_rate:
+            if self._rng.random() < f.corrupt_rate:
                 buf = bytearray(data)
                 buf[int(self._rng.integers(0, len(buf) - 1))] ^= 0x10
                 data = bytes(buf)
@@ -179,6 +197,7 @@ class SlcanDevice(_Paced):
         self.path = os.ttyname(self._slave)
         self.is_open = False
         self._commands = bytearray()
+        self._unsent = b""  # the tail of a line the pseudo-terminal did not take yet
         self.overflowed = 0
 
     def _serve_commands(self) -> None:
@@ -198,12 +217,18 @@ class SlcanDevice(_Paced):
             self._write(reply.encode())
 
     def _write(self, data: bytes) -> None:
-        try:
-            os.write(self.master, data)
-        except BlockingIOError:
+        """Whole lines only: a full pseudo-terminal drops the new lines (an adapter's overrun), never
+        half of one, which would glue two frames into garbage."""
+        if data and len(self._unsent) > 65536:
             self.overflowed += 1
-        except OSError:
+            data = b""
+        self._unsent += data
+        try:
+            self._unsent = self._unsent[os.write(self.master, self._unsent):] if self._unsent else b""
+        except BlockingIOError:
             pass
+        except OSError:
+            self._unsent = b""
 
     def emit(self, messages: list[can.Message]) -> None:
         self._serve_commands()
@@ -295,8 +320,8 @@ class SocketcandDevice(_Paced):
         if not messages and time_silent(self.source):
             return self._drop()
         parts = []
+        secs = f"{time.time():.6f}"  # the gateway's receive time, on its clock
         for m in messages:
-            secs = f"{m.timestamp:.6f}"
             if m.is_error_frame:
                 parts.append(f"< error {m.arbitration_id & 0x1FFFFFFF:08X} {secs} >")
             else:

@@ -105,20 +105,21 @@ def zenoh_session_to(endpoint: str, proc: subprocess.Popen):
     return wait_until(try_open, timeout=30)
 
 
-def read_for(driver, seconds: float) -> list:
-    """The samples an open driver delivers in ``seconds``."""
-    samples, end = [], time.monotonic() + seconds
-    while time.monotonic() < end:
+def read_for(driver, seconds: float, at_least: int = 0, timeout: float = 60.0) -> list:
+    """The samples an open driver delivers in ``seconds``, and on until ``at_least`` of them (or
+    ``timeout``): a count, not a rate, since the machine is shared."""
+    samples, start = [], time.monotonic()
+    while (time.monotonic() < start + seconds or len(samples) < at_least) and time.monotonic() < start + timeout:
         if (s := driver.read(0.2)) is not None:
             samples.append(s)
     return samples
 
 
-def open_and_read(driver, seconds: float) -> list:
-    """Open the driver, read it for ``seconds``, and close it whatever happens."""
+def open_and_read(driver, seconds: float, at_least: int = 0) -> list:
+    """Open the driver, read it for ``seconds`` (and on to ``at_least`` samples), close it whatever happens."""
     driver.open()
     try:
-        return read_for(driver, seconds)
+        return read_for(driver, seconds, at_least)
     finally:
         driver.close()
 

@@ -1,12 +1,36 @@
 """The bench's CAN frames, laid out in ``miri.dbc`` and coded with cantools.
 
-One cycle (one sample) is one data frame per channel, then a Sync frame:
-- Spring, 0x280 + node, 6 bytes: Adc int32, Status u4, Cycle u4, Crc u8;
-- Encoder, 0x180 + node, 8 bytes: Position int32, Velocity int16, Status u4, Cycle u4, Crc u8;
-- Sync, 0x080, 8 bytes: Counter u32 (the sample's sequence number), DeviceTime u32 (us).
-Cycle is Counter mod 16, so a frame can never be taken into the wrong cycle; Crc is CRC-8
-(polynomial 0x1D, init 0xFF) over the identifier's two bytes and the payload before it, which
-catches a corrupted payload that the bus's own CRC let through (a gateway, a faulty adapter).
+Identifiers (11-bit, classic CAN), chosen to live beside CANopen devices on one bus: CANopen's
+predefined connection set and CiA 301's restricted identifiers take 0x000 (NMT), 0x001-0x07F
+(restricted), 0x080 (SYNC), 0x081-0x0FF (EMCY), 0x100 (TIME), 0x101-0x180 (restricted),
+0x181-0x57F (TPDO/RPDO 1-4 of nodes 1-127, which every CiA 402 drive sends), 0x581-0x67F (SDO),
+0x6E0-0x6FF (restricted), 0x701-0x77F (heartbeat) and 0x780-0x7FF (restricted, LSS at
+0x7E4/0x7E5). 0x680-0x6DF is the one block that none of them uses, so the bench lives there:
+
+- Spring, 0x680 + node (0x681-0x69F), 6 bytes: Adc int28, Status u4, Cycle u8, Crc u8;
+- Encoder, 0x6A0 + node (0x6A1-0x6BF), 8 bytes: Position int28, Status u4, Velocity int16, Cycle u8, Crc u8;
+- Sync, 0x6C0, 8 bytes: Counter u24 (the sample's sequence number, wrapping at 2^24), DeviceTime u32
+  (us, wrapping every 71.6 min), Crc u8.
+Nodes are 1 to 31. The block sits above every PDO and SDO (a drive's frames win arbitration over
+ours) and below the heartbeats; Sync has the highest identifier of ours, so a controller that
+queues a whole cycle sends it last, but the assembler does not count on any order.
+
+Standard 11-bit identifiers rather than 29-bit ones: an extended frame costs 20 bits more on the
+wire (8 springs at 1 kHz would no longer fit a 1 Mbit/s bus) and many CANopen masters drop them.
+
+Cycle is Counter mod 256, so a frame is taken into the cycle it belongs to, and only an outage of
+255 cycles or more could make two cycles look alike (the assembler refuses to join frames across
+one): 8 bits rather than 4, which would repeat after 16 cycles (16 ms at 1 kHz, within the host's
+scheduling hiccups), paid for by 4 bits of Adc and Position (28 bits: +-13 m of spring at 0.1 um a
+count, 2^27 counts of encoder).
+
+Crc is CRC-8/AUTOSAR (polynomial 0x2F, init 0xFF, xorout 0xFF, not reflected; check value 0xDF over
+b"123456789", the CRC of AUTOSAR E2E profile 2) over the identifier's two bytes (little-endian) and
+the payload before it, so a payload corrupted behind the bus's own CRC (a gateway, a faulty
+adapter) or a frame under the wrong identifier is refused. 0x2F rather than SAE-J1850's 0x1D: over our 64- to 80-bit
+codewords 0x2F has Hamming distance 4 (every 1-, 2- and 3-bit error is caught) where 0x1D has 3
+(198 to 362 undetected 3-bit patterns, counted exhaustively). The Sync carries the same CRC: it
+gave up Counter's top byte for it (2^24 samples is 4.6 hours at 1 kHz; ``DeviceClock`` unwraps it).
 """
 
 from __future__ import annotations
@@ -17,35 +41,44 @@ from importlib import resources
 
 import cantools
 
-SYNC_ID, ENCODER_BASE, SPRING_BASE = 0x080, 0x180, 0x280
-MAX_NODE = 0x7F
-CYCLE_MODULO = 16
+SPRING_BASE, ENCODER_BASE, SYNC_ID = 0x680, 0x6A0, 0x6C0
+MAX_NODE = 31
+CYCLE_MODULO = 256  # data frames' Cycle is u8
+COUNTER_MODULO = 1 << 24  # Sync's Counter is u24
+DEVICE_TIME_MODULO_US = 1 << 32  # Sync's DeviceTime is u32 us
+DEVICE_TIME_WRAP_S = DEVICE_TIME_MODULO_US * 1e-6  # 4294.97 s, 71.6 min
+
+# CRC-8/AUTOSAR in the CRC catalogue's terms (reveng): width=8 poly=0x2f init=0xff refin=false
+# refout=false xorout=0xff check=0xdf residue=0x42.
+CRC_POLY, CRC_INIT, CRC_XOROUT, CRC_CHECK = 0x2F, 0xFF, 0xFF, 0xDF
 
 
-@cache
-def database() -> cantools.database.Database:
-    with resources.as_file(resources.files("drivers.can") / "miri.dbc") as path:
-        return cantools.database.load_file(str(path))
-
-
-def _crc_table() -> list[int]:
+def _crc_table() -> tuple[int, ...]:
     table = []
     for byte in range(256):
         crc = byte
         for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+            crc = ((crc << 1) ^ CRC_POLY) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
         table.append(crc)
-    return table
+    return tuple(table)
 
 
 _TABLE = _crc_table()
 
 
-def crc8(can_id: int, payload: bytes) -> int:
-    crc = 0xFF
-    for b in can_id.to_bytes(2, "little") + payload:
+def crc8(data: bytes) -> int:
+    """CRC-8/AUTOSAR. A table rather than ``crccheck.crc.Crc8Autosar`` (which cantools installs):
+    that one works bit by bit in Python, 18 us against 0.5 us for a 9-byte frame (measured), on the
+    path of every frame; the tests check the two agree and the catalogue's check value."""
+    crc = CRC_INIT
+    for b in data:
         crc = _TABLE[crc ^ b]
-    return crc
+    return crc ^ CRC_XOROUT
+
+
+def frame_crc(can_id: int, payload: bytes) -> int:
+    """The Crc byte of a frame: over its identifier (2 bytes, little-endian), then the payload before it."""
+    return crc8(can_id.to_bytes(2, "little") + payload)
 
 
 class FrameError(ValueError):
@@ -64,52 +97,107 @@ class ChannelFrame:
 
 @dataclass(frozen=True, slots=True)
 class SyncFrame:
-    counter: int
-    device_time_us: int
+    counter: int  # u24
+    device_time_us: int  # u32
 
 
-def _encode(name: str, can_id: int, fields: dict) -> bytes:
-    msg = database().get_message_by_name(name)
-    raw = bytearray(msg.encode({**fields, "Crc": 0}))
-    raw[-1] = crc8(can_id, bytes(raw[:-1]))
+def identifier(kind: str, node: int) -> int:
+    if not 1 <= node <= MAX_NODE:
+        raise ValueError(f"CAN node {node} is outside 1..{MAX_NODE}")
+    return (SPRING_BASE if kind == "spring" else ENCODER_BASE) + node
+
+
+def message_name(kind: str, node: int) -> str:
+    return f"{kind.capitalize()}{node:02d}"
+
+
+COUNT_LIMIT = (1 << 27) - 1  # Adc and Position are int28
+_SPRING = [("Adc", 0, 28, "-", "-134217728|134217727", "counts"), ("Status", 28, 4, "+", "0|15", ""),
+           ("Cycle", 32, 8, "+", "0|255", ""), ("Crc", 40, 8, "+", "0|255", "")]
+_ENCODER = [("Position", 0, 28, "-", "-134217728|134217727", "counts"), ("Status", 28, 4, "+", "0|15", ""),
+            ("Velocity", 32, 16, "-", "-32768|32767", "counts/cycle"), ("Cycle", 48, 8, "+", "0|255", ""),
+            ("Crc", 56, 8, "+", "0|255", "")]
+_SYNC = [("Counter", 0, 24, "+", "0|16777215", ""), ("DeviceTime", 24, 32, "+", "0|4294967295", "us"),
+         ("Crc", 56, 8, "+", "0|255", "")]
+_CRC_TEXT = "CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF, check 0xDF) of the identifier (2 bytes LE) then bytes 0-"
+
+
+def dbc_text() -> str:
+    """``miri.dbc``: one message per node and kind (so tools decode every identifier) and Sync."""
+    out = ['VERSION "2"', "", "", "NS_ :", "", "BS_:", "", "BU_: BENCH DAQ", ""]
+    msgs = [("Sync", SYNC_ID, 8, _SYNC)]
+    for kind, layout, dlc in (("spring", _SPRING, 6), ("encoder", _ENCODER, 8)):
+        msgs += [(message_name(kind, n), identifier(kind, n), dlc, layout) for n in range(1, MAX_NODE + 1)]
+    for name, can_id, dlc, layout in msgs:
+        out.append(f"BO_ {can_id} {name}: {dlc} BENCH")
+        out += [f' SG_ {sig} : {start}|{size}@1{sign} (1,0) [{rng}] "{unit}" DAQ'
+                for sig, start, size, sign, rng, unit in layout]
+        out.append("")
+    out.append('CM_ "MIRI bench: a frame per channel per cycle and a Sync, in 0x680-0x6DF (the block CANopen '
+               'leaves free); any order on the bus.";')
+    out.append(f'CM_ BO_ {SYNC_ID} "The cycle\'s sequence number and device time; its data frames carry Cycle = '
+               'Counter mod 256.";')
+    for name, can_id, dlc, _ in msgs:
+        if name != "Sync":
+            what = "spring displacement sensor, ADC counts" if name.startswith("Spring") else \
+                "motor encoder, shaft position and velocity"
+            out.append(f'CM_ BO_ {can_id} "Node {int(name[-2:])}: {what}.";')
+        out.append(f'CM_ SG_ {can_id} Crc "{_CRC_TEXT}{dlc - 2}";')
+        if name != "Sync":
+            out.append(f'CM_ SG_ {can_id} Status "bit 0 saturated, bit 1 sensor fault";')
+    return "\n".join(out) + "\n"
+
+
+@cache
+def database() -> cantools.database.Database:
+    with resources.as_file(resources.files("drivers.can") / "miri.dbc") as path:
+        return cantools.database.load_file(str(path))
+
+
+@cache
+def _message(can_id: int):
+    try:
+        return database().get_message_by_frame_id(can_id)
+    except KeyError:
+        return None
+
+
+def _encode(can_id: int, fields: dict) -> bytes:
+    raw = bytearray(_message(can_id).encode({**fields, "Crc": 0}))
+    raw[-1] = frame_crc(can_id, bytes(raw[:-1]))
     return bytes(raw)
 
 
 def spring_frame(node: int, adc: int, status: int, cycle: int) -> tuple[int, bytes]:
-    can_id = SPRING_BASE + node
-    return can_id, _encode("Spring", can_id, {"Adc": adc, "Status": status, "Cycle": cycle % CYCLE_MODULO})
+    can_id = identifier("spring", node)
+    return can_id, _encode(can_id, {"Adc": adc, "Status": status, "Cycle": cycle % CYCLE_MODULO})
 
 
 def encoder_frame(node: int, position: int, velocity: int, status: int, cycle: int) -> tuple[int, bytes]:
-    can_id = ENCODER_BASE + node
-    return can_id, _encode("Encoder", can_id, {"Position": position, "Velocity": velocity, "Status": status,
-                                               "Cycle": cycle % CYCLE_MODULO})
+    can_id = identifier("encoder", node)
+    return can_id, _encode(can_id, {"Position": position, "Velocity": velocity, "Status": status,
+                                    "Cycle": cycle % CYCLE_MODULO})
 
 
 def sync_frame(counter: int, device_time_us: int) -> tuple[int, bytes]:
-    fields = {"Counter": counter % 2**32, "DeviceTime": device_time_us % 2**32}
-    return SYNC_ID, database().get_message_by_name("Sync").encode(fields)
+    return SYNC_ID, _encode(SYNC_ID, {"Counter": counter % COUNTER_MODULO,
+                                      "DeviceTime": device_time_us % DEVICE_TIME_MODULO_US})
 
 
 def decode(can_id: int, data: bytes) -> ChannelFrame | SyncFrame | None:
     """A frame of ours -> its fields; None for an identifier that is not ours; FrameError if broken."""
-    db = database()
-    if can_id == SYNC_ID:
-        msg = db.get_message_by_name("Sync")
-    elif SPRING_BASE < can_id <= SPRING_BASE + MAX_NODE:
-        msg = db.get_message_by_name("Spring")
-    elif ENCODER_BASE < can_id <= ENCODER_BASE + MAX_NODE:
-        msg = db.get_message_by_name("Encoder")
-    else:
+    msg = _message(can_id)
+    if msg is None:
         return None
+    data = bytes(data)
     if len(data) != msg.length:
         raise FrameError(f"{msg.name} 0x{can_id:03X}: {len(data)} bytes, expected {msg.length}")
-    fields = msg.decode(bytes(data), decode_choices=False, scaling=False)
-    if msg.name == "Sync":
-        return SyncFrame(fields["Counter"], fields["DeviceTime"])
-    if crc8(can_id, bytes(data[:-1])) != fields["Crc"]:
+    if frame_crc(can_id, data[:-1]) != data[-1]:
         raise FrameError(f"{msg.name} 0x{can_id:03X}: CRC mismatch")
-    if msg.name == "Spring":
+    fields = msg.decode(data, decode_choices=False, scaling=False)
+    if can_id == SYNC_ID:
+        return SyncFrame(fields["Counter"], fields["DeviceTime"])
+    if can_id < ENCODER_BASE:
         return ChannelFrame("spring", can_id - SPRING_BASE, fields["Adc"], 0, fields["Status"], fields["Cycle"])
     return ChannelFrame("encoder", can_id - ENCODER_BASE, fields["Position"], fields["Velocity"], fields["Status"],
                         fields["Cycle"])

@@ -1,61 +1,90 @@
-"""python-can log files (.asc, .blf, .log, .csv, ...) through the same decoder as the live bus."""
+"""python-can log files (.asc, .blf, .log, .csv, ...) through the same decoder as the live bus.
+
+Each frame's time is the log's (``Message.timestamp``, what the logger recorded), so cycles are
+assembled and their Sync stamped as they were live. ``log_samples`` passes the samples through the
+decoder's ``DeviceClock``, as ``DriverBase.read`` does live: sequence numbers and device time come
+out unwrapped and continuous (the Sync's u24 Counter and u32 DeviceTime wrap), across restarts too.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import can
 
-from drivers.base import DeviceNotFound, DriverCounters, EndOfStream, Sample
+from drivers.base import DeviceNotFound, DriverBase, EndOfStream, Sample
 from drivers.can.channels import ChannelConfig
 from drivers.can.driver import CanDriver
+from drivers.can.protocol import COUNTER_MODULO, DEVICE_TIME_WRAP_S
 
 
-def log_samples(path: Path, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None,
-                decoder: CanDriver | None = None) -> Iterator[Sample]:
-    """Every sample a log holds, in order, decoded and assembled as the driver does live."""
+def raw_log_samples(path: Path, decoder: CanDriver) -> Iterator[Sample]:
+    """The raw samples of a log (the wire's Counter and DeviceTime; t_mono and t_wall the log's
+    time). Raises ``DeviceNotFound`` at once for a file that is missing or not a log."""
     path = Path(path)
     if not path.is_file():
         raise DeviceNotFound(f"{path}: no such CAN log")
-    decoder = decoder or CanDriver({}, channel_names, channels)
     try:
         reader = can.LogReader(str(path))
     except (ValueError, OSError) as exc:
         raise DeviceNotFound(f"{path}: not a CAN log python-can reads ({exc})") from exc
+    return _decoded(reader, decoder)
+
+
+def _decoded(reader, decoder: CanDriver) -> Iterator[Sample]:
     with reader:
         for msg in reader:
-            if (sample := decoder.feed(msg, msg.timestamp)) is not None:
-                yield sample
+            yield from decoder.feed(msg, msg.timestamp, msg.timestamp)
+    yield from decoder.flush()
 
 
-class ReplayDriver:
-    """Streams a log as if it were live, at the pace of its own timestamps."""
+def log_samples(path: Path, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None,
+                decoder: CanDriver | None = None) -> Iterator[Sample]:
+    """Every sample a log holds, in order, decoded, assembled and clocked as the driver does live."""
+    decoder = decoder or CanDriver({}, channel_names, channels)
+    for raw in raw_log_samples(path, decoder):
+        if (sample := decoder.clock.stamp(raw, decoder.counters)) is not None:
+            yield sample
+
+
+class ReplayDriver(DriverBase):
+    """Streams a log as if it were live, at the pace of its own timestamps; ``EndOfStream`` at its end."""
+
+    seq_modulo = COUNTER_MODULO
+    device_time_wrap_s = DEVICE_TIME_WRAP_S
 
     def __init__(self, path: str, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None) -> None:
+        super().__init__(channel_names)
         self.path = Path(path)
-        self.channel_names = tuple(channel_names)
         self._decoder = CanDriver({}, channel_names, channels)
-        self.counters: DriverCounters = self._decoder.counters
+        self._decoder.counters = self.counters  # one set of counters: the decoder's are the driver's
         self._samples: Iterator[Sample] | None = None
-        self._t0 = self._log_t0 = 0.0
+        self._next: Sample | None = None
+        self._t0, self._log_t0 = 0.0, None
 
     def open(self) -> None:
-        self._samples = log_samples(self.path, self.channel_names, decoder=self._decoder)
+        self._samples = raw_log_samples(self.path, self._decoder)
+        self._next = None
         self._t0, self._log_t0 = time.monotonic(), None
 
     def close(self) -> None:
         self._samples = None
 
-    def read(self, timeout: float) -> Sample | None:
-        sample = next(self._samples, None)
-        if sample is None:
-            raise EndOfStream(f"replay finished: {self.path} has no more samples")
+    def _read_once(self, timeout: float) -> Sample | None:
+        if self._next is None:
+            self._next = next(self._samples, None)
+            if self._next is None:
+                raise EndOfStream(f"replay finished: {self.path} has no more samples")
         if self._log_t0 is None:
-            self._log_t0 = sample.t_mono
-        wait = self._t0 + (sample.t_mono - self._log_t0) - time.monotonic()
+            self._log_t0 = self._next.t_mono
+        wait = self._t0 + (self._next.t_mono - self._log_t0) - time.monotonic()
+        if wait > timeout:
+            time.sleep(max(timeout, 0.0))
+            return None
         if wait > 0:
             time.sleep(wait)
-        t_mono = time.monotonic()
-        return Sample(sample.seq, t_mono, time.time(), sample.t_device, sample.values, sample.status)
+        sample, self._next = self._next, None
+        return dataclasses.replace(sample, t_mono=time.monotonic(), t_wall=time.time())

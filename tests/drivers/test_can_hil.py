@@ -1,9 +1,11 @@
 """The CAN driver against the simulator: virtual bus in-process, slcan over a pseudo-terminal and
-socketcand over TCP loopback in another process; faults and their reactions; a captured log."""
+socketcand over TCP loopback in another process; faults and their reactions, every valid reading
+checked against the load really applied; a captured log."""
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -37,8 +39,8 @@ def check_stream(samples, at_least):
     np.testing.assert_allclose(np.mean([s.values for s in clean], axis=0), TARE, atol=5e-7)
 
 
-def start_device(procs, kind, *flags):
-    p = procs.start("sim", "--can", kind, "--schedule", "none", *flags, stdin=subprocess.PIPE)
+def start_device(procs, kind, *flags, schedule="none"):
+    p = procs.start("sim", "--can", kind, "--schedule", schedule, *flags, stdin=subprocess.PIPE)
     line = p.stdout.readline().strip()
     assert line, p.stderr.read()
     return p, line
@@ -56,7 +58,7 @@ def test_virtual_bus_in_process():
     driver.open()
     device.start()
     try:
-        samples = read_for(driver, 1.5)
+        samples = read_for(driver, 1.5, 1300)
     finally:
         device.close()
         driver.close()
@@ -68,12 +70,12 @@ def test_slcan_adapter_over_a_pseudo_terminal(procs):
     path = line.split(": ", 1)[1]
     driver = CanDriver({"interface": "slcan", "channel": path, "bitrate": 1_000_000, "sleep_after_open": 0.05},
                        MECH.cable_names)
-    check_stream(open_and_read(driver, 1.5), 600)
+    check_stream(open_and_read(driver, 1.5, 600), 600)
 
 
 def test_socketcand_gateway_over_tcp(procs):
     _, line = start_device(procs, "socketcand", "--rate", "1000")
-    check_stream(open_and_read(CanDriver(socketcand_bus(line), MECH.cable_names), 1.5), 1300)
+    check_stream(open_and_read(CanDriver(socketcand_bus(line), MECH.cable_names), 1.5, 1300), 1300)
 
 
 def command(p, **cmd):
@@ -82,23 +84,45 @@ def command(p, **cmd):
 
 
 def test_faults_and_the_reactions_to_them(procs):
-    """Each fault in turn on one running gateway; nothing invalid is ever published as valid."""
-    p, line = start_device(procs, "socketcand", "--rate", "500")
+    """Each fault in turn on one running gateway, the bench hanging bench II's loads (a new one every
+    2 s, each fault starting 0.3 s before one: a stale or frozen value would then be a wrong one);
+    every reading published valid is checked against the load the simulator really applied."""
+    rate = 500.0
+    p, line = start_device(procs, "socketcand", "--rate", str(rate), schedule="bench_ii")
+    truth = make_schedule("bench_ii", MECH.planar)
+    hold = truth.steps[1].start_s
     est = Estimator(MECH)
     pipe = Pipeline(CanDriver(socketcand_bus(line), MECH.cable_names, stuck_after=100), est)
     seen = []
     handle = pipe.latest.handle
     pipe.latest.handle = lambda r: (seen.append(r), handle(r))
+
+    def before_next_step(lead=0.3):
+        t = seen[-1].sample.t_device
+        boundary = (math.floor(t / hold) + 1) * hold
+        if boundary - t < lead + 0.05:
+            boundary += hold
+        time.sleep(boundary - lead - t)
+
     pipe.start()
-    c = pipe.driver.counters
+    c, asm = pipe.driver.counters, pipe.driver.assembler.counters
     try:
         assert wait_for_samples(pipe, 200, 20)
 
+        before_next_step()
+        command(p, fault="shuffle")  # each cycle's frames in a random order, Sync anywhere among them
+        n, before = len(seen), (c.missing_frames, c.gaps, asm.late_frames, asm.lost_syncs)
+        time.sleep(1.0)
+        command(p, fault="clear")
+        assert (c.missing_frames, c.gaps, asm.late_frames, asm.lost_syncs) == before and len(seen) - n > 300
+
+        before_next_step()
         command(p, fault="loss", rate=0.05)
         time.sleep(1.0)
         command(p, fault="clear")
         assert c.missing_frames > 10 and c.gaps > 0  # lost Syncs lose whole cycles
 
+        before_next_step()
         before = c.bad_frames
         command(p, fault="corrupt", rate=0.05)
         time.sleep(1.0)
@@ -110,15 +134,19 @@ def test_faults_and_the_reactions_to_them(procs):
         command(p, fault="clear")
         assert c.bus_errors > 20
 
+        before_next_step()
         command(p, fault="stuck", channel=3)
         time.sleep(1.0)
         command(p, fault="clear")
         assert c.stuck == 1
 
+        before_next_step(0.25)
+        n = len(seen)
         command(p, fault="burst", seconds=0.5, sigma_m=2e-4)
         time.sleep(1.0)
-        burst = [r for r in seen if "cable lengths disagree" in r.reason]
-        assert len(burst) > 100
+        # The estimator's own verdict (the device flagged nothing): reason-free, whatever the test's wording.
+        burst = [r for r in seen[n:] if not r.valid and not r.sample.status.unusable]
+        assert len(burst) > 150
 
         reconnects = c.reconnects
         command(p, fault="disconnect", seconds=2.0)
@@ -132,10 +160,18 @@ def test_faults_and_the_reactions_to_them(procs):
         assert wait_for_samples(pipe, n + 100, 5)
     finally:
         pipe.stop()
-    flagged = [r for r in seen if r.sample.status.unusable or r.reason]
-    assert all(not r.valid for r in flagged)
-    assert all(r.valid for r in seen if not r.sample.status.unusable and not r.reason)
-    assert sum(r.valid for r in seen) > 0.5 * len(seen)
+    assert all(not r.valid for r in seen if r.sample.status.unusable)
+    # The truth: the device's time is tick / rate, and the load it hung then is the schedule's.
+    valid = [r for r in seen if r.valid]
+    f_true = np.array([truth.force_at(round(r.sample.t_device * rate) / rate) for r in valid])
+    f_est = np.array([r.force for r in valid])
+    sigma = np.array([r.estimate.sigma_force for r in valid])
+    z = np.abs(f_est - f_true) / sigma
+    wrong = np.flatnonzero(np.any(z > 5.0, axis=1))
+    print(f"{len(seen)} readings, {len(valid)} valid, checked against the applied load: {len(wrong)} beyond "
+          f"5 sigma (largest {z.max():.2f} sigma); {len({tuple(f) for f in f_true})} loads")
+    assert len(valid) > 2000 and len({tuple(f) for f in f_true}) >= 6
+    assert len(wrong) == 0, [(valid[i].seq, valid[i].sample.t_device, z[i].round(1).tolist()) for i in wrong[:10]]
 
 
 def test_can_logger_captures_the_simulator_and_replay_reads_it_back(procs, tmp_path):

@@ -26,7 +26,7 @@ def test_clean_link_delivers_every_frame_in_si(procs):
     mech = load_mechanism("mm2_bench_ii")
     path = start_device(procs, "--rate", "1000")
     drv = SerialDriver(path, mech.cable_names)
-    samples = open_and_read(drv, 1.5)
+    samples = open_and_read(drv, 1.5, 1001)
     assert len(samples) > 1000
     seqs = np.array([s.seq for s in samples])
     assert np.all(np.diff(seqs) == 1) and drv.counters.gaps == 0 and drv.counters.bad_frames == 0
@@ -40,7 +40,7 @@ def test_corrupted_and_dropped_frames_are_counted_and_the_driver_goes_on(procs):
     mech = load_mechanism("mm2_bench_ii")
     path = start_device(procs, "--rate", "1000", "--corrupt-rate", "0.05", "--drop-rate", "0.05")
     drv = SerialDriver(path, mech.cable_names)
-    samples = open_and_read(drv, 2.0)
+    samples = open_and_read(drv, 2.0, 1201)
     c = drv.counters
     assert len(samples) > 1200
     assert 20 < c.bad_frames < 250, c
