@@ -156,7 +156,7 @@ class Pipeline:
         if elongation.shape != sample.values.shape:
             raise ValueError(f"the tare has {self.offsets.shape} offsets for {sample.values.shape} channels")
         self._stage = "estimator"
-        estimate = self.estimator.update(elongation)
+        estimate = self.estimator.update(elongation, usable=not sample.status.unusable)
         valid, reason = estimate.valid, estimate.reason
         if sample.status.unusable:
             self.counters.unusable_samples += 1

@@ -125,10 +125,17 @@ class Estimator:
         """Forget the warm start (after a gap in the stream)."""
         self._p[:], self._S[:] = self.p0, self.S0
 
-    def update(self, elongation: np.ndarray) -> Estimate:
-        """One sample: elongations (n,) in m relative to the tare."""
+    def update(self, elongation: np.ndarray, usable: bool = True) -> Estimate:
+        """One sample: elongations (n,) in m relative to the tare. A sample the device marked
+        unusable (saturated, faulty, a channel missing) is estimated for display only: it moves
+        neither the warm start nor the validity windows."""
         elongation = np.ascontiguousarray(elongation, dtype=float)
         row = self._row
+        if not usable:
+            p, S = self._p.copy(), self._S.copy()
+            K.estimate_one(*self._args, elongation, p, S, row)
+            out, _, _ = self._finish(row[None, :], elongation[None, :])
+            return self._estimate(out, row, elongation, False, "the device marked the sample unusable")
         valid = K.estimate_one(*self._args, elongation, self._p, self._S, row)
         tensions = self.T0 + self.mech.k_spring * elongation
         n = self.mech.n_cables
@@ -146,6 +153,10 @@ class Estimator:
             valid, reason = False, self._condition_reason(row[K.COND])
         elif not model_ok[0]:
             valid, reason = False, model_why(0)
+        return self._estimate(out, row, elongation, bool(valid), reason)
+
+    def _estimate(self, out: np.ndarray, row: np.ndarray, elongation: np.ndarray, valid: bool, reason: str) -> Estimate:
+        tensions = self.T0 + self.mech.k_spring * elongation
         return Estimate(
             force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,

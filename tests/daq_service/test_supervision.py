@@ -51,9 +51,9 @@ class FaultyEstimator:
     def __init__(self, inner, hit):
         self._inner, self.hit = inner, hit
 
-    def update(self, elongation):
+    def update(self, elongation, usable=True):
         self.hit()
-        return self._inner.update(elongation)
+        return self._inner.update(elongation, usable)
 
     def __getattr__(self, name):
         return getattr(self._inner, name)

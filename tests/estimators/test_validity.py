@@ -103,3 +103,20 @@ def test_a_declared_spring_rate_uncertainty_covers_a_stiffness_error_and_widens_
     assert declared.valid.all()
     assert np.max(np.abs(declared.force - load) / declared.sigma_force) < 3.0
     assert np.all(declared.sigma_force.mean(axis=0) > 20 * undeclared.sigma_force.mean(axis=0))
+
+
+def test_an_unusable_sample_moves_neither_the_warm_start_nor_the_windows(est):
+    """A CAN cycle with a frame missing holds zero counts there: estimated for display, never tested."""
+    rng = np.random.default_rng(21)
+    e = zero_load(rng, 400, 1e-6)
+    est.consistency.reset()
+    est.reset()
+    for x in e[:300]:
+        est.update(x)
+    sums, p = list(est.consistency._sums), est._p.copy()
+    broken = e[300].copy()
+    broken[2] = -5e-3  # the missing channel's zero counts, far from its stretch
+    r = est.update(broken, usable=False)
+    assert not r.valid and "unusable" in r.reason
+    assert est.consistency._sums == sums and np.array_equal(est._p, p)
+    assert sum(est.update(x).valid for x in e[301:]) >= 95
