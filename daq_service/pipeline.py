@@ -263,12 +263,18 @@ class Pipeline:
                 return
             attempt += 1
             try:
-                self.driver.close()
+                self._stage = "reopening the driver"
+                try:
+                    self.driver.close()
+                except Exception as exc:  # a close that fails must not keep the device from reopening
+                    log.warning("closing the driver failed: %s: %s", type(exc).__name__, exc)
                 self.driver.open()
                 self.driver.counters.reconnects += 1
                 return
             except DriverError as exc:
                 self.fault = str(exc)
+            except Exception as exc:
+                self._failed(exc)
 
     def health(self) -> dict:
         return {

@@ -7,14 +7,18 @@ restart (a reset, a firmware update, a power cycle), which sends both counters b
 
 - ``seq`` that only counts up: wraps unwrapped; a restart continues from the last sequence
   number (flagged ``DEVICE_RESTART`` and ``GAP_BEFORE``, counted in ``restarts``) instead of
-  adding 2^32 missing samples to ``gaps``;
+  adding 2^32 missing samples to ``gaps``. A counter that went back is a restart; so is one (or a
+  device time) that went forward by more than the host's clock saw pass, which tells a restart
+  from a wrap or a gap however far the counters had run;
 - ``t_device`` that is continuous: wraps unwrapped, and after a restart the new epoch placed after
   the old one by the host time that passed between them;
 - ``t_device_host``: device time on the host's unix clock, from an online fit of offset and drift.
   The fit uses the lower envelope of (host receipt - device time): receipt is always late by the
   transport's delay, and the least-delayed samples of each second show the clocks' true relation
   (the approach of NTP's and PTP's minimum filters). It is refitted once a second over the last
-  minute of those minima, and reset at a restart.
+  minute of those minima, and reset at a restart or when the relation jumps (a second whose
+  least-delayed sample is 50 ms off the fit, or a sample received before the fit says it was
+  sent: a device clock that paused or was set, a host clock that stepped).
 
 A sample the device flags ``DEVICE_OVERRUN`` (it dropped samples of its own) is a gap too:
 ``GAP_BEFORE`` is set so the estimator forgets its warm start.
@@ -30,6 +34,8 @@ import numpy as np
 
 from drivers.base import DriverCounters, Sample, Status
 
+PLAUSIBLE_SLACK_S = 1.0  # host scheduling, adapters' buffers: how far a device may seem ahead of the host
+JUMP_S = 0.05  # the least-delayed sample of a second this far off the fit: the clocks jumped
 FIT_BLOCK_S = 1.0  # one minimum of (host - device) per block of device time
 FIT_BLOCKS = 60  # the fit spans the last minute
 MIN_BLOCKS = 3
@@ -52,8 +58,16 @@ class HostTimeMap:
 
     def add(self, t_device: float, t_host: float) -> None:
         d = t_host - t_device
+        if math.isfinite(self.offset_s) and abs(t_host - self.to_host(t_device)) > JUMP_S and \
+                t_host < self.to_host(t_device):
+            # Received before it was sent, by the fit: the clocks' relation jumped (a device clock
+            # that paused or was set, a host clock stepped). Start the fit again from here.
+            self.reset()
         if not t_device - self._block_start < FIT_BLOCK_S:  # also true for the first (NaN) block
             if math.isfinite(self._block_t):
+                if math.isfinite(self.offset_s) and \
+                        abs(self._block_t + self._block_min - self.to_host(self._block_t)) > JUMP_S:
+                    self._blocks.clear()  # a whole second late by more than a jump: a new relation
                 self._blocks.append((self._block_t, self._block_min))
                 self._fit()
             self._block_start, self._block_min, self._block_t = t_device, math.inf, math.nan
@@ -84,6 +98,7 @@ class DeviceClock:
         self._t_offset = 0.0
         self._t_out = 0.0
         self._t_mono = 0.0
+        self._period = 0.0  # device time per sample, s (a running mean; 0 until known)
 
     def stamp(self, raw: Sample, counters: DriverCounters) -> Sample | None:
         """The sample with continuous seq and t_device, or None for a duplicate of the last one."""
@@ -100,10 +115,16 @@ class DeviceClock:
                 counters.duplicates += 1
                 return None
             dt = raw.t_device - self._raw_t
+            elapsed = max(raw.t_mono - self._t_mono, 0.0) + PLAUSIBLE_SLACK_S
             wrapped = False
-            if dt < 0 and self.wrap_s is not None and -dt > self.wrap_s / 2:
+            if dt < 0 and self.wrap_s is not None and dt + self.wrap_s <= elapsed:
                 dt, wrapped = dt + self.wrap_s, True
-            restart = step > self.seq_modulo // 2 or dt < 0
+            # The host's clock tells a restart from a wrap or a gap: a device cannot have moved on by
+            # more time, nor by more samples, than the host saw pass.
+            skipped_s = (step - 1) * self._period if self._period else 0.0
+            restart = step > self.seq_modulo // 2 or dt < 0 or dt > elapsed or skipped_s > elapsed
+            if not restart and dt > 0:
+                self._period = dt / step if not self._period else 0.99 * self._period + 0.01 * dt / step
             if restart:
                 counters.restarts += 1
                 status |= Status.DEVICE_RESTART | Status.GAP_BEFORE

@@ -68,4 +68,35 @@ def test_host_mapping_recovers_offset_and_drift_under_transport_delay():
     assert abs(clock.host.drift - drift) < 5e-6
     truth = t_dev[-5000:] * (1 + drift) + offset + 2e-4  # the least-delayed receipt
     assert np.max(np.abs(np.array(mapped[-5000:]) - truth)) < 5e-4
-    assert np.isnan(mapped[0]) or abs(mapped[0] - t_host[0]) < 1e-2
+    assert np.isnan(mapped[0]) and np.all(np.isfinite(mapped[1001:]))  # mapped from the first second's end
+
+
+def test_a_restart_after_hours_is_told_from_a_wrap_by_the_hosts_clock():
+    """CAN's 24-bit Counter past half its range (2.3 h at 1 kHz): going back to 0 looks like a step
+    forward, and DeviceTime back to 0 like a wrap; the host's clock says neither can be."""
+    start = 3 * 3600 * 1000
+    frames = [raw((start + i) % 2**24, ((start + i) * 1000 % 2**32) * 1e-6, (start + i) * 1e-3) for i in range(100)]
+    frames += [raw(i, i * 1e-3, (start + 100 + i) * 1e-3 + 0.2) for i in range(100)]
+    out, c = stamp_all(DeviceClock(2**24, WRAP_S), frames)
+    assert c.restarts == 1 and c.gaps == 0
+    steps = np.diff([s.t_device for s in out])
+    assert steps.min() > 0 and steps.max() < 0.5  # no jump of 2,085 s
+
+
+def test_device_time_going_back_is_a_restart_even_with_the_sequence_continuing():
+    frames = [raw(i, 100.0 + i * 1e-3, i * 1e-3) for i in range(10)] + [raw(10 + i, i * 1e-3, 0.01 + i * 1e-3)
+                                                                          for i in range(10)]
+    out, c = stamp_all(DeviceClock(), frames)
+    assert c.restarts == 1 and out[10].status & Status.DEVICE_RESTART
+
+
+def test_the_host_mapping_starts_again_when_the_device_clock_pauses():
+    """A device clock that stopped for 3 s (a paused simulator): within two seconds the mapping is
+    back within a millisecond of receipt, instead of drifting back for a minute."""
+    clock, c = DeviceClock(), DriverCounters()
+    t_dev = np.arange(0, 40.0, 1e-3)
+    t_host = 1.7e9 + t_dev + 2e-4 + np.where(t_dev >= 20.0, 3.0, 0.0)
+    mapped = np.array([clock.stamp(Sample(i, 0.0, th, td, np.zeros(1), Status(0)), c).t_device_host
+                       for i, (td, th) in enumerate(zip(t_dev, t_host, strict=True))])
+    after = t_dev >= 22.0
+    assert np.max(np.abs(mapped[after] - t_host[after])) < 1e-3
