@@ -12,7 +12,9 @@ rate ``alpha`` on a clean bench:
 - over sliding windows of ``windows`` samples: the sum of chi2 against the quantile of chi-square
   with r N degrees of freedom, which is the residual's variance against the declared noise. A
   window's false alarm lasts as long as the window holds it, so a window of N samples is tested at
-  alpha x (shortest window / N): each test then marks about alpha of a clean bench's samples. Noise
+  alpha x (shortest window / N), which keeps its long alarms rare. Measured on chi-square draws
+  at alpha = 1e-3: the per-sample test marks 1.0e-3 of the samples, the 8-sample window 7e-4, the
+  256-sample window under 1e-4; about 1.7e-3 in all. Noise
   a few times its declared level passes a per-sample test often (its chi2 is often small) but
   never a window: the whole stretch is invalid. Each sample adds min(chi2, the per-sample limit),
   so one outlier (already invalid by itself) cannot hold a long window invalid; a window short

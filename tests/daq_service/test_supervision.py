@@ -11,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-import serial
 
 from daq_service.pipeline import OperatingState, Pipeline, wait_for_samples
 from daq_service.sinks.base import SinkRunner
@@ -119,24 +118,19 @@ def test_an_exception_at_each_stage_is_a_fault_logged_once_and_the_loop_goes_on(
     counter = [0]
     when = set(range(300, 310))  # ten failures in a row, then none
     pipe = build(stage, Faulty(when, counter).hit)
-    states: list[tuple[str, str]] = []
-    caplog.set_level(logging.ERROR, logger="daq_service.pipeline")
+    caplog.set_level(logging.WARNING, logger="daq_service.pipeline")
     pipe.start()
     try:
-        def watch():
-            while pipe.counters.samples < 800:
-                states.append((pipe.state.value, pipe.fault))
-                time.sleep(0.0005)
-        watcher = threading.Thread(target=watch, daemon=True)
-        watcher.start()
         assert wait_for_samples(pipe, 800, 60), pipe.fault
-        watcher.join(10)
+        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=20)  # back once samples go through
     finally:
         pipe.stop()
     assert pipe.counters.loop_errors == 10
-    faults = [f for s, f in states if s == "FAULT"]
-    assert faults and all(f.startswith(f"{stage} failed: RuntimeError: injected failure") for f in faults)
-    assert states[-1][0] == "ENABLED"  # back once samples go through
+    # Every transition into FAULT is logged with its reason; the loop's own count agrees.
+    faults = [r.getMessage() for r in caplog.records if r.getMessage().startswith("FAULT: ")]
+    assert faults and len(faults) == pipe.counters.faults
+    assert all(f.startswith(f"FAULT: {stage} failed: RuntimeError: injected failure") for f in faults)
+    assert any(r.getMessage() == "samples again: ENABLED" for r in caplog.records)
     tracebacks = [r for r in caplog.records if r.exc_info and "stage failed" in r.getMessage()]
     assert len(tracebacks) == 1 and stage in tracebacks[0].getMessage()
 
@@ -201,7 +195,6 @@ def test_a_port_of_garbage_returns_from_read_and_faults_with_the_bad_frame_count
         writer.join(2)
         os.close(master)
         os.close(slave)
-    assert isinstance(serial.SerialException("x"), Exception)
 
 
 def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_path):
@@ -217,3 +210,89 @@ def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_pa
     bench = BenchState(tmp_path, pipe)
     assert any("offsets_m must be 8 finite numbers" in w for w in bench.warnings)
     assert pipe.offsets.shape == (8,) and bench.tare.source == "model"
+
+
+def test_a_driver_whose_reopening_raises_anything_is_retried_not_a_dead_thread():
+    """Read 300 raises a DriverError; the first reopening then raises OSError (not a DriverError):
+    the loop counts it, stays alive, retries, and is ENABLED again."""
+    from drivers.base import DriverError
+
+    class Flaky(SimDriver):
+        def __init__(self):
+            super().__init__(MECH, 1000.0, "none")
+            self.reads = self.opens = 0
+
+        def open(self):
+            self.opens += 1
+            if self.opens == 2:
+                raise OSError(5, "Input/output error")
+            super().open()
+
+        def _read_once(self, timeout):
+            self.reads += 1
+            if self.reads == 300:
+                raise DriverError("the device went away")
+            return super()._read_once(timeout)
+
+    driver = Flaky()
+    pipe = Pipeline(driver, Estimator(MECH))
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 800, 60), pipe.fault
+        assert pipe._thread.is_alive() and driver.opens >= 3
+        assert pipe.counters.loop_errors == 1 and driver.counters.reconnects == 1
+        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=20)
+    finally:
+        pipe.stop()
+
+
+def test_limits_judge_valid_readings_only():
+    """A limit far below the load: valid readings cross it; with 200 um of noise nothing is valid and
+    no reading may carry a crossing."""
+    seen = {}
+    for noise in (1e-6, 200e-6):
+        pipe = Pipeline(SimDriver(MECH, 1000.0, "bench_ii", noise_m=noise), Estimator(MECH))
+        pipe.limits = Limits(force_n=(1e-3, 1e-3, 1e-3))
+        readings = []
+        pipe.latest.handle = readings.append
+        pipe.start()
+        try:
+            assert wait_for_samples(pipe, 400, 30)
+        finally:
+            pipe.stop()
+        seen[noise] = readings
+    crossing = [r for r in seen[1e-6] if r.valid and np.max(np.abs(r.force)) > 2e-3]
+    assert crossing and all(r.exceeded for r in crossing)
+    assert not any(r.valid for r in seen[200e-6]) and not any(r.exceeded for r in seen[200e-6])
+
+
+def test_a_reading_goes_stale_by_age_alone():
+    """ENABLED, but the latest sample older than the stall time: stale, whatever the state says."""
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 50, 30)
+        wait_until(lambda: pipe.snapshot().valid, timeout=10)
+    finally:
+        pipe.stop()
+    pipe.state = OperatingState.ENABLED  # as if the loop had not yet noticed the silence
+    t = pipe.latest.reading.sample.t_mono
+    assert not pipe.snapshot(now=t + 0.4).stale
+    late = pipe.snapshot(now=t + 0.6)
+    assert late.stale and not late.valid and "stale: ENABLED, no sample for 0.60 s" == late.reason
+
+
+def test_a_gap_resets_the_warm_start():
+    from drivers.base import Sample, Status
+
+    est = Estimator(MECH)
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), est)
+    resets = []
+    real_reset = est.reset
+    est.reset = lambda: (resets.append(1), real_reset())
+    values = pipe.offsets.copy()
+    pipe.process(Sample(0, 0.0, 0.0, 0.0, values, Status(0)))
+    pipe.process(Sample(1, 0.0, 0.0, 1e-3, values, Status(0)))
+    assert resets == []
+    pipe.process(Sample(5, 0.0, 0.0, 5e-3, values, Status.GAP_BEFORE))
+    assert resets == [1]

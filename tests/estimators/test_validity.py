@@ -72,12 +72,16 @@ def test_no_redundancy_detects_nothing_and_says_so():
     assert "cannot be told" in planar_one.check(1e6, np.array([3.0, -3.0]))
 
 
-def test_window_false_alarm_is_scaled_by_its_length():
+def test_false_alarms_on_chi_square_draws_are_what_the_readme_states():
+    """chi2(2) as a clean bench gives it: each test's share of the samples it marks invalid."""
     t = ConsistencyTest(2, tuple("abcdefgh"), ValidityConfig(alpha=1e-3, windows=(8, 256)))
-    from scipy import stats
-
-    assert t.window_limits[0] == pytest.approx(stats.chi2.ppf(1 - 1e-3, 16))
-    assert t.window_limits[1] == pytest.approx(stats.chi2.ppf(1 - 1e-3 * 8 / 256, 512))
+    chi2 = np.random.default_rng(17).chisquare(2, 400_000)
+    reasons = t.check_rows(chi2, np.zeros((len(chi2), 8)))
+    share = lambda text: sum(text in r for r in reasons) / len(reasons)  # noqa: E731
+    assert share("cable lengths disagree") == pytest.approx(1e-3, rel=0.15)
+    assert 3e-4 < share("over the last 8 samples") < 1.2e-3
+    assert share("over the last 256 samples") < 1e-4
+    assert sum(bool(r) for r in reasons) / len(reasons) < 2.5e-3  # README: about 0.17 %
 
 
 def test_an_ill_conditioned_structure_matrix_is_invalid_with_the_reason():
@@ -120,3 +124,19 @@ def test_an_unusable_sample_moves_neither_the_warm_start_nor_the_windows(est):
     assert not r.valid and "unusable" in r.reason
     assert est.consistency._sums == sums and np.array_equal(est._p, p)
     assert sum(est.update(x).valid for x in e[301:]) >= 95
+
+
+def test_a_failed_consistency_test_forgets_the_warm_start(est):
+    from simulated_hw import BenchPhysics
+
+    physics = BenchPhysics(MECH)
+    loaded = physics.balance(np.array([1.0, 0.0, -3.0])).spring_stretch - physics.unloaded.spring_stretch
+    est.consistency.reset()
+    est.reset()
+    assert est.update(loaded).valid
+    assert not np.array_equal(est._p, est.p0)  # the warm start has moved to the loaded pose
+    bad = loaded.copy()
+    bad[3] += 80e-6
+    r = est.update(bad)
+    assert not r.valid and "disagree" in r.reason
+    assert np.array_equal(est._p, est.p0) and np.array_equal(est._S, est.S0)

@@ -32,7 +32,8 @@ class HealthCounters(BaseModel):
 class Validity(BaseModel):
     redundancy: int = Field(description="cables - degrees of freedom: what the consistency tests have to work with")
     note: str = Field(description="what that redundancy can and cannot detect")
-    false_alarm_rate: float = Field(description="of each consistency test on a clean bench")
+    false_alarm_rate: float = Field(description="alpha of the per-sample consistency test on a clean bench; the "
+                                                "three tests together mark about 1.7 alpha of its samples")
     sensor_noise_m: list[float] = Field(description="declared noise per channel with the resolution's share, m")
 
 
