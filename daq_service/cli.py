@@ -94,9 +94,11 @@ def _add_estimate(sub) -> None:
     p.add_argument("--input", type=Path, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--model", choices=["exact", "paper"], default="exact")
-    p.add_argument("--sensor-noise-m", type=float, default=1e-6,
-                   help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests)")
+    p.add_argument("--sensor-noise-m", type=float,
+                   help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests; 1e-6)")
     p.add_argument("--resolution-m", type=float, default=1e-7, help="one count of the spring sensors, m")
+    p.add_argument("--stiffness-uncertainty", type=float, help="declared spring-rate uncertainty, relative 1 sigma")
+    p.add_argument("--config", type=Path, help="the service's TOML: its [validity] and driver noise model apply")
 
 
 def _add_client(p) -> None:
@@ -331,10 +333,20 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
 def cmd_estimate(a: argparse.Namespace) -> int:
     from daq_service.offline import estimate_file
 
-    if not (np.isfinite(a.sensor_noise_m) and a.sensor_noise_m >= 0 and np.isfinite(a.resolution_m)
+    from daq_service.settings import load_settings
+    from estimators.validity import ValidityConfig
+
+    settings = load_settings(a.config)
+    v, d = settings.validity, settings.driver
+    noise = a.sensor_noise_m if a.sensor_noise_m is not None else d.sensor_noise_m
+    if not (np.all(np.isfinite(noise)) and np.all(np.asarray(noise) >= 0) and np.isfinite(a.resolution_m)
             and a.resolution_m >= 0):
         raise CliError("--sensor-noise-m and --resolution-m must be finite and not negative (m)")
-    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, a.sensor_noise_m, a.resolution_m)
+    u = a.stiffness_uncertainty if a.stiffness_uncertainty is not None else d.stiffness_uncertainty
+    if not np.all(np.isfinite(u)) or np.any(np.asarray(u) < 0) or np.any(np.asarray(u) >= 1):
+        raise CliError("--stiffness-uncertainty must be between 0 and 1 (relative, 1 sigma)")
+    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, noise, a.resolution_m, u,
+                                  ValidityConfig(v.alpha, tuple(v.windows), v.max_condition))
     print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
     return 0
 

@@ -11,6 +11,7 @@ import pyarrow.csv as pacsv
 
 from estimators.estimator import Estimator
 from estimators.mechanism import MM, load_mechanism
+from estimators.validity import ValidityConfig
 
 
 class InputError(ValueError):
@@ -73,10 +74,11 @@ def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact
 
 
 def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact", sensor_noise_m: float = 1e-6,
-                  resolution_m: float = 1e-7) -> tuple[int, float]:
+                  resolution_m: float = 1e-7, stiffness_uncertainty: float = 0.0,
+                  validity: ValidityConfig = ValidityConfig()) -> tuple[int, float]:
     """Estimate every row, with the live service's validity tests in row order; returns (rows,
     seconds spent estimating, I/O excluded)."""
-    est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m)
+    est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m, validity, stiffness_uncertainty)
     table, elong = read_elongations(src, est.mech.cable_names)
     t0 = time.perf_counter()
     b = est.estimate_batch(elong)

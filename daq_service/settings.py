@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import contextvars
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import platformdirs
 from pydantic import BaseModel, ConfigDict, Field
@@ -46,7 +46,8 @@ class DriverSettings(_Section):
 
 class ValiditySettings(_Section):
     alpha: float = Field(1e-3, gt=0, lt=0.1, description="false-alarm rate of each consistency test on a clean bench")
-    windows: list[int] = Field([8, 256], min_length=1, description="sliding windows of the noise-level test, samples")
+    windows: list[Annotated[int, Field(ge=2, le=100_000)]] = Field(
+        [8, 256], min_length=1, max_length=8, description="sliding windows of the noise-level test, 2 to 100,000 samples")
     max_condition: float = Field(1e3, gt=1, description="Q's condition number above which a reading is invalid")
 
 

@@ -8,8 +8,9 @@ is polled as a console would poll it. Per fault:
 - ``published``: readings handed to the sinks; ``valid``: of those marked valid;
 - ``wrong_valid``: valid readings whose force is off the truth by more than 5 of their own sigma
   on some axis: the figure that must be 0 wherever the mechanism's redundancy can see the fault;
-- ``stale_served_valid``: polls of the latest value that said valid while the loop was not
-  ``ENABLED`` or the reading older than the stall time (0 by construction of ``Snapshot``).
+- ``stale_served_valid``: polls of the latest value that said valid when the campaign knew it
+  could not be: the device silent (dead, or speaking garbage) for longer than the stall time, or a
+  tare the loop cannot use in place for a tenth of a second.
 
 The samples are not paced: the loop runs as fast as it can, so a run of 6,000 samples takes
 seconds; the faults that need real time (a device that stops, dies or speaks garbage) last
@@ -29,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from daq_service.pipeline import OperatingState, Pipeline
+from daq_service.pipeline import STALL_S, OperatingState, Pipeline
 from daq_service.reading import Reading
 from daq_service.sinks.base import SinkRunner
 from drivers.base import DeviceNotFound, DriverBase, EndOfStream, Sample, Status
@@ -98,6 +99,7 @@ class FaultyBench(DriverBase):
         self.bench = SimulatedBench(mech, make_schedule("bench_ii", mech.planar, 0.0), RATE_HZ, 1e-6, seed=seed,
                                     stiffness_scale=fault.stiffness_scale)
         self.fault, self.samples, (self.a, self.b) = fault, samples, window
+        self.channel = fault.channel % mech.n_cables
         self.truth: dict[float, np.ndarray] = {}  # t_mono of a sample -> the load hung then (N)
         self.elongation_rows: list[np.ndarray] = []
         self.truth_rows: list[np.ndarray] = []
@@ -107,6 +109,7 @@ class FaultyBench(DriverBase):
         self._dead_until = 0.0
         self._paused_once = False
         self._decoder = StreamDecoder()
+        self.last_emit = time.monotonic()  # when the device last handed over a sample
 
     def open(self) -> None:
         if time.monotonic() < self._dead_until:
@@ -120,8 +123,10 @@ class FaultyBench(DriverBase):
         if now < self._dead_until:
             raise DeviceNotFound("the simulated device is gone (fault campaign)")
         if now < self._pause_until:
-            if self.fault.garbage:
-                self.counters.bad_frames += 1
+            if self.fault.garbage:  # bytes at the line's rate that the real codec decodes to no frame
+                before = self._decoder.bad_frames
+                self._decoder.feed(self._rng.integers(0, 256, 256, dtype=np.uint8).tobytes())
+                self.counters.bad_frames += self._decoder.bad_frames - before
             time.sleep(min(timeout, 0.01))
             return None
         i = self.bench.seq
@@ -147,12 +152,12 @@ class FaultyBench(DriverBase):
                 stretch = stretch + self._rng.normal(0.0, f.noise_m, stretch.shape)
             if f.offset_m:
                 stretch = stretch.copy()
-                stretch[f.channel] += f.offset_m
+                stretch[self.channel] += f.offset_m
             if f.frozen:
                 if self._frozen is None:
-                    self._frozen = stretch[f.channel]
+                    self._frozen = stretch[self.channel]
                 stretch = stretch.copy()
-                stretch[f.channel] = self._frozen
+                stretch[self.channel] = self._frozen
         if f.overrun and i == self.a + 50:
             status |= Status.DEVICE_OVERRUN
         if f.restart and i >= self.a:
@@ -174,6 +179,7 @@ class FaultyBench(DriverBase):
         t_mono = time.monotonic()
         load = self.bench.load_at(i / RATE_HZ)
         self.truth[t_mono] = load
+        self.last_emit = t_mono
         return Sample(seq, t_mono, time.time(), t, values, status)
 
 
@@ -190,6 +196,7 @@ class Outcome:
     reasons: dict[str, int] = field(default_factory=dict)
     detectable: bool = True
     note: str = ""
+    declared_stiffness_uncertainty: float = 0.0  # re-run offline with estimate --stiffness-uncertainty
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -219,7 +226,8 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
     driver = FaultyBench(mech, fault, samples, window, seed)
     collect = _Collect()
     pipeline = Pipeline(driver, estimator, [SinkRunner(collect, capacity=samples + 1000)])
-    out = Outcome(fault.name, detectable=fault.detectable, note=fault.note)
+    out = Outcome(fault.name, detectable=fault.detectable, note=fault.note,
+                  declared_stiffness_uncertainty=fault.declared_stiffness_uncertainty)
     # The bench's own zero: averaged over the first samples, as a tare at the start of a run.
     tare_bench = SimulatedBench(mech, make_schedule("none", mech.planar, 0.0), RATE_HZ, 1e-6, seed=seed + 7,
                                 stiffness_scale=fault.stiffness_scale)
@@ -227,11 +235,19 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
     pipeline.start()
     stop = threading.Event()
 
+    bad_tare_since: list[float] = []
+
     def poll() -> None:
+        """A console's view, judged by what the campaign knows, not by the snapshot's own flags:
+        valid is wrong once the device has sent nothing for longer than the stall time, or once a
+        tare the loop cannot use has been in place for a tenth of a second."""
         while not stop.is_set():
-            snap = pipeline.snapshot()
+            now = time.monotonic()
+            snap = pipeline.snapshot(now)
             out.polls += 1
-            if snap.valid and snap.stale:
+            silent = now - driver.last_emit > STALL_S + 0.1
+            broken = bool(bad_tare_since) and now - bad_tare_since[0] > 0.1
+            if snap.valid and (silent or broken):
                 out.stale_served_valid += 1
             if snap.state is OperatingState.FAULT:
                 out.fault_seen = True
@@ -247,7 +263,9 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
             seq = driver.bench.seq
             if not swapped and seq >= window[0]:
                 pipeline.offsets, swapped = good_offsets[:-1], True
+                bad_tare_since.append(time.monotonic())
             elif swapped and seq >= window[1] and pipeline.offsets is not good_offsets:
+                bad_tare_since.clear()
                 pipeline.offsets = good_offsets
         time.sleep(0.001 if fault.bad_tare else 0.01)
     stop.set()

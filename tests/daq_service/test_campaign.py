@@ -77,3 +77,20 @@ def test_estimate_re_runs_the_same_tests_on_the_recorded_rows(outcomes, tmp_path
     true = np.column_stack([truth["true_fx"], truth["true_fy"], truth["true_fz"]])
     assert not np.any((np.abs(f - true) > 5 * sigma)[valid].any(axis=1))
     assert all(r for r, v in zip(t["reason"], valid, strict=True) if not v)
+
+
+def test_estimate_re_runs_a_declared_stiffness_uncertainty_too(outcomes, tmp_path):
+    by_name, out = outcomes
+    names = [f.name for f in faults(SAMPLES)[0]]
+    k = next(i for i, n in enumerate(names) if "declared (stiffness_uncertainty" in n)
+    u = by_name[names[k]].declared_stiffness_uncertainty
+    assert u == 0.1
+    src, dst = out / f"fault_{k:02d}.csv", tmp_path / "est.csv"
+    estimate_file("mm2_bench_ii", src, dst, stiffness_uncertainty=u)
+    t, truth = pacsv.read_csv(dst).to_pydict(), pacsv.read_csv(src).to_pydict()
+    valid = np.array(t["valid"])
+    assert valid.mean() > 0.98
+    f = np.column_stack([t["fx"], t["fy"], t["fz"]])
+    sigma = np.column_stack([t["sigma_fx"], t["sigma_fy"], t["sigma_fz"]])
+    true = np.column_stack([truth["true_fx"], truth["true_fy"], truth["true_fz"]])
+    assert not np.any((np.abs(f - true) > 5 * sigma)[valid].any(axis=1))
