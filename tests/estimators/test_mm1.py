@@ -93,12 +93,20 @@ def test_a_pulley_larger_than_its_cable_is_refused():
 
 
 def test_the_paper_estimator_reads_mm1_through_its_closed_form_and_its_guard():
+    from estimators import kernels as K
+
     mech = load_mechanism("mm1_reduced")
     paper = Estimator(mech, "paper")
     closed = MM1ClosedForm(mech, paper.l0, (paper.p0, paper.S0))
     e = np.array([2e-5, -1e-5, 1.5e-5, -5e-6])
     vf = mech.vf if mech.vf is not None else 1.0
     np.testing.assert_allclose(paper.update(e).force, vf * closed.force(e)[0][0], rtol=1e-12)
-    short = np.array([-1.0, 0.0, 0.0, 0.0])  # a metre shorter: no tangent left on pulley a
-    b = paper.estimate_batch(np.vstack([e, short]))
-    assert not b.valid[1] and b.reason[1]
+    # Cable a shortened until its tangent is under the pulley's radius: the kernel's rows are fine
+    # (forward kinematics is not the closed form), the closed form's last step is refused.
+    a = closed.index[0]
+    short = e.copy()
+    short[a] = (closed.R * 0.5 - closed.l0[0]) * closed.k_eq[0] / closed.k_spring[0]
+    rows = np.zeros((2, K.ROW))
+    out, ok, why = paper._finish(rows, np.vstack([e, short]))
+    assert ok.tolist() == [True, False]
+    assert why(1).startswith("MM1 closed form: the tangent length of cable") and mech.cable_names[a] in why(1)
