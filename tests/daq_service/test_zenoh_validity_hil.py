@@ -58,15 +58,35 @@ def reading(estimate, seq, valid=True, exceeded=(), force=None, t_mono=None):
     return Reading(sample, estimate, valid, "" if valid else "cable lengths disagree", force, None, tuple(exceeded))
 
 
+PROBE = b'{"probe": true}'
+
+
+class Heard(list):
+    """What a subscriber got, less the handshake's probes (counted apart)."""
+
+    probes = 0
+
+
 def collect(session, keyexpr):
-    got, lock = [], threading.Lock()
+    got, lock = Heard(), threading.Lock()
 
     def on(s):
+        payload = s.payload.to_bytes()
         with lock:
-            got.append((str(s.key_expr), s.payload.to_bytes()))
+            if payload == PROBE:
+                got.probes += 1
+            else:
+                got.append((str(s.key_expr), payload))
 
     sub = session.declare_subscriber(keyexpr, on)
     return got, sub
+
+
+def until_heard(sink, topics, lists):
+    """Probe each topic's publisher until its subscriber hears it: the subscriptions have reached
+    the service's session (a handshake, not a sleep); the probes are kept out of the lists."""
+    for topic, got in zip(topics, lists, strict=True):
+        wait_until(lambda t=topic, g=got: (sink._pub[t].put(PROBE), g.probes > 0)[1], timeout=30)
 
 
 def test_limit_events_fire_on_valid_readings_only(sessions, estimate):
@@ -75,7 +95,7 @@ def test_limit_events_fire_on_valid_readings_only(sessions, estimate):
     events, sub = collect(client, "miri/arm/events")
     cf, sub_cf = collect(client, "miri/arm/measured_cf")
     try:
-        time.sleep(0.5)  # the subscriptions reach the service's session
+        until_heard(sink, ["events", "measured_cf"], [events, cf])
         big = np.array([0.0, 0.0, -9.0])
         script = [
             (True, ()),  # 0: under the limit
@@ -90,12 +110,15 @@ def test_limit_events_fire_on_valid_readings_only(sessions, estimate):
         for seq, (valid, exceeded) in enumerate(script):
             sink.handle(reading(estimate, seq, valid, exceeded, big if exceeded else None))
         wait_until(lambda: len(cf) == len(script), timeout=10)
-        time.sleep(0.3)  # events travel on their own publisher: let any late one arrive
+        # Events travel on their own publisher: a marker put on it after the script arrives after
+        # every event the script made (one publisher keeps its order).
+        sink._pub["events"].put(b'{"marker": true}')
+        wait_until(lambda: any(b"marker" in p for _, p in events), timeout=10)
     finally:
         sub.undeclare()
         sub_cf.undeclare()
         sink.close()
-    got = [json.loads(p) for _, p in events]
+    got = [e for _, p in events if "seq" in (e := json.loads(p))]
     assert [e["seq"] for e in got] == [3, 7], got
     assert got[0]["axes"] == ["fz"] and set(got[1]["axes"]) == {"fz", "fx"}
     assert all(e["sample"]["valid"] for e in got)
@@ -110,7 +133,7 @@ def test_the_filtered_stream_is_valid_only_on_settled_valid_input(sessions, esti
     settle = int(np.ceil(SETTLE_TAU * lp.delay_s * RATE - 1e-9))  # 48 samples at 1 kHz, 10 Hz
     n_first, n_after = 100, 100  # valid readings, one invalid (seq 100), then valid ones again
     try:
-        time.sleep(0.5)
+        until_heard(sink, ["measured_cf_filtered", "measured_cf"], [filt, raw])
         for seq in range(n_first + n_after):
             valid = seq != n_first
             force = np.array([1e6, 0, 0]) if not valid else None  # the invalid estimate's garbage
