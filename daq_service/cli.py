@@ -244,8 +244,9 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     if (warning := exposure_warning(settings.api.host)) is not None:
         print(warning, file=sys.stderr)
+    # A dashboard's event stream never ends by itself: without a bound, a graceful shutdown waits on it forever.
     config = uvicorn.Config(create_app(settings, service), host=settings.api.host, port=settings.api.port,
-                            log_level="warning", lifespan="on")
+                            log_level="warning", lifespan="on", timeout_graceful_shutdown=2)
     server = uvicorn.Server(config)
     if settings.duration_s:
         timer = threading.Timer(settings.duration_s, lambda: setattr(server, "should_exit", True))
