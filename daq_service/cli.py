@@ -333,7 +333,6 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
 
 def cmd_estimate(a: argparse.Namespace) -> int:
     from daq_service.offline import estimate_file
-
     from daq_service.settings import load_settings
     from estimators.validity import ValidityConfig
 

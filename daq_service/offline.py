@@ -11,7 +11,7 @@ import pyarrow.csv as pacsv
 
 from estimators.estimator import Estimator
 from estimators.mechanism import MM, load_mechanism
-from estimators.validity import ValidityConfig
+from estimators.validity import DEFAULT_VALIDITY, ValidityConfig
 
 
 class InputError(ValueError):
@@ -75,7 +75,7 @@ def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact
 
 def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact", sensor_noise_m: float = 1e-6,
                   resolution_m: float = 1e-7, stiffness_uncertainty: float = 0.0,
-                  validity: ValidityConfig = ValidityConfig()) -> tuple[int, float]:
+                  validity: ValidityConfig = DEFAULT_VALIDITY) -> tuple[int, float]:
     """Estimate every row, with the live service's validity tests in row order; returns (rows,
     seconds spent estimating, I/O excluded)."""
     est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m, validity, stiffness_uncertainty)

@@ -216,7 +216,7 @@ class Pipeline:
                 self._fault(str(exc))
                 self._reconnect()
                 continue
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - supervised: whatever a driver raises is a FAULT
                 self._failed(exc)
                 self._reconnect()
                 continue
@@ -233,7 +233,7 @@ class Pipeline:
             last, bad_before = now, self.driver.counters.bad_frames
             try:
                 self.process(sample)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - supervised: whatever a sample's path raises is a FAULT
                 self._failed(exc)
                 continue
             if self.state is OperatingState.FAULT:
@@ -266,14 +266,14 @@ class Pipeline:
                 self._stage = "reopening the driver"
                 try:
                     self.driver.close()
-                except Exception as exc:  # a close that fails must not keep the device from reopening
+                except Exception as exc:  # noqa: BLE001 - a failing close must not keep the device from reopening
                     log.warning("closing the driver failed: %s: %s", type(exc).__name__, exc)
                 self.driver.open()
                 self.driver.counters.reconnects += 1
                 return
             except DriverError as exc:
                 self.fault = str(exc)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - supervised: a reopening that raises is retried
                 self._failed(exc)
 
     def health(self) -> dict:

@@ -31,7 +31,7 @@ from estimators.mechanism import Mechanism, validate_tare
 from estimators.mm1 import MM1ClosedForm
 from estimators.mm3 import mm3_from_moment, mm3_reason
 from estimators.statics import Model
-from estimators.validity import ConsistencyTest, ValidityConfig, redundancy_note
+from estimators.validity import DEFAULT_VALIDITY, ConsistencyTest, ValidityConfig, redundancy_note
 
 WrenchModel = Literal["exact", "paper"]
 WRENCH_MODELS: tuple[str, ...] = ("exact", "paper")
@@ -87,7 +87,7 @@ class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
     def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float | np.ndarray = 1e-6,
-                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = ValidityConfig(),
+                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = DEFAULT_VALIDITY,
                  stiffness_uncertainty: float | np.ndarray = 0.0) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")

@@ -54,10 +54,13 @@ def redundancy_note(redundancy: int) -> str:
     return f"{redundancy} redundant cables: a sensor that is off is detected and, in most poses, named"
 
 
+DEFAULT_VALIDITY = ValidityConfig()
+
+
 class ConsistencyTest:
     """The three tests, streaming (``check``) and over recorded rows (``check_rows``), alike."""
 
-    def __init__(self, redundancy: int, cable_names: tuple[str, ...], config: ValidityConfig = ValidityConfig()) -> None:
+    def __init__(self, redundancy: int, cable_names: tuple[str, ...], config: ValidityConfig = DEFAULT_VALIDITY) -> None:
         self.r, self.names, self.config = redundancy, cable_names, config
         self.enabled = redundancy > 0
         a = config.alpha

@@ -324,8 +324,8 @@ def run_campaign(mechanism: str = "mm2_bench_ii", samples: int = 6000, out_dir: 
 
 
 def table(outcomes: list[Outcome]) -> str:
-    lines = ["| fault | published | valid | valid and off by > 5 sigma | worst valid (sigma) | stale served valid "
-             "| FAULT seen | main reasons |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [("| fault | published | valid | valid and off by > 5 sigma | worst valid (sigma) | stale served valid "
+              "| FAULT seen | main reasons |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for o in outcomes:
         reasons = ", ".join(f"{k} ({v})" for k, v in sorted(o.reasons.items(), key=lambda kv: -kv[1])[:2])
         wrong = f"{o.wrong_valid}" + ("" if o.detectable else f" ({o.note})")

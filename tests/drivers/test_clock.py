@@ -11,8 +11,8 @@ from drivers.clock import DeviceClock
 WRAP_S = 2**32 * 1e-6  # CAN's DeviceTime: u32 microseconds
 
 
-def raw(seq: int, t_device: float, t_host: float = 0.0, status: Status = Status(0)) -> Sample:
-    return Sample(seq, t_host, 1.7e9 + t_host, t_device, np.zeros(2), status)
+def raw(seq: int, t_device: float, t_host: float = 0.0, status: Status | None = None) -> Sample:
+    return Sample(seq, t_host, 1.7e9 + t_host, t_device, np.zeros(2), status or Status(0))
 
 
 def stamp_all(clock: DeviceClock, samples) -> tuple[list[Sample], DriverCounters]:

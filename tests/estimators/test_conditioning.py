@@ -100,7 +100,7 @@ def test_mm3_direction_parallel_to_op_at_the_tare_is_refused_by_validate_tare():
     """A link whose centre of mass is off its axis hangs turned 0.89 deg: a load direction along
     OP at that tare passes the loader (0.39 mm of arm at the nominal pose) but not validate_tare."""
     doc = mm3_doc(mass_kg=0.1, com_mm=[10.0, -12.0])
-    p, S = solve_unloaded_balance(Model(parse_mechanism(doc)))
+    _, S = solve_unloaded_balance(Model(parse_mechanism(doc)))
     along = S[:2, :2] @ np.array([0.0, -1.0])
     mech = parse_mechanism({**doc, "load_direction": along.tolist()}, source="m.toml")
     with pytest.raises(MechanismError, match="key 'load_direction': .* is parallel to OP at the unloaded balance"):

@@ -69,7 +69,7 @@ def test_the_closed_form_misses_the_load_as_eq5_does(mm1):
 def test_sigma_is_the_pulley_centre_line_and_eq17_18_hold_by_symmetry(mm1):
     """Each cable leaves its pulley tangentially: sigma (to the pulley's centre) differs from the
     cable line by atan(R/a0), 6.34 deg on mm1_reduced (R = 2 mm, a0 = 18 mm)."""
-    mech, _, exact, closed = mm1
+    _, _, _, closed = mm1
     assert np.degrees(np.arctan(closed.R / closed.l0)) == pytest.approx(np.full(4, 6.34), abs=0.01)
     sa, sb, sc, sd = closed.sigma
     assert sa == pytest.approx(sb, abs=1e-12) and sc == pytest.approx(sd, abs=1e-12)  # eq. 17, 18
@@ -107,6 +107,6 @@ def test_the_paper_estimator_reads_mm1_through_its_closed_form_and_its_guard():
     short = e.copy()
     short[a] = (closed.R * 0.5 - closed.l0[0]) * closed.k_eq[0] / closed.k_spring[0]
     rows = np.zeros((2, K.ROW))
-    out, ok, why = paper._finish(rows, np.vstack([e, short]))
+    _, ok, why = paper._finish(rows, np.vstack([e, short]))
     assert ok.tolist() == [True, False]
     assert why(1).startswith("MM1 closed form: the tangent length of cable") and mech.cable_names[a] in why(1)
