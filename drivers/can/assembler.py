@@ -94,6 +94,7 @@ class CycleAssembler:
         self._last_t = math.nan
         self._last_counter: int | None = None
         self._last_closed: tuple[int, int] | None = None  # (counter, device time us)
+        self._behind: int | None = None  # the last Sync dropped as behind the stream
         self.period_s = math.nan  # of the device's cycle, from consecutive Syncs
 
     def add(self, frame: ChannelFrame | SyncFrame, t_mono: float = math.nan, t_wall: float = math.nan) -> list[Cycle]:
@@ -108,6 +109,9 @@ class CycleAssembler:
                 self.counters.foreign_frames += 1
                 return out
             number = frame.cycle
+        if is_sync and self._late_sync(frame, number):
+            self.counters.late_frames += 1
+            return out
         if t_mono - self._last_t > SILENCE_CYCLES * self.period_s:  # False while either is NaN
             self._close_through(len(self._open) - 1, out)
             self._closed.clear()
@@ -127,9 +131,11 @@ class CycleAssembler:
                     return out
                 again = slot.sync is not None or slot.after is not None and \
                     CYCLE_MODULO - self.window <= (frame.counter - slot.after) % COUNTER_MODULO < COUNTER_MODULO // 2
+            elif slot.seen[i]:  # the channel's frame again: a repeat (a slot never stays open 256 cycles)
+                self.counters.duplicate_frames += 1
+                return out
             else:
-                again = slot.seen[i]
-                self.counters.duplicate_frames += again
+                again = False
             if again:  # the number came round again: another cycle
                 self._close_through(k, out)
                 k = -1
@@ -163,6 +169,21 @@ class CycleAssembler:
         out: list[Cycle] = []
         self._close_through(len(self._open) - 1, out)
         return out
+
+    def _late_sync(self, sync: SyncFrame, number: int) -> bool:
+        """A Sync behind the last cycle closed, with no data frame of its own open: a late or repeated
+        one, not a restart, unless the next Sync counts on from it (a device that restarted)."""
+        if self._last_closed is None:
+            return False
+        back = (self._last_closed[0] - sync.counter) % COUNTER_MODULO
+        if not 0 < back < COUNTER_MODULO // 2 or any(s.number == number and s.n_seen for s in self._open):
+            self._behind = None
+            return False
+        if self._behind is not None and (sync.counter - self._behind) % COUNTER_MODULO == 1:
+            self._behind, self._last_closed = None, None  # two in a row, counting on: a restart
+            return False
+        self._behind = sync.counter
+        return True
 
     def _is_late(self, number: int, sync: SyncFrame | None) -> bool:
         if number not in self._closed:

@@ -322,14 +322,67 @@ def test_a_device_restart_is_a_restart_not_16_million_gaps():
                 time.sleep(0.05)  # the reset takes a moment
             for m in _messages(k, [k, k, k], 1000 * k):
                 sender.send(m)
-        samples = _read_all(drv, 22)
+        samples = _read_all(drv, 20)
     finally:
         drv.close()
         sender.shutdown()
-    assert len(samples) == 22
+    # The reset's first Sync is behind the stream with no data of its own open (its cycle's number,
+    # 0, is 512's, just closed): taken as a late Sync until the next one counts on from it. So the
+    # reset costs its first two cycles, never a cycle made of another's frames.
+    assert len(samples) == 20
     assert drv.counters.restarts == 1 and drv.counters.gaps == 2
     assert samples[10].status & Status.GAP_BEFORE and samples[12].status & Status.DEVICE_RESTART
+    assert [int(s.values[0] / 1e-7 + 0.5) for s in samples[12:]] == list(range(2, 10))
     assert np.all(np.diff([s.seq for s in samples]) > 0) and np.all(np.diff([s.t_device for s in samples]) > 0)
+
+
+NAMES = ("a", "b", "c")
+
+
+def _feed_message(drv: CanDriver, m: can.Message, t: float = 0.0) -> list:
+    """One frame through the decoder, the assembler and the device clock, as ``read`` does."""
+    return [x for s in drv.feed(m, t, 1.7e9 + t) if (x := drv.clock.stamp(s, drv.counters)) is not None]
+
+
+def test_a_late_sync_is_dropped_not_taken_for_a_restart():
+    """One Sync of cycle k - lag repeated at k (a gateway's replay): no restart, no shift of the timeline."""
+    drv = CanDriver({}, NAMES)
+    out = []
+    for k in range(400):
+        for m in _messages(k, [k, k, k], 1000 * k):
+            out += _feed_message(drv, m, k * 1e-3)
+        if k == 300:
+            for lag in (3, 40, 256):
+                can_id, data = sync_frame(k - lag, 1000 * (k - lag))
+                msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+                out += _feed_message(drv, msg, k * 1e-3)
+    assert drv.counters.restarts == 0 and drv.counters.gaps == 0 and len(out) == 400
+    assert drv.assembler.counters.late_frames == 3
+    assert [s.seq for s in out] == list(range(400))
+    assert np.allclose(np.diff([s.t_device for s in out]), 1e-3)
+
+
+def test_a_repeated_data_frame_keeps_the_first_and_the_cycle():
+    drv = CanDriver({}, NAMES)
+    msgs = _messages(7, [7, 8, 9], 7000)
+    stale_id, stale = spring_frame(2, 777, 0, 7)  # the same channel and cycle number, another value
+    out = []
+    for m in [msgs[0], msgs[1], can.Message(arbitration_id=stale_id, data=stale, is_extended_id=False), *msgs[2:]]:
+        out += _feed_message(drv, m)
+    assert len(out) == 1 and out[0].status == Status(0)
+    assert [int(round(v / 1e-7)) for v in out[0].values] == [7, 8, 9]
+    assert drv.assembler.counters.duplicate_frames == 1 and drv.assembler.counters.lost_syncs == 0
+
+
+def test_a_cycle_with_a_frame_missing_is_incomplete_and_unusable():
+    drv = CanDriver({}, NAMES)
+    msgs = _messages(3, [3, 4, 5], 3000)
+    out = []
+    for m in [msgs[0], msgs[2], msgs[3], *_messages(4, [4, 5, 6], 4000)]:  # channel 2's frame lost
+        out += _feed_message(drv, m)
+    assert len(out) == 2 and out[0].status & Status.INCOMPLETE and out[0].status.unusable
+    assert out[1].status == Status(0)
+    assert drv.counters.missing_frames == 1
 
 
 def test_receive_timestamps_are_the_bus_s_where_it_has_them():
