@@ -85,7 +85,7 @@ def _add_sim(sub) -> None:
     p.epilog = ("While it runs, a CAN device takes one JSON command a line on standard input: "
                 '{"fault": "loss"|"corrupt"|"bus_errors", "rate": F}, {"fault": "stuck", "channel": I}, '
                 '{"fault": "burst", "seconds": S, "sigma_m": M}, {"fault": "disconnect", "seconds": S}, '
-                '{"fault": "clear"}.')
+                '{"fault": "shuffle"} (each cycle\'s frames in a random order), {"fault": "clear"}.')
 
 
 def _add_estimate(sub) -> None:

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from daq_service.reading import Reading
 from daq_service.sinks.base import LatestValue, SinkRunner
-from drivers.base import Driver, DriverError, EndOfStream, Sample, Status
+from drivers.base import Driver, DriverBase, DriverError, EndOfStream, Sample, Status
 from estimators.estimator import Estimator
 
 log = logging.getLogger(__name__)
@@ -292,6 +292,7 @@ class Pipeline:
                 **self.driver.counters.as_dict(),
                 "dropped_by_sinks": {r.sink.name: r.dropped for r in self.sinks},
             },
+            "transport": self.driver.transport_counters() if isinstance(self.driver, DriverBase) else {},
         }
 
 

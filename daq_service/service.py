@@ -36,7 +36,7 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     if d.type == "replay":
         return create_driver("replay", path=d.port, channel_names=mech.cable_names, channels=settings.channel or None)
     if d.type == "can":
-        return create_driver("can", bus=d.bus, channel_names=mech.cable_names, channels=settings.channel or None,
+        return create_driver("can", bus=d.bus, channel_names=mech.cable_names, channels=can_channels(settings, mech),
                              stuck_after=d.stuck_after)
     if not d.port:
         raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
@@ -75,6 +75,20 @@ def declared_stiffness_uncertainty(settings: Settings, mech: Mechanism) -> np.nd
     if not np.all(np.isfinite(u) & (u >= 0) & (u < 1)):
         raise ValueError("driver.stiffness_uncertainty must be between 0 and 1 (relative, 1 sigma)")
     return np.broadcast_to(u, (mech.n_cables,)).copy()
+
+
+def can_channels(settings: Settings, mech: Mechanism) -> list:
+    """The CAN channels, stuck detection following the declared noise: a spring sensor quieter than
+    one count repeats its count at rest as a matter of course, so it is never judged stuck unless
+    its channel asks to be (``stuck_after``)."""
+    from drivers.can.channels import default_channels
+
+    channels = list(settings.channel) or default_channels(mech.cable_names)
+    noise, _ = declared_noise(settings, mech)
+    by_cable = dict(zip(mech.cable_names, noise, strict=True))
+    return [c.model_copy(update={"stuck_after": 0})
+            if c.kind == "spring" and c.stuck_after is None and by_cable.get(c.cable, 0.0) < c.m_per_count else c
+            for c in channels]
 
 
 def simulated_can_device(settings: Settings, mech: Mechanism, driver):
@@ -193,4 +207,4 @@ class Service:
             self.session = None
         c = self.pipeline.health()["counters"]
         print(f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
-              f"{c['bad_frames']} bad frames, {c['gaps']} missing frames", file=sys.stderr)
+              f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)", file=sys.stderr)

@@ -145,6 +145,10 @@ class DriverBase(abc.ABC):
     @abc.abstractmethod
     def _read_once(self, timeout: float) -> Sample | None: ...
 
+    def transport_counters(self) -> dict[str, int]:
+        """Counters of this transport's own (a CAN assembler's late or repeated frames, ...)."""
+        return {}
+
     def read(self, timeout: float) -> Sample | None:
         deadline = time.monotonic() + timeout
         while True:

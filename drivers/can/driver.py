@@ -110,6 +110,12 @@ class CanDriver(DriverBase):
                 pass
             self._bus = None
 
+    def transport_counters(self) -> dict[str, int]:
+        from dataclasses import asdict
+
+        return {**asdict(self.assembler.counters), "host_timestamps": self.host_timestamps,
+                "receive_timestamps": int(self.receive_timestamps)}
+
     def _read_once(self, timeout: float) -> Sample | None:
         """A raw sample (the Sync's Counter and DeviceTime), or None when none completed within ``timeout``."""
         if self._pending:

@@ -31,3 +31,19 @@ def test_bad_values_name_the_setting(tmp_path):
         load_settings(device_id="has space")
     with pytest.raises(SettingsError, match="no such configuration file"):
         load_settings(tmp_path / "nope.toml")
+
+
+def test_stuck_detection_follows_the_declared_noise():
+    """A spring quieter than one count repeats its count at rest: never judged stuck unless asked."""
+    from daq_service.service import can_channels
+    from drivers.can.channels import ChannelConfig
+    from estimators import load_mechanism
+
+    mech = load_mechanism("mm2_bench_ii")
+    noisy = load_settings(None, driver={"type": "can", "sensor_noise_m": 1e-6})
+    assert all(c.stuck_limit(200) == 200 for c in can_channels(noisy, mech))
+    coarse = [ChannelConfig(cable=n, node=i + 1, gain_m_per_count=1e-5).model_dump()
+              for i, n in enumerate(mech.cable_names)]
+    coarse[0]["stuck_after"] = 50  # asked for on one channel: kept
+    quiet = load_settings(None, driver={"type": "can", "sensor_noise_m": 1e-6}, channel=coarse)
+    assert [c.stuck_limit(200) for c in can_channels(quiet, mech)] == [50] + [0] * 7

@@ -370,7 +370,7 @@ def test_a_repeated_data_frame_keeps_the_first_and_the_cycle():
     for m in [msgs[0], msgs[1], can.Message(arbitration_id=stale_id, data=stale, is_extended_id=False), *msgs[2:]]:
         out += _feed_message(drv, m)
     assert len(out) == 1 and out[0].status == Status(0)
-    assert [int(round(v / 1e-7)) for v in out[0].values] == [7, 8, 9]
+    assert [round(v / 1e-7) for v in out[0].values] == [7, 8, 9]
     assert drv.assembler.counters.duplicate_frames == 1 and drv.assembler.counters.lost_syncs == 0
 
 
@@ -392,24 +392,24 @@ def test_receive_timestamps_are_the_bus_s_where_it_has_them():
         mono_before = time.monotonic()
         for m in _messages(0, [1, 2, 3], 0):
             sender.send(m)
-        after = time.time()
-        time.sleep(0.15)
+        after, mono_after = time.time(), time.monotonic()
+        time.sleep(0.02)  # read later than sent: the stamp is the bus's, not the read's
         s = drv.read(0.5)
     finally:
         drv.close()
         sender.shutdown()
     assert drv.receive_timestamps and before <= s.t_wall <= after
-    assert s.t_mono == pytest.approx(mono_before, abs=0.05)  # the same instant on the monotonic clock
+    assert mono_before - 0.01 <= s.t_mono <= mono_after + 0.01  # the same instant on the monotonic clock
     drv, sender = _bus_pair(receive_timestamps=False)
     try:
         for m in _messages(0, [1, 2, 3], 0):
             sender.send(m)
-        time.sleep(0.15)
+        time.sleep(0.02)
         s = drv.read(0.5)
     finally:
         drv.close()
         sender.shutdown()
-    assert s.t_wall >= after + 0.15  # the host's time of reading
+    assert s.t_wall >= after + 0.02  # the host's time of reading
     slcan = CanDriver({"interface": "slcan", "channel": "/dev/null"}, ("a", "b", "c"))
     assert not slcan.receive_timestamps  # python-can's slcan stamps time.time() on parsing: nothing better
     gateway = CanDriver({"interface": "socketcand"}, ("a", "b", "c"))

@@ -46,6 +46,10 @@ class Health(BaseModel):
     model: str
     counters: HealthCounters
     validity: Validity
+    transport: dict[str, int] = Field(description="the transport's own counters; CAN: foreign_frames, late_frames, "
+                                                   "duplicate_frames, incomplete_cycles, missing_frames, lost_syncs, "
+                                                   "host_timestamps (bus stamps not believed), receive_timestamps "
+                                                   "(1 when the adapter's are used)")
     stale: bool = Field(description="the latest reading is stale: the state is not ENABLED, or no sample for 0.5 s")
     last_sample_age_s: float | None = Field(description="since the latest sample was received, s; null before any")
 
