@@ -67,11 +67,19 @@ class BenchState:
             leftover.unlink(missing_ok=True)  # a write that a kill interrupted: never renamed, never read
         doc, warning = read_json(self.dir / "tare.json")
         self._warn(warning)
+        if doc is not None and not isinstance(doc, dict):
+            self._warn(f"{self.dir / 'tare.json'} holds no tare object: ignored, the model's zero is used")
+            doc = None
         if doc is not None:
             offsets = doc.get("offsets_m")
             if doc.get("cables") == list(self.cables) and isinstance(offsets, list) and len(offsets) == len(self.cables) \
                     and all(isinstance(x, int | float) and np.isfinite(x) for x in offsets):
-                self._apply_tare(Tare(**doc))
+                try:
+                    tare = Tare(**doc)
+                except TypeError as exc:  # a key missing or unknown: a file edited by hand, or another version's
+                    self._warn(f"{self.dir / 'tare.json'}: {exc}: ignored, the model's zero is used (take a new tare)")
+                else:
+                    self._apply_tare(tare)
             elif doc.get("cables") == list(self.cables):
                 self._warn(f"{self.dir / 'tare.json'}: offsets_m must be {len(self.cables)} finite numbers, one per "
                            f"cable: ignored, the model's zero is used (take a new tare)")

@@ -53,10 +53,27 @@ class SinkRunner:
                     log.exception("sink %s failed (%d failures so far)", self.sink.name, self.errors)
 
     def close(self, timeout: float = 2.0) -> None:
-        """Deliver what is queued, then close the sink."""
-        self._queue.put(None)
+        """Deliver what is queued within ``timeout``, then close the sink; a sink that is stuck (a
+        blocked network, a hung viewer) is left behind on its daemon thread, never waited for."""
+        while True:
+            try:
+                self._queue.put_nowait(None)
+                break
+            except queue.Full:  # a full queue in front of a stuck sink: make room for the end marker
+                try:
+                    self._queue.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
         self._thread.join(timeout)
-        self.sink.close()
+        if self._thread.is_alive():
+            log.warning("sink %s did not finish within %.1f s: left behind, not closed", self.sink.name, timeout)
+            return
+        closer = threading.Thread(target=self.sink.close, name=f"close-{self.sink.name}", daemon=True)
+        closer.start()
+        closer.join(timeout)
+        if closer.is_alive():
+            log.warning("sink %s did not close within %.1f s: left behind", self.sink.name, timeout)
 
 
 class LatestValue:

@@ -162,3 +162,35 @@ def wait_until_true(predicate, timeout):
             return True
         time.sleep(0.005)
     return False
+
+
+def test_a_stopped_pipeline_never_waits_on_a_blocked_sink():
+    """A sink stuck for good (a blocked network) with a full queue in front of it: stop returns."""
+    import threading
+
+    class Stuck:
+        name = "stuck"
+
+        def __init__(self):
+            self.release = threading.Event()
+
+        def handle(self, reading):
+            self.release.wait()
+
+        def close(self):
+            self.release.wait()
+
+    mech = load_mechanism("mm2_bench_ii")
+    stuck = Stuck()
+    runner = SinkRunner(stuck, capacity=8)
+    pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech), [runner])
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 100, 20)
+        done = threading.Event()
+        stopper = threading.Thread(target=lambda: (pipe.stop(), done.set()), daemon=True)
+        stopper.start()
+        assert done.wait(60), "stop hung on a blocked sink"
+        assert runner.dropped > 0 and pipe.state is OperatingState.DISABLED
+    finally:
+        stuck.release.set()

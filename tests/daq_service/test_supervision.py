@@ -296,3 +296,16 @@ def test_a_gap_resets_the_warm_start():
     assert resets == []
     pipe.process(Sample(5, 0.0, 0.0, 5e-3, values, Status.GAP_BEFORE))
     assert resets == [1]
+
+
+def test_a_tare_file_with_a_key_missing_is_refused_at_start_not_a_crash(tmp_path):
+    import json
+
+    from daq_service.bench_state import BenchState
+
+    (tmp_path / MECH.name).mkdir()
+    doc = {"offsets_m": [0.001] * 8, "cables": list(MECH.cable_names), "samples": 100}  # no taken_at, spread_m
+    (tmp_path / MECH.name / "tare.json").write_text(json.dumps(doc))
+    bench = BenchState(tmp_path, Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
+    assert any("tare.json" in w and "taken_at" in w for w in bench.warnings)
+    assert bench.tare.source == "model"
