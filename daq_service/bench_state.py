@@ -9,6 +9,7 @@ directory (one folder per mechanism), and kept across restarts.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
@@ -49,8 +50,10 @@ class Conflict(RuntimeError):
 
 
 class BenchState:
-    def __init__(self, data_dir: Path, pipeline: Pipeline) -> None:
+    def __init__(self, data_dir: Path, pipeline: Pipeline, hung_load: Callable[[], np.ndarray] | None = None) -> None:
+        """``hung_load``: on the simulator, the load it has hung at P now (N), so that no tare zeroes it."""
         self.pipeline = pipeline
+        self.hung_load = hung_load
         mech = pipeline.estimator.mech
         self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
         self.dir = Path(data_dir) / mech.name
@@ -114,7 +117,15 @@ class BenchState:
         self.pipeline.offsets = np.array(tare.offsets_m)  # one reference swap: between two samples
         self.pipeline.estimator.reset()
 
-    def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M) -> Tare:
+    def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M,
+                  allow_loaded: bool = False) -> Tare:
+        """Average ``samples`` and make them the zero; on the simulator, refused while it has a load
+        hung (a tare there would zero a loaded bench and make every later reading wrong)."""
+        if self.hung_load is not None and not allow_loaded:
+            load = np.asarray(self.hung_load(), float)
+            if np.any(np.abs(load) > 1e-9):
+                raise Conflict(f"the simulator has {np.round(load, 3).tolist()} N hung at P: take it off first "
+                               "(POST /api/v1/sim/load {\"force\": [0, 0, 0]}), or ask with allow_loaded")
         readings = self._collect(samples)
         tare = tare_from(readings, self.cables, max_spread_m)
         with self._lock:

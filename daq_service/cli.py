@@ -127,6 +127,7 @@ def parser() -> argparse.ArgumentParser:
     ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
     ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare)")
     ta.add_argument("--samples", type=int, default=500)
+    ta.add_argument("--allow-loaded", action="store_true", help="on the simulator, tare even with a load hung")
     _add_client(ta)
     ca = sub.add_parser("calibrate", help="calibration on a running service, step by step")
     ca.add_argument("action", choices=["new", "point", "fit", "apply", "show", "history", "rollback"])
@@ -403,7 +404,8 @@ def cmd_tare(a: argparse.Namespace) -> int:
 
     from daq_service.client import call
 
-    print(json.dumps(call(a.url, "POST", "/api/v1/tare", a.token, {"samples": a.samples}), indent=1))
+    body = {"samples": a.samples, **({"allow_loaded": True} if a.allow_loaded else {})}
+    print(json.dumps(call(a.url, "POST", "/api/v1/tare", a.token, body), indent=1))
     return 0
 
 

@@ -201,6 +201,7 @@ class ExperimentRun:
         try:
             pipeline = self.service.pipeline
             if self.protocol.tare_first:
+                self.operator.unload()  # the tare of step 3 is taken unloaded, whatever was hung before
                 self.service.bench.take_tare(self.protocol.window_samples)
             self.folder = Path(self.data_dir) / "runs" / f"{self.id}_{self.protocol.name}"
             self.folder.mkdir(parents=True, exist_ok=False)

@@ -143,7 +143,9 @@ class Service:
             lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
             self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
                                               z.encoding, lowpass, self._state, snapshot=self.pipeline.snapshot)))
-        self.bench = BenchState(settings.data_dir, self.pipeline)
+        sim = self.sim_bench
+        self.bench = BenchState(settings.data_dir, self.pipeline,
+                                (lambda: sim.load_at(sim.seq / sim.rate_hz)) if sim is not None else None)
         self.rerun_sink = None
         if settings.rerun:
             self._add_rerun(settings.rerun)

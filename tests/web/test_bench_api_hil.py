@@ -215,3 +215,15 @@ def test_cors_when_configured_and_a_warning_beyond_loopback(procs, tmp_path):
     assert "access-control-allow-origin" not in r.headers
     assert exposure_warning("127.0.0.1") is None
     assert "beyond this machine" in exposure_warning("0.0.0.0")
+
+
+def test_a_tare_under_a_hung_load_is_refused_with_the_load_named(procs, tmp_path):
+    b = Bench(procs, tmp_path)
+    b.load([0.0, 0.0, -3.25])
+    refused = b.post("/tare", {"samples": 100}, status=409)
+    assert "[0.0, 0.0, -3.25] N hung at P" in refused["detail"] and "allow_loaded" in refused["detail"]
+    assert b.get("/tare")["source"] == "model"  # nothing taken, nothing written
+    assert b.post("/tare", {"samples": 100, "allow_loaded": True})["source"] == "measured"  # asked for
+    b.load([0.0, 0.0, 0.0])
+    tare = b.post("/tare", {"samples": 100})
+    assert tare["source"] == "measured" and np.linalg.norm(b.force(50)) < 0.02

@@ -16,6 +16,7 @@ router = APIRouter(prefix="/tare", tags=["tare"])
 class TareRequest(StrictBody):
     samples: Count = Field(DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
     max_spread_m: float = Field(MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m")
+    allow_loaded: bool = Field(False, description="on the simulator, tare even with a load hung (zeroing it)")
 
 
 class TareOut(BaseModel):
@@ -38,7 +39,7 @@ def get_tare(service: ServiceDep) -> TareOut:
 async def post_tare(service: ServiceDep, body: TareRequest | None = None) -> TareOut:
     body = body or TareRequest()
     try:
-        await run_in_threadpool(service.bench.take_tare, body.samples, body.max_spread_m)
+        await run_in_threadpool(service.bench.take_tare, body.samples, body.max_spread_m, body.allow_loaded)
     except (TareRefused, Conflict) as exc:
         raise HTTPException(409, f"tare refused: {exc}") from exc
     return TareOut(**service.bench.describe_tare())
