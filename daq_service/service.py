@@ -6,6 +6,7 @@ import logging
 import os
 import secrets
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,7 @@ class Service:
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
         self.experiments: dict = {}  # id -> experiments.ExperimentRun
+        self.experiment_lock = threading.Lock()  # one experiment at a time: its check and start are one step
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)

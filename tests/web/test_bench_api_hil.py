@@ -227,3 +227,25 @@ def test_a_tare_under_a_hung_load_is_refused_with_the_load_named(procs, tmp_path
     b.load([0.0, 0.0, 0.0])
     tare = b.post("/tare", {"samples": 100})
     assert tare["source"] == "measured" and np.linalg.norm(b.force(50)) < 0.02
+
+
+def test_two_experiments_started_at_once_make_one_run(procs, tmp_path):
+    """Four starts released together: one run. (The window the lock closes, between the check and the
+    run's thread marking itself running, is too narrow to hit on demand; this checks the rule.)"""
+    import threading
+
+    b = Bench(procs, tmp_path)
+    codes, gate = [], threading.Barrier(4)
+
+    def start():
+        gate.wait()
+        r = httpx.post(b.base + "/experiments", json={"protocol": "bench_ii"}, headers=AUTH, timeout=60)
+        codes.append((r.status_code, r.json()))
+
+    threads = [threading.Thread(target=start) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert sorted(c for c, _ in codes) == [200, 409, 409, 409], codes
+    assert all("already running" in body["detail"] for c, body in codes if c == 409)

@@ -56,11 +56,12 @@ def start(body: StartRequest, service: ServiceDep) -> RunOut:
     if protocol.mechanism != service.mechanism.name:
         raise HTTPException(409, f"protocol {protocol.name} is for {protocol.mechanism}; this bench is "
                                  f"{service.mechanism.name}")
-    if any(r.state == "running" for r in service.experiments.values()):
-        raise HTTPException(409, "an experiment is already running")
-    operator = SimOperator(service) if service.sim_bench is not None else RestOperator()
-    run = ExperimentRun(protocol, service, operator, service.settings.data_dir, body.notes)
-    service.experiments[run.id] = run
+    with service.experiment_lock:  # the check and the start as one: two requests cannot both pass it
+        if busy := [r.id for r in service.experiments.values() if r.state in ("ready", "running")]:
+            raise HTTPException(409, f"experiment {busy[0]} is already running: one at a time")
+        operator = SimOperator(service) if service.sim_bench is not None else RestOperator()
+        run = ExperimentRun(protocol, service, operator, service.settings.data_dir, body.notes)
+        service.experiments[run.id] = run
     threading.Thread(target=_run_quietly, args=(run,), daemon=True, name=f"experiment-{run.id}").start()
     return _describe(run)
 
