@@ -295,17 +295,23 @@ def _read_all(drv: CanDriver, n: int) -> list:
     return out
 
 
-def test_device_time_and_counter_wraps_come_out_continuous():
+def _over_the_bus(cycles, n: int) -> tuple[CanDriver, list]:
+    """Each (Counter, counts, DeviceTime us) sent as a cycle on the virtual bus, and the first ``n``
+    samples the driver makes of them."""
     drv, sender = _bus_pair()
     try:
-        c0, t0 = COUNTER_MODULO - 20, DEVICE_TIME_MODULO_US - 10_500  # both wrap within 40 cycles
-        for k in range(40):
-            for m in _messages(c0 + k, [k, k + 1, k + 2], t0 + 1000 * k):
+        for counter, counts, device_time_us in cycles:
+            for m in _messages(counter, counts, device_time_us):
                 sender.send(m)
-        samples = _read_all(drv, 40)
+        return drv, _read_all(drv, n)
     finally:
         drv.close()
         sender.shutdown()
+
+
+def test_device_time_and_counter_wraps_come_out_continuous():
+    c0, t0 = COUNTER_MODULO - 20, DEVICE_TIME_MODULO_US - 10_500  # both wrap within 40 cycles
+    drv, samples = _over_the_bus([(c0 + k, [k, k + 1, k + 2], t0 + 1000 * k) for k in range(40)], 40)
     assert len(samples) == 40
     t = np.array([s.t_device for s in samples])
     np.testing.assert_allclose(np.diff(t), 1e-3, atol=1e-9)  # monotonic: no jump back of 71.6 min
@@ -315,17 +321,8 @@ def test_device_time_and_counter_wraps_come_out_continuous():
 
 
 def test_a_device_restart_is_a_restart_not_16_million_gaps():
-    drv, sender = _bus_pair()
-    try:
-        for k in list(range(500, 510)) + [512, 513] + list(range(10)):  # two cycles lost, then a reset
-            if k == 0:
-                time.sleep(0.05)  # the reset takes a moment
-            for m in _messages(k, [k, k, k], 1000 * k):
-                sender.send(m)
-        samples = _read_all(drv, 20)
-    finally:
-        drv.close()
-        sender.shutdown()
+    ks = list(range(500, 510)) + [512, 513] + list(range(10))  # two cycles lost, then a reset
+    drv, samples = _over_the_bus([(k, [k, k, k], 1000 * k) for k in ks], 20)
     # The reset's first Sync is behind the stream with no data of its own open (its cycle's number,
     # 0, is 512's, just closed): taken as a late Sync until the next one counts on from it. So the
     # reset costs its first two cycles, never a cycle made of another's frames.
