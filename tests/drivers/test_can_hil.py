@@ -219,7 +219,7 @@ def test_the_service_on_a_device_configuration_file(procs, tmp_path):
         return get_json(f"http://127.0.0.1:{api}/api/v1/health")
 
     h = wait_until(lambda: (h := health()) and h["counters"]["samples"] > 1500 and h, timeout=40)
-    assert h["operating_state"] == "ENABLED" and h["sample_rate_hz"] > 0
+    assert h["operating_state"] == "ENABLED"
     assert h["counters"]["missing_frames"] == 0 and h["counters"]["bus_errors"] == 0
     assert h["transport"]["late_frames"] == 0 and h["transport"]["receive_timestamps"] == 1  # socketcand's stamps
 

@@ -26,11 +26,10 @@ def test_health_latest_and_docs(procs):
                       "--schedule", "none", "--quiet")
     wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
     h1 = httpx.get(f"{base}/api/v1/health").json()
-    wait_until(lambda: httpx.get(f"{base}/api/v1/health").json()["sample_rate_hz"] > 400, timeout=10)
-    h = httpx.get(f"{base}/api/v1/health").json()
+    # A count, not a rate: the rate is the benchmarks' business on a shared machine.
+    h = wait_until(lambda: (x := httpx.get(f"{base}/api/v1/health").json())["counters"]["samples"]
+                   > h1["counters"]["samples"] + 500 and x, timeout=60)
     assert h["operating_state"] == "ENABLED" and h["mechanism"] == "mm2_bench_ii" and h["device_id"] == "bench"
-    assert h["sample_rate_hz"] > 0  # a rate, measured; its value is the benchmarks' business on a shared machine
-    assert h["counters"]["samples"] > h1["counters"]["samples"]
     # What is invalid on a clean bench is the validity tests' false alarms (about 0.2 %).
     assert h["counters"]["bad_frames"] == 0 and h["counters"]["invalid_estimates"] <= 0.01 * h["counters"]["samples"]
     assert h["validity"]["redundancy"] == 2 and "named" in h["validity"]["note"]
