@@ -20,7 +20,6 @@ The arithmetic is in ``kernels``; this module holds the state and the shapes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -83,6 +82,14 @@ class BatchEstimate:
         return self.converged & ~self.slack & self.consistent
 
 
+def per_cable(value: float | np.ndarray, name: str, mech: Mechanism) -> np.ndarray:
+    """A figure given once or once per cable, as one value per cable."""
+    v = np.asarray(value, float)
+    if v.ndim and v.shape != (mech.n_cables,):
+        raise ValueError(f"{name} has {v.size} values for {mech.n_cables} cables: give one, or one per cable")
+    return np.broadcast_to(v, (mech.n_cables,)).copy()
+
+
 class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
@@ -102,10 +109,10 @@ class Estimator:
         if mech.n_cables > K.MAX_CABLES:
             raise ValueError(f"{mech.name}: {mech.n_cables} cables, the estimator handles at most {K.MAX_CABLES}")
         # Quantisation adds the variance of a uniform error over one count.
-        sensor = np.broadcast_to(np.asarray(sensor_noise_m, float), (mech.n_cables,))
-        resolution = np.broadcast_to(np.asarray(resolution_m, float), (mech.n_cables,))
+        sensor = per_cable(sensor_noise_m, "sensor_noise_m", mech)
+        resolution = per_cable(resolution_m, "resolution_m", mech)
         self.noise_m = np.sqrt(sensor**2 + resolution**2 / 12.0)
-        self.stiffness_uncertainty = np.broadcast_to(np.asarray(stiffness_uncertainty, float), (mech.n_cables,)).copy()
+        self.stiffness_uncertainty = per_cable(stiffness_uncertainty, "stiffness_uncertainty", mech)
         self.validity = validity
         self.redundancy = mech.n_cables - mech.dof
         self.redundancy_note = redundancy_note(self.redundancy)
@@ -131,37 +138,41 @@ class Estimator:
         neither the warm start nor the validity windows."""
         elongation = np.ascontiguousarray(elongation, dtype=float)
         row = self._row
+        tensions = self.T0 + self.mech.k_spring * elongation
         if not usable:
             p, S = self._p.copy(), self._S.copy()
             K.estimate_one(*self._args, elongation, p, S, row)
-            out, _, _ = self._finish(row[None, :], elongation[None, :])
-            return self._estimate(out, row, elongation, False, "the device marked the sample unusable")
-        valid = K.estimate_one(*self._args, elongation, self._p, self._S, row)
-        tensions = self.T0 + self.mech.k_spring * elongation
-        n = self.mech.n_cables
-        reason = self.consistency.check(row[K.CHI2], row[K.W_TEST][:n])
-        out, model_ok, model_why = self._finish(row[None, :], elongation[None, :])
-        if not valid:
-            if row[K.SLACK]:
-                reason = "slack cable: " + ", ".join(self._names[tensions <= 0.0])
-            else:
-                reason = f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
-        elif reason:
-            valid = False
-            self.reset()
-        elif not row[K.COND] <= self.validity.max_condition:
-            valid, reason = False, self._condition_reason(row[K.COND])
-        elif not model_ok[0]:
-            valid, reason = False, model_why(0)
-        return self._estimate(out, row, elongation, bool(valid), reason)
+            out, _ = self._finish(row[None, :], elongation[None, :])
+            return self._estimate(out, row, elongation, tensions, "the device marked the sample unusable")
+        fk_ok = K.estimate_one(*self._args, elongation, self._p, self._S, row)
+        inconsistent = self.consistency.check(row[K.CHI2], row[K.W_TEST][: self.mech.n_cables])
+        if fk_ok and inconsistent:
+            self.reset()  # a sensor that disagrees must not steer the next sample's start
+        out, model_ok = self._finish(row[None, :], elongation[None, :])
+        reason = self._reason(out[0], tensions, elongation, inconsistent, model_ok[0])
+        return self._estimate(out, row, elongation, tensions, reason)
 
-    def _estimate(self, out: np.ndarray, row: np.ndarray, elongation: np.ndarray, valid: bool, reason: str) -> Estimate:
-        tensions = self.T0 + self.mech.k_spring * elongation
+    def _reason(self, row: np.ndarray, tensions: np.ndarray, elongation: np.ndarray, inconsistent: str,
+                model_ok: bool) -> str:
+        """Why one row is invalid: the first check it fails, in the data path's order; "" when valid."""
+        if row[K.SLACK]:
+            return "slack cable: " + ", ".join(self._names[tensions <= 0.0])
+        if not row[K.CONVERGED]:
+            return f"forward kinematics did not converge in {int(row[K.ITERATIONS])} iterations"
+        if inconsistent:
+            return inconsistent
+        if not row[K.COND] <= self.validity.max_condition:
+            return self._condition_reason(row[K.COND])
+        return "" if model_ok else self._model_reason(row, elongation)
+
+    def _estimate(self, out: np.ndarray, row: np.ndarray, elongation: np.ndarray, tensions: np.ndarray,
+                  reason: str) -> Estimate:
+        """One sample's Estimate, valid exactly when there is no reason against it."""
         return Estimate(
             force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
             displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
             elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
-            valid=bool(valid), reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
+            valid=not reason, reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
             lengths=self.l0 + (tensions - self.T0) / self.m.k_eq, chi2=float(row[K.CHI2]),
         )
 
@@ -169,9 +180,9 @@ class Estimator:
         return (f"structure matrix ill-conditioned at this pose: cond(Q) {cond:.3g} above "
                 f"{self.validity.max_condition:g}, the wrench would amplify the sensors' noise beyond use")
 
-    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray, Callable[[int], str]]:
+    def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model-specific last step on kernel rows (a copy): MM1's closed form, MM3's moment
-        balance, VF and VD; with the rows where that step is well conditioned, and why row i is not."""
+        balance, VF and VD; with the rows where that step is well conditioned."""
         out = rows.copy()
         ok = np.ones(len(out), dtype=bool)
         mech = self.mech
@@ -179,11 +190,6 @@ class Estimator:
             out[:, K.FORCE], ok = self._closed_form.force(elongation)
         if mech.model == "MM3":
             ok = ok & mm3_from_moment(out, mech.load_direction, mech.min_arm_m)
-
-        def why(i: int) -> str:
-            if self._closed_form is not None and not self._closed_form.force(elongation[i : i + 1])[1][0]:
-                return self._closed_form.reason(elongation[i : i + 1])
-            return mm3_reason(out[i], mech.load_direction, mech.min_arm_m)
         if self.model == "paper":
             if self.mech.vf is not None:
                 out[:, K.FORCE] *= self.mech.vf
@@ -192,33 +198,32 @@ class Estimator:
                 out[:, K.SIGMA_TORQUE] *= self.mech.vf
             if self.mech.vd is not None:
                 out[:, K.DISPLACEMENT] *= self.mech.vd
-        return out, ok, why
+        return out, ok
+
+    def _model_reason(self, row: np.ndarray, elongation: np.ndarray) -> str:
+        """Why the model's last step refused one row (``_finish``'s output row and its elongations)."""
+        if self._closed_form is not None and not self._closed_form.force(elongation[None, :])[1][0]:
+            return self._closed_form.reason(elongation[None, :])
+        return mm3_reason(row, self.mech.load_direction, self.mech.min_arm_m)
 
     def estimate_batch(self, elongation: np.ndarray, chunk: int = 4096) -> BatchEstimate:
         """Rows of elongations (N, n) in m relative to the tare, in parallel chunks of rows."""
         elongation = np.ascontiguousarray(elongation, dtype=float).reshape(-1, self.mech.n_cables)
         out = np.empty((len(elongation), K.ROW))
         K.estimate_rows(*self._args, elongation, chunk, out)
-        out, model_ok, model_why = self._finish(out, elongation)
-        n = self.mech.n_cables
+        out, model_ok = self._finish(out, elongation)
         reasons = ConsistencyTest(self.redundancy, self.mech.cable_names, self.validity).check_rows(
-            out[:, K.CHI2], out[:, K.W_TEST][:, :n])
+            out[:, K.CHI2], out[:, K.W_TEST][:, : self.mech.n_cables])
         converged, slack = out[:, K.CONVERGED] > 0, out[:, K.SLACK] > 0
         tensions = self.T0 + self.mech.k_spring * elongation
         for i in np.flatnonzero(~converged | slack | ~(out[:, K.COND] <= self.validity.max_condition) | ~model_ok):
-            if slack[i]:
-                reasons[i] = "slack cable: " + ", ".join(self._names[tensions[i] <= 0.0])
-            elif not converged[i]:
-                reasons[i] = f"forward kinematics did not converge in {int(out[i, K.ITERATIONS])} iterations"
-            elif not reasons[i]:
-                bad_condition = not out[i, K.COND] <= self.validity.max_condition
-                reasons[i] = self._condition_reason(out[i, K.COND]) if bad_condition else model_why(i)
-        consistent = np.array([not r for r in reasons], dtype=bool) if len(reasons) else np.zeros(0, bool)
+            reasons[i] = self._reason(out[i], tensions[i], elongation[i], reasons[i], model_ok[i])
+        consistent = np.array([not r for r in reasons], dtype=bool)
         return BatchEstimate(
             force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
             displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
-            tensions=self.T0 + self.mech.k_spring * elongation, residual_m=out[:, K.RESIDUAL],
-            iterations=out[:, K.ITERATIONS].astype(np.int64), converged=out[:, K.CONVERGED] > 0,
+            tensions=tensions, residual_m=out[:, K.RESIDUAL],
+            iterations=out[:, K.ITERATIONS].astype(np.int64), converged=converged,
             slack=slack, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
             consistent=consistent, chi2=out[:, K.CHI2], reason=reasons,
         )

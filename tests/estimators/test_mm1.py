@@ -107,6 +107,7 @@ def test_the_paper_estimator_reads_mm1_through_its_closed_form_and_its_guard():
     short = e.copy()
     short[a] = (closed.R * 0.5 - closed.l0[0]) * closed.k_eq[0] / closed.k_spring[0]
     rows = np.zeros((2, K.ROW))
-    _, ok, why = paper._finish(rows, np.vstack([e, short]))
+    out, ok = paper._finish(rows, np.vstack([e, short]))
     assert ok.tolist() == [True, False]
-    assert why(1).startswith("MM1 closed form: the tangent length of cable") and mech.cable_names[a] in why(1)
+    why = paper._model_reason(out[1], short)
+    assert why.startswith("MM1 closed form: the tangent length of cable") and mech.cable_names[a] in why
