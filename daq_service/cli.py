@@ -96,7 +96,7 @@ def _add_estimate(sub) -> None:
     p.add_argument("--model", choices=["exact", "paper"], default="exact")
     p.add_argument("--sensor-noise-m", type=float,
                    help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests; 1e-6)")
-    p.add_argument("--resolution-m", type=float, default=1e-7, help="one count of the spring sensors, m")
+    p.add_argument("--resolution-m", type=float, help="one count of the spring sensors, m (1e-7)")
     p.add_argument("--stiffness-uncertainty", type=float, help="declared spring-rate uncertainty, relative 1 sigma")
     p.add_argument("--config", type=Path, help="the service's TOML: its [validity] and driver noise model apply")
 
@@ -335,19 +335,13 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
 def cmd_estimate(a: argparse.Namespace) -> int:
     from daq_service.offline import estimate_file
     from daq_service.settings import load_settings
-    from estimators.validity import ValidityConfig
 
-    settings = load_settings(a.config)
-    v, d = settings.validity, settings.driver
-    noise = a.sensor_noise_m if a.sensor_noise_m is not None else d.sensor_noise_m
-    if not (np.all(np.isfinite(noise)) and np.all(np.asarray(noise) >= 0) and np.isfinite(a.resolution_m)
-            and a.resolution_m >= 0):
-        raise CliError("--sensor-noise-m and --resolution-m must be finite and not negative (m)")
-    u = a.stiffness_uncertainty if a.stiffness_uncertainty is not None else d.stiffness_uncertainty
-    if not np.all(np.isfinite(u)) or np.any(np.asarray(u) < 0) or np.any(np.asarray(u) >= 1):
-        raise CliError("--stiffness-uncertainty must be between 0 and 1 (relative, 1 sigma)")
-    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, noise, a.resolution_m, u,
-                                  ValidityConfig(v.alpha, tuple(v.windows), v.max_condition))
+    # The flags go through the service's own Settings: the same bounds, the same one-line errors.
+    flags = {k: v for k, v in (("sensor_noise_m", a.sensor_noise_m), ("stiffness_uncertainty", a.stiffness_uncertainty),
+                                ("scale_m_per_count", a.resolution_m)) if v is not None}
+    s = load_settings(a.config, driver=flags) if flags else load_settings(a.config)
+    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, s.driver.sensor_noise_m,
+                                  s.driver.scale_m_per_count, s.driver.stiffness_uncertainty, s.validity.config())
     print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
     return 0
 
@@ -545,8 +539,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _settings_message(exc: ValidationError) -> str:
-    parts = [f"setting '{'.'.join(map(str, e['loc']))}': {e['msg']}" for e in exc.errors()]
-    return "; ".join(parts)
+    """One line. A setting that takes one value or a list fails in both shapes at once: say only
+    what is wrong with the value in the shape it was given (not that it is not the other shape)."""
+    errors = [(".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p.startswith("constrained")))),
+               e["msg"]) for e in exc.errors()]
+    shape = ("Input should be a valid list", "Input should be a valid number")
+    kept = [(loc, msg) for loc, msg in errors if not msg.startswith(shape)] or errors
+    return "; ".join(dict.fromkeys(f"setting '{loc}': {msg}" for loc, msg in kept))
 
 
 if __name__ == "__main__":

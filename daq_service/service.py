@@ -21,9 +21,8 @@ from daq_service.sinks.zenoh_sink import ZenohSink, zenoh_config
 from daq_service.status import StatusLine
 from drivers.base import ChannelScale, Driver
 from drivers.registry import create_driver
-from estimators.estimator import Estimator
+from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
-from estimators.validity import ValidityConfig
 
 log = logging.getLogger(__name__)
 
@@ -49,11 +48,7 @@ def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.
     """Each channel's declared noise and resolution (m): the noise from settings, the resolution
     from the driver's scale (one count)."""
     d, n = settings.driver, mech.n_cables
-    noise = np.asarray(d.sensor_noise_m, float)
-    if noise.ndim and noise.shape != (n,):
-        raise ValueError(f"driver.sensor_noise_m has {noise.size} values for {n} cables: give one, or one per cable")
-    if not np.all(np.isfinite(noise) & (noise >= 0)):
-        raise ValueError("driver.sensor_noise_m must be finite and not negative (m, 1 sigma)")
+    noise = per_cable(d.sensor_noise_m, "driver.sensor_noise_m", mech)
     if d.type == "serial":
         resolution = np.full(n, d.scale_m_per_count)
     elif d.type in ("can", "replay"):
@@ -65,17 +60,7 @@ def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.
         from drivers.base import ChannelScale
 
         resolution = np.full(n, ChannelScale().scale)  # the simulated bench's sensors
-    return np.broadcast_to(noise, (n,)).copy(), resolution
-
-
-def declared_stiffness_uncertainty(settings: Settings, mech: Mechanism) -> np.ndarray:
-    u = np.asarray(settings.driver.stiffness_uncertainty, float)
-    if u.ndim and u.shape != (mech.n_cables,):
-        raise ValueError(f"driver.stiffness_uncertainty has {u.size} values for {mech.n_cables} cables: give one, "
-                         "or one per cable")
-    if not np.all(np.isfinite(u) & (u >= 0) & (u < 1)):
-        raise ValueError("driver.stiffness_uncertainty must be between 0 and 1 (relative, 1 sigma)")
-    return np.broadcast_to(u, (mech.n_cables,)).copy()
+    return noise, resolution
 
 
 def can_channels(settings: Settings, mech: Mechanism) -> list:
@@ -123,10 +108,8 @@ class Service:
         self.settings = settings
         self.mechanism = load_mechanism(settings.mechanism)
         noise, resolution = declared_noise(settings, self.mechanism)
-        v = settings.validity
-        self.estimator = Estimator(self.mechanism, settings.model, noise, resolution,
-                                   ValidityConfig(v.alpha, tuple(v.windows), v.max_condition),
-                                   declared_stiffness_uncertainty(settings, self.mechanism))
+        self.estimator = Estimator(self.mechanism, settings.model, noise, resolution, settings.validity.config(),
+                                   settings.driver.stiffness_uncertainty)
         self.session: zenoh.Session | None = None
         self.zenoh_config_file = None
         self.status: StatusLine | None = None

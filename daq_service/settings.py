@@ -14,12 +14,17 @@ from pydantic import BaseModel, ConfigDict, Field
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict, TomlConfigSettingsSource
 
 from drivers.can.channels import ChannelConfig
+from estimators.validity import ValidityConfig
 
 _toml_file: contextvars.ContextVar[Path | None] = contextvars.ContextVar("toml_file", default=None)
 
 
 class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+Metres = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Relative = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
 
 
 class DriverSettings(_Section):
@@ -36,10 +41,10 @@ class DriverSettings(_Section):
                                 description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)")
     simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
     stuck_after: int = Field(200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off")
-    sensor_noise_m: float | list[float] = Field(
+    sensor_noise_m: Metres | list[Metres] = Field(
         1e-6, description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
                           "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity")
-    stiffness_uncertainty: float | list[float] = Field(
+    stiffness_uncertainty: Relative | list[Relative] = Field(
         0.0, description="declared uncertainty of each spring's rate against the mechanism file, relative, 1 sigma "
                          "(0.1 for stock springs of +-10 %): it widens sigma and the consistency tests under load")
 
@@ -49,6 +54,9 @@ class ValiditySettings(_Section):
     windows: list[Annotated[int, Field(ge=2, le=100_000)]] = Field(
         [8, 256], min_length=1, max_length=8, description="sliding windows of the noise-level test, 2 to 100,000 samples")
     max_condition: float = Field(1e3, gt=1, description="Q's condition number above which a reading is invalid")
+
+    def config(self) -> ValidityConfig:
+        return ValidityConfig(self.alpha, tuple(self.windows), self.max_condition)
 
 
 class ApiSettings(_Section):
