@@ -110,6 +110,9 @@ class FaultyBench(DriverBase):
         self._paused_once = False
         self._decoder = StreamDecoder()
         self.last_emit = time.monotonic()  # when the device last handed over a sample
+        # Called from the loop's own thread with the sample index about to be handed over, so a fault
+        # that changes the loop's state (a tare swapped in) lands on exact samples, however busy the host.
+        self.before_sample: Callable[[int], None] | None = None
 
     def open(self) -> None:
         if time.monotonic() < self._dead_until:
@@ -133,6 +136,8 @@ class FaultyBench(DriverBase):
         if i >= self.samples:
             raise EndOfStream("campaign: the fault's samples are done")
         f = self.fault
+        if self.before_sample is not None:
+            self.before_sample(i)
         if i == self.a and not self._paused_once and (f.silent_s or f.dies_s):
             self._paused_once = True
             if f.dies_s:
@@ -256,18 +261,18 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
     poller = threading.Thread(target=poll, daemon=True)
     poller.start()
     good_offsets = pipeline.offsets
-    swapped = False
-    deadline = time.monotonic() + 120.0
-    while pipeline.state is not OperatingState.DISABLED and time.monotonic() < deadline:
-        if fault.bad_tare:
-            seq = driver.bench.seq
-            if not swapped and seq >= window[0]:
-                pipeline.offsets, swapped = good_offsets[:-1], True
+    if fault.bad_tare:
+        def swap(i: int) -> None:
+            if i == window[0]:
+                pipeline.offsets = good_offsets[:-1]
                 bad_tare_since.append(time.monotonic())
-            elif swapped and seq >= window[1] and pipeline.offsets is not good_offsets:
+            elif i == window[1]:
                 bad_tare_since.clear()
                 pipeline.offsets = good_offsets
-        time.sleep(0.001 if fault.bad_tare else 0.01)
+        driver.before_sample = swap
+    deadline = time.monotonic() + 120.0
+    while pipeline.state is not OperatingState.DISABLED and time.monotonic() < deadline:
+        time.sleep(0.01)
     stop.set()
     poller.join(1.0)
     pipeline.stop()
