@@ -347,7 +347,7 @@ def cmd_estimate(a: argparse.Namespace) -> int:
 
 
 def cmd_experiment(a: argparse.Namespace) -> int:
-    from daq_service.experiments import ExperimentRun, SimOperator, TerminalOperator, load_protocol
+    from daq_service.bench.experiments import ExperimentRun, SimOperator, TerminalOperator, load_protocol
     from daq_service.service import Service
     from daq_service.settings import load_settings
 
@@ -506,7 +506,7 @@ def cmd_soak(a: argparse.Namespace) -> int:
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    from daq_service.bench import run_bench
+    from daq_service.tools.benchmark import run_bench
 
     run_bench(a.seconds)
     return 0
@@ -520,7 +520,7 @@ COMMANDS = {"campaign": cmd_campaign, "run": cmd_run, "sim": cmd_sim, "estimate"
 
 
 def main(argv: list[str] | None = None) -> int:
-    from daq_service.bench_state import Conflict, TareRefused
+    from daq_service.bench.controller import Conflict, TareRefused
     from daq_service.client import ApiError
     from daq_service.settings import SettingsError
     from drivers.base import DriverError

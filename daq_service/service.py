@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from daq_service.bench_state import BenchState
+from daq_service.bench.controller import BenchState
 from daq_service.pipeline import Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import SinkRunner

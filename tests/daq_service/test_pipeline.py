@@ -134,7 +134,7 @@ def test_an_average_may_outlast_the_stall_timeout_and_fails_only_on_a_stall():
 def test_a_second_average_is_refused_at_once_and_nothing_else_waits_for_the_first(tmp_path):
     import threading
 
-    from daq_service.bench_state import BenchState, Conflict
+    from daq_service.bench.controller import BenchState, Conflict
 
     mech = load_mechanism("mm2_bench_ii")
     pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech))

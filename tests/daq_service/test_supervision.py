@@ -200,7 +200,7 @@ def test_a_port_of_garbage_returns_from_read_and_faults_with_the_bad_frame_count
 def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_path):
     import json
 
-    from daq_service.bench_state import BenchState
+    from daq_service.bench.controller import BenchState
 
     (tmp_path / MECH.name).mkdir()
     doc = {"offsets_m": [0.001] * 7, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
@@ -301,7 +301,7 @@ def test_a_gap_resets_the_warm_start():
 def test_a_tare_file_with_a_key_missing_is_refused_at_start_not_a_crash(tmp_path):
     import json
 
-    from daq_service.bench_state import BenchState
+    from daq_service.bench.controller import BenchState
 
     (tmp_path / MECH.name).mkdir()
     doc = {"offsets_m": [0.001] * 8, "cables": list(MECH.cable_names), "samples": 100}  # no taken_at, spread_m

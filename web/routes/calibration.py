@@ -6,9 +6,9 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from daq_service.bench_state import Conflict, NotFound
-from daq_service.calibration import Calibration, Fit, Point
-from daq_service.tare import MAX_SAMPLES
+from daq_service.bench.calibration import Calibration, Fit, Point
+from daq_service.bench.controller import Conflict, NotFound
+from daq_service.bench.tare import MAX_SAMPLES
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import Count, StrictBody

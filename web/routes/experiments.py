@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
-from daq_service.experiments import ExperimentError, ExperimentRun, RestOperator, Row, SimOperator, load_protocol
+from daq_service.bench.experiments import ExperimentError, ExperimentRun, RestOperator, Row, SimOperator, load_protocol
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import StrictBody

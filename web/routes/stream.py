@@ -77,7 +77,7 @@ def mechanism(service: ServiceDep) -> MechanismOut:
 
 
 def _protocols_for(mechanism: str):
-    from daq_service.experiments import load_protocol, packaged_protocols
+    from daq_service.bench.experiments import load_protocol, packaged_protocols
 
     for name in sorted(packaged_protocols()):
         proto = load_protocol(name)

@@ -4,8 +4,8 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from daq_service.bench_state import Conflict
-from daq_service.tare import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_SPREAD_M, TareRefused
+from daq_service.bench.controller import Conflict
+from daq_service.bench.tare import DEFAULT_SAMPLES, MAX_SAMPLES, MAX_SPREAD_M, TareRefused
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import Count, StrictBody

@@ -104,7 +104,7 @@ def _probe(endpoint: str, key: str, count: int, timeout: float) -> None:
 
 
 def _start_probe(endpoint: str, key: str, count: int) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "daq_service.bench", endpoint, key, str(count)],
+    p = subprocess.Popen([sys.executable, "-m", "daq_service.tools.benchmark", endpoint, key, str(count)],
                          stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "ready"
     time.sleep(0.5)  # let the subscription reach the publisher

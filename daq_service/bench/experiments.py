@@ -21,7 +21,7 @@ from typing import Protocol as TypingProtocol
 import numpy as np
 
 from daq_service import __version__
-from daq_service.bench_state import TooManyInvalid, valid_only
+from daq_service.bench.controller import TooManyInvalid, valid_only
 from daq_service.store import write_json
 
 SETTLE_WINDOW = 100
@@ -55,7 +55,7 @@ class ExperimentProtocol:
 
 
 def packaged_protocols() -> dict[str, Path]:
-    folder = resources.files("daq_service") / "protocols"
+    folder = resources.files("daq_service.bench") / "protocols"
     return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".toml")}
 
 

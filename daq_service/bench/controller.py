@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from daq_service import __version__
-from daq_service.calibration import Calibration, CalibrationError, Point, fit_points, new_calibration
+from daq_service.bench.calibration import Calibration, CalibrationError, Point, fit_points, new_calibration
+from daq_service.bench.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 from daq_service.pipeline import Pipeline
 from daq_service.store import read_json, write_json
-from daq_service.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 
 STALL_S = 5.0  # a tare or a point fails when no sample arrives for this long, however many it wants
 # An average may lose a few samples to the validity tests' false alarms (about 0.2 % on a clean
