@@ -16,7 +16,8 @@ def _finite(v) -> list[float | None]:
 
 @dataclass(frozen=True, slots=True)
 class Reading:
-    """``force`` and ``displacement`` are tared and calibrated; ``estimate`` is the estimator's own."""
+    """``force``, ``torque``, ``displacement`` and their sigmas are tared and calibrated (the
+    estimate's own when no calibration is active); ``estimate`` is the estimator's own."""
 
     sample: Sample
     estimate: Estimate
@@ -25,20 +26,21 @@ class Reading:
     force: object = None  # np.ndarray; the estimate's when no calibration is active
     displacement: object = None
     exceeded: tuple[str, ...] = ()  # axes beyond the configured limits
+    torque: object = None  # np.ndarray, N m about P
+    sigma_force: object = None  # np.ndarray, 1 sigma per axis, N
+    sigma_torque: object = None  # np.ndarray, N m
 
     def __post_init__(self) -> None:
-        if self.force is None:
-            object.__setattr__(self, "force", self.estimate.force)
-        if self.displacement is None:
-            object.__setattr__(self, "displacement", self.estimate.displacement)
+        for name in ("force", "displacement", "torque", "sigma_force", "sigma_torque"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, getattr(self.estimate, name))
 
     @property
     def seq(self) -> int:
         return self.sample.seq
 
     def measured_cf(self) -> dict:
-        e = self.estimate
-        return {"t": self.sample.t_wall, "seq": self.seq, "force": self.force.tolist(), "torque": e.torque.tolist(),
+        return {"t": self.sample.t_wall, "seq": self.seq, "force": self.force.tolist(), "torque": self.torque.tolist(),
                 "frame": "B", "valid": self.valid, **({"limits_exceeded": list(self.exceeded)} if self.exceeded else {})}
 
     def measured_js(self, names: tuple[str, ...]) -> dict:
@@ -61,13 +63,15 @@ class Reading:
         return {
             "t": s.t_wall, "t_device": s.t_device,
             "t_device_host": s.t_device_host if math.isfinite(s.t_device_host) else None, "seq": s.seq, "frame": "B",
-            "force": self.force.tolist(), "torque": e.torque.tolist(),
+            "force": self.force.tolist(), "torque": self.torque.tolist(),
             "position": e.position.tolist(), "displacement": self.displacement.tolist(),
-            "force_uncalibrated": e.force.tolist(), "displacement_uncalibrated": e.displacement.tolist(),
+            "force_uncalibrated": e.force.tolist(), "torque_uncalibrated": e.torque.tolist(),
+            "displacement_uncalibrated": e.displacement.tolist(),
             "spring_stretch": s.values.tolist(),
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(), "elongations": e.elongations.tolist(),
-            "sigma_force": e.sigma_force.tolist(), "sigma_torque": e.sigma_torque.tolist(),
+            "sigma_force": self.sigma_force.tolist(), "sigma_torque": self.sigma_torque.tolist(),
+            "sigma_force_uncalibrated": e.sigma_force.tolist(),
             "residual_m": e.residual_m if math.isfinite(e.residual_m) else None,
             "chi2": e.chi2 if math.isfinite(e.chi2) else None,
             "status": int(s.status), "valid": self.valid, "reason": self.reason,

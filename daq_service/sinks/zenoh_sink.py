@@ -92,7 +92,7 @@ def _flags(r: Reading, valid: bool | None = None) -> int:
 
 def pack_cf(r: Reading, force=None, torque=None, valid: bool | None = None) -> bytes:
     f = r.force if force is None else force
-    m = r.estimate.torque if torque is None else torque
+    m = r.torque if torque is None else torque
     return CF.pack(r.seq, r.sample.t_wall, *f, *m, _flags(r, valid))
 
 
@@ -204,7 +204,7 @@ class ZenohSink:
             self._put_json("measured_js", reading.measured_js(self.cables), reading)
         if self.lowpass is not None:
             s = reading.sample
-            w, valid = self.lowpass.update(np.concatenate([reading.force, reading.estimate.torque]), reading.valid,
+            w, valid = self.lowpass.update(np.concatenate([reading.force, reading.torque]), reading.valid,
                                            s.t_device, s.t_mono)
             if self.binary:
                 self._put("measured_cf_filtered", pack_cf(reading, w[:3], w[3:], valid), reading)

@@ -25,10 +25,14 @@ class ReadingOut(BaseModel):
     elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
     cables: list[str]
     force_uncalibrated: list[float | None] = Field(description="the estimator's force before the active calibration, N")
+    torque_uncalibrated: list[float | None] = Field(description="the estimator's torque before the active calibration, "
+                                                               "N m")
     displacement_uncalibrated: list[float | None]
     spring_stretch: list[float] = Field(description="raw: each spring's stretch from its free length, m")
-    sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise, N")
-    sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, N m")
+    sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise (and a "
+                                                        "declared stiffness uncertainty), through the calibration, N")
+    sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, through the calibration, N m")
+    sigma_force_uncalibrated: list[float | None] = Field(description="the estimator's own 1-sigma of the force, N")
     chi2: float | None = Field(description="the cable-length residual's chi-square against the declared noise")
     residual_m: float | None = Field(description="rms cable-length residual of forward kinematics, m")
     limits_exceeded: list[str] = Field(description="axes beyond the configured force and torque limits")
