@@ -1,36 +1,75 @@
 """Bench experiments (section 3.2): a protocol is the plan, a list of load steps; a run is its
 execution by an operator (the simulator, a person at the terminal, or one over REST). At each step
 the run waits for the reading to settle, averages a window, and records MF beside CF and MD beside
-CD with their errors. Each run gets a folder: the table (CSV and Parquet), a plot, and metadata.
+CD with their errors.
+
+A run holds the bench (the controller's lease) from its start to its end: its own tare and loads
+go through the lease, anyone else's are refused. Each run has a folder,
+``controller.dir / "runs" / "<id>_<protocol>"``:
+
+    metadata.json   written when the run is made, then at its tare, at every step and at its end:
+                    protocol, mechanism, device, model, software version, notes, tare, calibration,
+                    configuration (without the token), times, state, error, and the rows so far
+    table.csv, table.parquet   one row per step done, rewritten at every step
+    plot.png        CF against MF and the error per step, drawn at the end (whatever the end)
+
+States: ``ready`` (made, not begun), ``running``, then one of ``completed``, ``failed`` (``error``
+says why), ``cancelled`` (over REST) and ``interrupted`` (Ctrl-C or SIGTERM in the CLI, or the
+service stopping). A run is never left without its metadata.json, and a folder on disk whose run
+was killed (its process gone, its state still ``running``) is listed as ``interrupted``.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import os
 import re
+import select
+import sys
 import threading
 import time
 import tomllib
 import uuid
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from importlib import resources
 from pathlib import Path
-from typing import Protocol as TypingProtocol
+from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 
 from daq_service import __version__
-from daq_service.bench.controller import TooManyInvalid, valid_only
+from daq_service.bench import records
+from daq_service.bench.controller import Conflict, Lease, NotFound, TooManyInvalid, valid_only
 from daq_service.store import write_json
 
-SETTLE_WINDOW = 100
-SETTLE_TIMEOUT_S = 60.0
+if TYPE_CHECKING:
+    from daq_service.bench.controller import BenchController
+    from daq_service.reading import Reading
+    from daq_service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+SETTLE_WINDOW = 100  # samples whose force spread says whether the reading has settled
+SETTLE_TIMEOUT_S = 60.0  # a step whose reading has not settled by then fails the run (a protocol may say otherwise)
+POLL_S = 0.1  # how often a wait (for the operator, for samples) looks whether the run is to stop
+STOP_WAIT_S = 5.0  # how long a cancel waits for the run to end before answering with its state then
+MAX_RUNS_IN_MEMORY = 32  # runs kept in memory (the live one and recent ones); the others are read from disk
 _NAME = re.compile(r"^[A-Za-z0-9_\-]+$")
+_ID = re.compile(r"^\d{8}-\d{6}-[0-9a-f]{6}$")
+
+RunState = Literal["ready", "running", "completed", "failed", "cancelled", "interrupted"]
+LIVE: tuple[RunState, ...] = ("ready", "running")
 
 
 class ExperimentError(ValueError):
     pass
+
+
+class Stopped(Exception):
+    """The run was asked to stop (a cancel, a signal): raised at its next wait."""
 
 
 @dataclass(frozen=True)
@@ -49,9 +88,10 @@ class ExperimentProtocol:
     mechanism: str
     description: str
     steps: tuple[Step, ...]
-    settle_spread_n: float = 0.02
-    window_samples: int = 500
+    settle_spread_n: float = 0.02  # settled when the force's 1 sigma over SETTLE_WINDOW samples is below this, N
+    window_samples: int = 500  # averaged once settled (and for the tare)
     tare_first: bool = True
+    settle_timeout_s: float = SETTLE_TIMEOUT_S  # a step not settled by then fails the run, s
 
 
 def packaged_protocols() -> dict[str, Path]:
@@ -84,86 +124,153 @@ def load_protocol(name_or_path: str | Path) -> ExperimentProtocol:
                 raise ExperimentError(f"{path}: key 'step[{i}].force': expected 2 or 3 numbers, got {s['force']}")
             f3 = (*f, 0.0)[:3]
             steps.append(Step(f3, s.get("label", f"{np.linalg.norm(f3):.2f} N")))
+        timeout = float(doc.get("settle_timeout_s", SETTLE_TIMEOUT_S))
+        if not timeout > 0:
+            raise ExperimentError(f"{path}: key 'settle_timeout_s': must be above 0 s, got {timeout}")
         return ExperimentProtocol(doc["name"], doc["mechanism"], doc.get("description", ""), tuple(steps),
                                   float(doc.get("settle_spread_n", 0.02)), int(doc.get("window_samples", 500)),
-                                  bool(doc.get("tare_first", True)))
+                                  bool(doc.get("tare_first", True)), timeout)
     except KeyError as exc:
         raise ExperimentError(f"{path}: key {exc.args[0]!r}: missing") from exc
 
 
-class Operator(TypingProtocol):
-    """Who hangs the weights."""
+class Operator:
+    """Who hangs the weights. ``begin`` gives it the bench for the run: its loads go through
+    ``lease``, and its waits call ``check``, which raises Stopped once the run is to stop."""
 
-    def apply(self, step: Step, index: int) -> None: ...
+    name = "operator"  # as metadata.json names it
 
-    def measured_displacement(self) -> np.ndarray | None: ...
-
-    def unload(self) -> None: ...
-
-
-class SimOperator:
-    """The simulator hangs the loads itself and knows the tip's true displacement (MD)."""
-
-    def __init__(self, service) -> None:
-        self.service = service
-        self.bench = service.sim_bench
+    def begin(self, bench: BenchController, lease: Lease, check: Callable[[], None]) -> None:
+        self.bench, self.lease, self.check = bench, lease, check
 
     def apply(self, step: Step, index: int) -> None:
-        self.service.set_sim_load(list(step.force))
+        """Hang ``step``'s load (the ``index``-th, 0-based); return once it hangs."""
 
     def measured_displacement(self) -> np.ndarray | None:
-        return self.bench.balance_at(0.0).tip - self.bench.physics.unloaded.tip
+        """The tip's measured displacement (MD) under the load just hung, m; None when unmeasured."""
+        return None
 
     def unload(self) -> None:
-        self.service.set_sim_load([0.0, 0.0, 0.0])
+        """Take every load off."""
+
+    def end(self) -> None:
+        """The run is over, however it ended: give the bench back as it was found."""
 
 
-class TerminalOperator:
-    """Asks the person at the bench to hang each weight, and optionally for the dial gauge's MD."""
+class SimOperator(Operator):
+    """The simulator hangs the loads itself and knows the tip's true displacement (MD). At the end
+    it hangs what it found: the load set by hand, or none (the simulator's schedule)."""
 
-    def __init__(self, ask=input) -> None:
-        self.ask, self._md = ask, None
+    name = "simulator"
+
+    def begin(self, bench: BenchController, lease: Lease, check: Callable[[], None]) -> None:
+        if bench.sim is None:
+            raise ExperimentError("the driver is not the simulator: hang real weights (a REST or terminal operator)")
+        super().begin(bench, lease, check)
+        self.found = bench.sim.override()  # N at P, or None: the schedule's
 
     def apply(self, step: Step, index: int) -> None:
-        answer = self.ask(f"step {index + 1}: hang {step.label} at P ({list(step.force)} N), then Enter "
-                          "[or type the measured displacement of P in mm, x y z]: ").strip()
-        self._md = np.array([float(v) for v in answer.split()] + [0.0] * 3)[:3] * 1e-3 if answer else None
+        self.bench.set_sim_load(list(step.force), self.lease)
+
+    def measured_displacement(self) -> np.ndarray | None:
+        sim = self.bench.sim  # a SimulatedBench: its own physics, with its stiffness error if any
+        return sim.balance_at(0.0).tip - sim.physics.unloaded.tip
+
+    def unload(self) -> None:
+        self.bench.set_sim_load([0.0, 0.0, 0.0], self.lease)
+
+    def end(self) -> None:
+        self.bench.set_sim_load(None if self.found is None else self.found.tolist(), self.lease)
+
+
+class TerminalOperator(Operator):
+    """Asks the person at the bench to hang each weight, and optionally for the dial gauge's MD.
+    Reads the answers from the terminal's file descriptor in short polls, so a run stopped by a
+    signal ends at once rather than at the next Enter."""
+
+    name = "terminal"
+
+    def __init__(self, stdin: TextIO | None = None, stdout: TextIO | None = None) -> None:
+        self.stdin, self.stdout, self._md = stdin or sys.stdin, stdout or sys.stdout, None
+        self._pending = b""  # read from the descriptor, not yet a whole line
+
+    def apply(self, step: Step, index: int) -> None:
+        prompt = (f"step {index + 1}: hang {step.label} at P ({list(step.force)} N), then Enter "
+                  "[or type the measured displacement of P in mm, x y z]: ")
+        while True:
+            answer = self._ask(prompt).strip()
+            try:
+                mm = [float(v) for v in answer.split()]
+            except ValueError:
+                mm = []
+            if not answer or (len(mm) in (2, 3) and np.all(np.isfinite(mm))):
+                self._md = np.array([*mm, 0.0][:3]) * 1e-3 if answer else None
+                return
+            prompt = f"{answer!r} is not a displacement: type x y [z] in mm, or only Enter: "
 
     def measured_displacement(self) -> np.ndarray | None:
         return self._md
 
     def unload(self) -> None:
-        self.ask("remove the weights, then Enter: ")
+        self._ask("remove the weights, then Enter: ")
+
+    def _ask(self, prompt: str) -> str:
+        print(prompt, end="", file=self.stdout, flush=True)
+        try:
+            fd = self.stdin.fileno()
+        except (OSError, ValueError):  # not a file (a test's stand-in): wait for its line
+            return self._line(self.stdin.readline())
+        while b"\n" not in self._pending:
+            self.check()
+            if select.select([fd], [], [], POLL_S)[0]:
+                self.check()  # a signal that came while waiting wins over what came in with it
+                chunk = os.read(fd, 4096)
+                if not chunk:  # end of input: what is left, then nothing
+                    rest, self._pending = self._pending, b""
+                    return self._line(rest.decode(errors="replace"))
+                self._pending += chunk
+        line, self._pending = self._pending.split(b"\n", 1)
+        return line.decode(errors="replace")
+
+    @staticmethod
+    def _line(line: str) -> str:
+        if not line:
+            raise ExperimentError("standard input closed while waiting for the operator: run with a terminal")
+        return line
 
 
-class RestOperator:
+class RestOperator(Operator):
     """Waits for ``POST /api/v1/experiments/{id}/steps/{n}/confirm``."""
 
+    name = "REST"
+
     def __init__(self) -> None:
-        self.waiting_for: int | None = None
+        self.waiting_for: int | None = None  # the step whose weight is to be hung (0-based), or None
         self._confirmed = threading.Event()
+        self._lock = threading.Lock()  # a confirm and the next step's wait never interleave
         self._md: np.ndarray | None = None
-        self.cancelled = False
 
     def apply(self, step: Step, index: int) -> None:
-        self.waiting_for = index
-        self._confirmed.clear()
-        while not self._confirmed.wait(0.5):
-            if self.cancelled:
-                raise ExperimentError("cancelled")
-        self.waiting_for = None
+        with self._lock:
+            self._confirmed.clear()
+            self._md, self.waiting_for = None, index
+        try:
+            while not self._confirmed.wait(POLL_S):
+                self.check()
+        finally:
+            with self._lock:
+                self.waiting_for = None
 
     def confirm(self, index: int, measured_displacement: list[float] | None) -> None:
-        if self.waiting_for != index:
-            raise ExperimentError(f"step {index} is not waiting for the operator (waiting: {self.waiting_for})")
-        self._md = None if measured_displacement is None else np.array([*measured_displacement, 0.0][:3])
-        self._confirmed.set()
+        with self._lock:
+            if self.waiting_for != index:
+                raise ExperimentError(f"step {index} is not waiting for the operator (waiting: {self.waiting_for})")
+            self._md = None if measured_displacement is None else np.array([*measured_displacement, 0.0][:3])
+            self.waiting_for = None
+            self._confirmed.set()
 
     def measured_displacement(self) -> np.ndarray | None:
         return self._md
-
-    def unload(self) -> None:
-        pass
 
 
 @dataclass
@@ -183,62 +290,208 @@ class Row:
 
 
 @dataclass
-class ExperimentRun:
+class Metadata:
+    """metadata.json: the run as it stands (written atomically at each change)."""
+
+    id: str
     protocol: ExperimentProtocol
-    service: object
+    mechanism: str
+    device_id: str
+    model: str  # "exact" or "paper"
+    software_version: str
+    notes: str
+    operator: str  # "simulator", "REST", "terminal"
+    tare: dict[str, Any]  # the zero in use: at the start, then the run's own once taken
+    calibration: dict[str, Any] | None  # the active calibration, or None
+    configuration: dict[str, Any]  # the service's settings, without the token
+    started_at: str  # ISO 8601, UTC
+    finished_at: str | None
+    state: RunState
+    error: str  # why it failed, was cancelled or interrupted; empty when it completed
+    pid: int  # the process that ran it: a run still "running" on disk whose process is gone was killed
+    rows: list[Row]
+
+
+@dataclass
+class RunRecord:
+    """A run as served: from memory while it is live or recent, else from its metadata.json."""
+
+    id: str
+    protocol: str
+    state: RunState
+    error: str
+    notes: str
+    started_at: str
+    finished_at: str | None
+    steps_done: int
+    steps_total: int
+    folder: Path
+    rows: list[Row]
+    waiting_for_step: int | None = None  # the step whose weight the operator is to hang (0-based)
+
+    @classmethod
+    def of(cls, meta: Metadata, folder: Path, waiting_for_step: int | None = None) -> RunRecord:
+        return cls(meta.id, meta.protocol.name, meta.state, meta.error, meta.notes, meta.started_at, meta.finished_at,
+                   len(meta.rows), len(meta.protocol.steps), folder, list(meta.rows), waiting_for_step)
+
+
+def configuration(settings: Settings) -> dict:
+    """The settings as metadata.json keeps them: everything but the token."""
+    return json.loads(settings.model_dump_json(exclude={"token"}))
+
+
+def _new_id() -> str:
+    return datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6]
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat()
+
+
+@dataclass
+class ExperimentRun:
+    """One execution of a protocol on the bench, holding it through ``lease`` until it ends."""
+
+    protocol: ExperimentProtocol
+    bench: BenchController
     operator: Operator
-    data_dir: Path
-    notes: str = ""
-    progress: object = None  # callable(done, total)
-    id: str = field(default_factory=lambda: datetime.now(UTC).strftime("%Y%m%d-%H%M%S-") + uuid.uuid4().hex[:6])
-    rows: list[Row] = field(default_factory=list)
-    state: str = "ready"  # ready, running, done, failed
-    error: str = ""
-    folder: Path | None = None
+    lease: Lease
+    meta: Metadata
+    folder: Path
+    progress: Callable[[int, int], None] | None = None  # told (steps done, steps in all) after each step
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _stop_as: tuple[RunState, str] = ("cancelled", "")  # the state and reason a stop ends the run with
+    _ended: threading.Event = field(default_factory=threading.Event)
+    _begun: bool = False  # the operator has the bench: it gives it back at the end
 
-    def run(self) -> Path:
-        self.state = "running"
+    @property
+    def id(self) -> str:
+        return self.meta.id
+
+    @property
+    def state(self) -> RunState:
+        return self.meta.state
+
+    @property
+    def rows(self) -> list[Row]:
+        return self.meta.rows
+
+    def record(self) -> RunRecord:
+        return RunRecord.of(self.meta, self.folder, getattr(self.operator, "waiting_for", None))
+
+    def stop(self, state: RunState, reason: str) -> None:
+        """Ask the run to end as ``state`` (cancelled, interrupted) with ``reason``: it does at its
+        next wait, within POLL_S while samples come (STALL_S when none do)."""
+        if not self._stop.is_set():
+            self._stop_as = (state, reason)
+            self._stop.set()
+
+    def wait(self, timeout: float) -> bool:
+        """Whether the run has ended (its files written, the bench released) within ``timeout``."""
+        return self._ended.wait(timeout)
+
+    def check(self) -> None:
+        """Raise Stopped when the run is to stop."""
+        if self._stop.is_set():
+            raise Stopped(self._stop_as[1])
+
+    def _tick(self, _samples: int) -> None:
+        self.check()
+
+    def execute(self) -> RunRecord:
+        """Run the protocol in this thread; whatever happens, the run ends with its state, files and
+        metadata.json, the simulator's load as found, and the bench released. A KeyboardInterrupt
+        ends it ``interrupted`` and is raised again."""
+        state: RunState = "failed"
+        error, phase = "", "start"
         try:
-            pipeline = self.service.pipeline
+            self.meta.state = "running"
+            self.operator.begin(self.bench, self.lease, self.check)
+            self._begun = True
+            self._save()
             if self.protocol.tare_first:
+                phase = "tare"
                 self.operator.unload()  # the tare of step 3 is taken unloaded, whatever was hung before
-                self.service.bench.take_tare(self.protocol.window_samples)
-            self.folder = Path(self.data_dir) / "runs" / f"{self.id}_{self.protocol.name}"
-            self.folder.mkdir(parents=True, exist_ok=False)
+                self.bench.take_tare(self.protocol.window_samples, lease=self.lease, progress=self._tick)
+                self.meta.tare = self.bench.describe_tare()
+                self._save()
+            total = len(self.protocol.steps)
             for i, step in enumerate(self.protocol.steps):
+                phase = f"step {i + 1} ({step.label})"
+                self.check()
                 self.operator.apply(step, i)
-                readings = self._settled(pipeline)
-                self.rows.append(self._row(i, step, readings))
+                self.meta.rows.append(self._row(i, step, self._settled()))
                 # Each step is on disk as soon as it is measured: a kill loses at most the step under way.
-                write_json(self.folder / "rows.json", {"state": "running", "rows": [asdict(r) for r in self.rows]})
+                self._save()
+                self._write_table()
                 if self.progress:
-                    self.progress(i + 1, len(self.protocol.steps))
+                    self.progress(i + 1, total)
+            phase = "unloading"
             self.operator.unload()
-            self._write()
-            write_json(self.folder / "rows.json", {"state": "done", "rows": [asdict(r) for r in self.rows]})
-            self.state = "done"
-            return self.folder
-        except Exception as exc:
-            self.state, self.error = "failed", str(exc)
+            state = "completed"
+        except Stopped:
+            state, error = self._stop_as[0], f"{self._stop_as[1]}, at {phase}"
+        except Exception as exc:  # noqa: BLE001 - whatever a step raises is the run's failure, in its metadata
+            if self._stop.is_set():  # asked to stop, then stopped otherwise (an average that stalled): as asked
+                state, error = self._stop_as[0], f"{self._stop_as[1]}, at {phase} ({exc})"
+            else:
+                state, error = "failed", f"{phase}: {exc}"
+                log.warning("experiment %s failed: %s", self.id, error)
+        except BaseException:  # KeyboardInterrupt in the calling thread
+            state, error = "interrupted", f"{phase}: interrupted"
             raise
+        finally:
+            self._finish(state, error)
+        return self.record()
 
-    def _settled(self, pipeline):
+    def _finish(self, state: RunState, error: str) -> None:
+        try:
+            if self._begun:
+                self.operator.end()
+        except Exception as exc:  # noqa: BLE001 - the run's files are still written and the bench released
+            log.error("experiment %s: the bench was not given back as found: %s", self.id, exc)
+            error = error or f"the bench was not given back as found: {exc}"
+        try:
+            if self.rows:
+                self._write_table()
+                self._plot(self.folder / "plot.png")
+        except Exception as exc:  # noqa: BLE001 - metadata.json is still written and the bench released
+            log.error("experiment %s: its table or plot was not written: %s", self.id, exc)
+            state, error = ("failed", f"writing the table or plot: {exc}") if state == "completed" else (state, error)
+        self.meta.error, self.meta.finished_at = error, _now()
+        try:
+            self._save(state)
+        finally:
+            self.bench.release(self.lease)
+            self.meta.state = state  # after the release: a run seen ended leaves the bench free
+            self._ended.set()
+
+    def _save(self, state: RunState | None = None) -> None:
+        meta = self.meta if state is None else replace(self.meta, state=state)
+        write_json(self.folder / "metadata.json", records.dump(meta))
+
+    def _settled(self) -> list[Reading]:
         """Windows of readings until one is valid and still, then the averaging window."""
-        deadline = time.monotonic() + SETTLE_TIMEOUT_S
+        p = self.protocol
+        deadline = time.monotonic() + p.settle_timeout_s
+        last = "no window had valid readings"
         while time.monotonic() < deadline:
-            window = pipeline.collect(SETTLE_WINDOW, 10.0)
+            window = self.bench.collect(SETTLE_WINDOW, self.lease, self._tick)
             try:
-                forces = np.array([r.force for r in valid_only(window)])
-            except TooManyInvalid:
+                spread = np.array([r.force for r in valid_only(window)]).std(axis=0).max()
+            except TooManyInvalid as exc:
+                last = str(exc)
                 continue
-            if forces.std(axis=0).max() < self.protocol.settle_spread_n:
+            last = f"the force spread {spread:.4f} N (1 sigma over {SETTLE_WINDOW} samples)"
+            if spread < p.settle_spread_n:
                 try:
-                    return valid_only(pipeline.collect(self.protocol.window_samples, 30.0))
-                except TooManyInvalid:
-                    continue
-        raise ExperimentError(f"the reading did not settle within {SETTLE_TIMEOUT_S:.0f} s")
+                    return valid_only(self.bench.collect(p.window_samples, self.lease, self._tick))
+                except TooManyInvalid as exc:
+                    last = str(exc)
+        raise ExperimentError(f"the reading did not settle within {p.settle_timeout_s:g} s: last, {last}; "
+                              f"settled means under {p.settle_spread_n} N (the protocol's settle_spread_n)")
 
-    def _row(self, i: int, step: Step, readings) -> Row:
+    def _row(self, i: int, step: Step, readings: list[Reading]) -> Row:
         cf = np.mean([r.force for r in readings], axis=0)
         sigma = np.std([r.force for r in readings], axis=0)
         cd = np.mean([r.displacement for r in readings], axis=0)
@@ -249,37 +502,25 @@ class ExperimentRun:
                    None if md is None else md.tolist(), cd.tolist(),
                    None if md is None else float(np.linalg.norm(cd - md)), len(readings))
 
-    def _write(self) -> Path:
+    def _write_table(self) -> None:
         import pyarrow as pa
         import pyarrow.csv as pacsv
         import pyarrow.parquet as pq
 
-        folder = self.folder
         flat = []
         for r in self.rows:
-            d = asdict(r)
             flat.append({
-                "step": d["step"], "label": d["label"], "mf_n": d["mf_magnitude_n"], "cf_n": d["cf_magnitude_n"],
-                "force_error_pct": d["force_error_pct"],
-                **{f"mf_{a}_n": v for a, v in zip("xyz", d["mf_n"])}, **{f"cf_{a}_n": v for a, v in zip("xyz", d["cf_n"])},
-                **{f"cf_sigma_{a}_n": v for a, v in zip("xyz", d["cf_sigma_n"])},
-                "md_m": None if d["md_m"] is None else float(np.linalg.norm(d["md_m"])),
-                "cd_m": float(np.linalg.norm(d["cd_m"])), "displacement_error_m": d["displacement_error_m"],
-                "samples": d["samples"],
+                "step": r.step, "label": r.label, "mf_n": r.mf_magnitude_n, "cf_n": r.cf_magnitude_n,
+                "force_error_pct": r.force_error_pct,
+                **{f"mf_{a}_n": v for a, v in zip("xyz", r.mf_n)}, **{f"cf_{a}_n": v for a, v in zip("xyz", r.cf_n)},
+                **{f"cf_sigma_{a}_n": v for a, v in zip("xyz", r.cf_sigma_n)},
+                "md_m": None if r.md_m is None else float(np.linalg.norm(r.md_m)),
+                "cd_m": float(np.linalg.norm(r.cd_m)), "displacement_error_m": r.displacement_error_m,
+                "samples": r.samples,
             })
         table = pa.Table.from_pylist(flat)
-        pacsv.write_csv(table, folder / "table.csv")
-        pq.write_table(table, folder / "table.parquet")
-        self._plot(folder / "plot.png")
-        s = self.service.settings
-        cal = self.service.bench.active()
-        meta = {"id": self.id, "protocol": asdict(self.protocol), "mechanism": self.service.mechanism.name,
-                "model": s.model, "software_version": __version__, "notes": self.notes,
-                "finished_at": datetime.now(UTC).isoformat(), "tare": self.service.bench.describe_tare(),
-                "calibration": cal.as_dict() if cal else None,
-                "configuration": json.loads(s.model_dump_json(exclude={"token"})), "rows": [asdict(r) for r in self.rows]}
-        (folder / "metadata.json").write_text(json.dumps(meta, indent=1))
-        return folder
+        _replace(self.folder / "table.csv", lambda tmp: pacsv.write_csv(table, str(tmp)))
+        _replace(self.folder / "table.parquet", lambda tmp: pq.write_table(table, str(tmp)))
 
     def _plot(self, path: Path) -> None:
         import matplotlib
@@ -298,7 +539,155 @@ class ExperimentRun:
         b.bar([r.step for r in self.rows], [r.force_error_pct for r in self.rows])
         b.set_xlabel("step")
         b.set_ylabel("force error, %")
-        fig.suptitle(f"{self.protocol.name}: {self.service.mechanism.name}")
+        done = f"{len(self.rows)} of {len(self.protocol.steps)} steps"
+        fig.suptitle(f"{self.protocol.name}: {self.meta.mechanism} ({done})")
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        _replace(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
         plt.close(fig)
+
+
+def _replace(path: Path, write: Callable[[Path], None]) -> None:
+    """Write ``path`` through a temporary file beside it, renamed over it: a kill leaves the old
+    file or the new one, never half of one (the controller removes such leftovers at start)."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (this one is never asked about its own runs: they are in memory)."""
+    if pid == os.getpid():
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class Experiments:
+    """The bench's runs: one at a time, each holding the bench; live and recent ones in memory
+    (at most MAX_RUNS_IN_MEMORY), every one on disk under ``folder``."""
+
+    def __init__(self, bench: BenchController, capacity: int = MAX_RUNS_IN_MEMORY) -> None:
+        self.bench, self.capacity = bench, capacity
+        self._runs: dict[str, ExperimentRun] = {}  # oldest first
+        self._lock = threading.Lock()
+
+    @property
+    def folder(self) -> Path:
+        """Where the runs' folders are: DATA_DIR/<device id>/<mechanism>/runs."""
+        return self.bench.dir / "runs"
+
+    def begin(self, protocol: ExperimentProtocol, operator: Operator, notes: str = "",
+              progress: Callable[[int, int], None] | None = None, settings: Settings | None = None) -> ExperimentRun:
+        """A ``ready`` run holding the bench, its folder and metadata.json written; ``execute`` runs
+        it. Conflict when the protocol is for another mechanism or the bench is held (naming by what)."""
+        if protocol.mechanism != self.bench.mechanism:
+            raise Conflict(f"protocol {protocol.name} is for {protocol.mechanism}; this bench is {self.bench.mechanism}")
+        run_id = _new_id()
+        lease = self.bench.acquire(f"experiment {run_id} ({protocol.name})")
+        try:
+            cal = self.bench.active()
+            meta = Metadata(run_id, protocol, self.bench.mechanism, self.bench.device_id,
+                            self.bench.pipeline.estimator.model, __version__, notes, operator.name,
+                            self.bench.describe_tare(), None if cal is None else records.dump(cal),
+                            configuration(settings) if settings is not None else {}, _now(), None, "ready", "",
+                            os.getpid(), [])
+            folder = self.folder / f"{run_id}_{protocol.name}"
+            folder.mkdir(parents=True, exist_ok=False)
+            run = ExperimentRun(protocol, self.bench, operator, lease, meta, folder, progress)
+            try:
+                run._save()
+            except BaseException:
+                folder.rmdir()  # no folder without its metadata.json
+                raise
+        except BaseException:
+            self.bench.release(lease)
+            raise
+        with self._lock:
+            self._runs[run_id] = run
+            finished = [i for i, r in self._runs.items() if r.state not in LIVE]
+            while len(self._runs) > self.capacity and finished:
+                self._runs.pop(finished.pop(0))
+        return run
+
+    def start(self, protocol: ExperimentProtocol, operator: Operator, notes: str = "",
+              progress: Callable[[int, int], None] | None = None, settings: Settings | None = None) -> ExperimentRun:
+        """``begin`` a run, then execute it in a daemon thread."""
+        run = self.begin(protocol, operator, notes, progress, settings)
+        threading.Thread(target=run.execute, daemon=True, name=f"experiment-{run.id}").start()
+        return run
+
+    def list(self) -> list[RunRecord]:
+        """Every run, newest first: live and recent ones from memory, the others from their metadata.json."""
+        with self._lock:
+            found = {i: r.record() for i, r in self._runs.items()}
+        for meta_file in self.folder.glob("*/metadata.json") if self.folder.is_dir() else ():
+            if meta_file.parent.name.split("_", 1)[0] not in found and (rec := self._read(meta_file.parent)):
+                found[rec.id] = rec
+        return sorted(found.values(), key=lambda r: r.started_at, reverse=True)
+
+    def get(self, run_id: str) -> RunRecord:
+        """A run by id, live or past; NotFound when there is none."""
+        if (run := self._runs.get(run_id)) is not None:
+            return run.record()
+        if _ID.match(run_id):
+            for folder in self.folder.glob(f"{run_id}_*"):
+                if (rec := self._read(folder)) is not None:
+                    return rec
+        raise NotFound(f"no experiment {run_id!r} in {self.folder}")
+
+    def live(self, run_id: str) -> ExperimentRun:
+        """The run ``run_id`` while it is ready or running; NotFound or Conflict (naming its state) else."""
+        run = self._runs.get(run_id)
+        if run is not None and run.state in LIVE:
+            return run
+        rec = self.get(run_id)
+        if rec.state in LIVE:
+            raise Conflict(f"experiment {run_id} is {rec.state} in another process: stop it there")
+        raise Conflict(f"experiment {run_id} is {rec.state}: it has ended")
+
+    def cancel(self, run_id: str) -> RunRecord:
+        """Stop a live run as ``cancelled``; the run as it stands once it has ended (or after
+        STOP_WAIT_S, still ending). Conflict naming the state of a run that has ended."""
+        run = self.live(run_id)
+        run.stop("cancelled", "cancelled over REST")
+        run.wait(STOP_WAIT_S)
+        return run.record()
+
+    def confirm(self, run_id: str, index: int, measured_displacement: list[float] | None) -> RunRecord:
+        """The REST operator has hung step ``index``'s weight (0-based)."""
+        run = self.live(run_id)
+        if not isinstance(run.operator, RestOperator):
+            raise Conflict(f"experiment {run_id}'s loads are hung by the {run.operator.name}: nothing to confirm")
+        try:
+            run.operator.confirm(index, measured_displacement)
+        except ExperimentError as exc:
+            raise Conflict(str(exc)) from exc
+        return run.record()
+
+    def interrupt(self, reason: str, timeout: float = STOP_WAIT_S) -> None:
+        """End every live run as ``interrupted`` (the service stopping), waiting up to ``timeout`` for each."""
+        with self._lock:
+            live = [r for r in self._runs.values() if r.state in LIVE]
+        for run in live:
+            run.stop("interrupted", reason)
+        for run in live:
+            run.wait(timeout)
+
+    def _read(self, folder: Path) -> RunRecord | None:
+        meta, _ = records.load(folder / "metadata.json", Metadata)  # a bad file is logged by records
+        if meta is None:
+            return None
+        rec = RunRecord.of(meta, folder)
+        if rec.state in LIVE and not _alive(meta.pid):
+            rec.state = "interrupted"
+            rec.error = (f"its process (pid {meta.pid}) ended before the run did (killed, or the machine stopped); "
+                         f"metadata.json holds the {rec.steps_done} steps done")
+        return rec

@@ -1,12 +1,17 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
 
-from ..conftest import daq_command
+from daq_service.store import read_json
+
+from ..conftest import daq_command, wait_until
 
 pytestmark = pytest.mark.hil
 
@@ -16,7 +21,7 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
                                    "--notes", "CI run"), capture_output=True, text=True, timeout=300, check=False)
     assert p.returncode == 0, p.stderr
     assert "[#####] step 5/5" in p.stderr
-    folder = next((tmp_path / "runs").iterdir())
+    folder = next((tmp_path / "bench" / "mm2_bench_i" / "runs").iterdir())  # DATA_DIR/<device>/<mechanism>/runs
     table = pq.read_table(folder / "table.parquet").to_pydict()
     assert table["mf_n"] == [6.46, 7.48, 8.49, 9.85, 10.94]
     assert all(e < 1.0 for e in table["force_error_pct"])
@@ -26,6 +31,8 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
     meta = json.loads((folder / "metadata.json").read_text())
     assert meta["mechanism"] == "mm2_bench_i" and meta["notes"] == "CI run" and meta["software_version"]
     assert meta["tare"]["source"] == "measured" and "token" not in meta["configuration"]
+    assert meta["state"] == "completed" and meta["error"] == "" and len(meta["rows"]) == 5 and meta["finished_at"]
+    assert not (folder / "rows.json").exists()  # metadata.json has the rows
 
 
 def test_an_unknown_protocol_is_a_clear_error(tmp_path):
@@ -34,32 +41,104 @@ def test_an_unknown_protocol_is_a_clear_error(tmp_path):
     assert p.returncode == 2 and "no packaged protocol 'bench_iii'; known: bench_i, bench_ii" in p.stderr
 
 
-def test_a_kill_in_the_middle_of_an_experiment_keeps_the_steps_measured(tmp_path):
-    import os
-    import signal
-    import time
+def _runs(data_dir: Path) -> Path:
+    return data_dir / "bench" / "mm2_bench_ii" / "runs"
 
-    from daq_service.store import read_json
+
+def _wait_for_steps(data_dir: Path, proc: subprocess.Popen, steps: int) -> Path:
+    """The run's folder once its metadata.json holds ``steps`` steps."""
+    def found():
+        assert proc.poll() is None, proc.stderr.read()
+        for meta in _runs(data_dir).glob("*/metadata.json") if _runs(data_dir).exists() else ():
+            doc, _ = read_json(meta)
+            if doc and len(doc["rows"]) >= steps:
+                return meta.parent
+        return None
+
+    return wait_until(found, timeout=120)
+
+
+def test_a_kill_in_the_middle_of_an_experiment_keeps_the_steps_measured(tmp_path):
+    from daq_service.service import Service
+    from daq_service.settings import load_settings
 
     p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
-        rows = None
-        while time.monotonic() < deadline:
-            found = list((tmp_path / "runs").glob("*/rows.json")) if (tmp_path / "runs").exists() else []
-            if found:
-                doc, _ = read_json(found[0])
-                if doc and len(doc["rows"]) >= 3:
-                    rows = found[0]
-                    break
-            time.sleep(0.05)
-        assert rows is not None, "no step recorded in time"
+        folder = _wait_for_steps(tmp_path, p, 3)
         os.kill(p.pid, signal.SIGKILL)
         p.wait(10)
     finally:
         if p.poll() is None:
             p.kill()
-    doc, warning = read_json(rows)
+    doc, warning = read_json(folder / "metadata.json")
     assert warning == "" and doc["state"] == "running" and 3 <= len(doc["rows"]) < 7
     assert all(r["force_error_pct"] < 1.0 for r in doc["rows"])  # what was measured is whole and kept
+    assert len((folder / "table.csv").read_text().strip().splitlines()) == 1 + len(doc["rows"])
+    # Read back, a run whose process is gone is not "running": it was interrupted.
+    listed = Service(load_settings(None, data_dir=tmp_path, zenoh={"enabled": False})).bench.experiments.list()
+    assert [(r.id, r.state, r.steps_done) for r in listed] == [(doc["id"], "interrupted", len(doc["rows"]))]
+    assert f"pid {p.pid}" in listed[0].error
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_ends_the_run_interrupted_with_its_steps_saved(tmp_path, sig, code):
+    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        folder = _wait_for_steps(tmp_path, p, 1)
+        p.send_signal(sig)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == code, err
+    said = [line for line in err.splitlines() if line.startswith("daq-service: experiment")]
+    assert len(said) == 1 and "interrupted" in said[0] and str(folder) in said[0], err
+    meta = json.loads((folder / "metadata.json").read_text())
+    assert meta["state"] == "interrupted" and signal.Signals(sig).name in meta["error"] and meta["finished_at"]
+    assert 1 <= len(meta["rows"]) < 7
+    table = pq.read_table(folder / "table.parquet").to_pydict()
+    assert table["step"] == [r["step"] for r in meta["rows"]]
+    assert len((folder / "table.csv").read_text().strip().splitlines()) == 1 + len(meta["rows"])
+    assert (folder / "plot.png").stat().st_size > 10_000
+    assert len([line for line in out.splitlines() if line[:4].strip().isdigit()]) == len(meta["rows"])
+
+
+def test_a_run_waiting_for_the_operator_at_the_terminal_ends_at_ctrl_c(procs, tmp_path):
+    """On hardware (the simulator behind a serial link) the terminal asks for each weight: two
+    answers typed at once are two answers, and a Ctrl-C while it waits for the third ends the run."""
+    dev = procs.start("sim", "--serial-link", "--schedule", "none")
+    path = dev.stdout.readline().split(": ", 1)[1].strip()
+    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--serial", path, "--data-dir",
+                                     str(tmp_path)), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        p.stdin.write("\n1.5 0 -1\n")  # the weights are off; step 1 hung, with its MD in mm
+        p.stdin.flush()
+        folder = _wait_for_steps(tmp_path, p, 1)
+        p.send_signal(signal.SIGINT)  # while step 2 waits for its weight, which will never come
+        p.wait(60)
+        err = p.stderr.read()
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    meta = json.loads((folder / "metadata.json").read_text())
+    assert meta["state"] == "interrupted" and meta["operator"] == "terminal" and "step 2" in meta["error"]
+    assert len(meta["rows"]) == 1 and meta["rows"][0]["md_m"] == pytest.approx([1.5e-3, 0.0, -1e-3])
+
+
+def test_a_run_that_does_not_settle_fails_and_says_why(tmp_path):
+    protocol = tmp_path / "never_still.toml"
+    protocol.write_text('name = "never_still"\nmechanism = "mm2_bench_ii"\nsettle_spread_n = 1e-9\n'
+                        'settle_timeout_s = 1.0\n[[step]]\nforce = [0.0, 0.0, -3.0]\n')
+    p = subprocess.run(daq_command("experiment", "--protocol", str(protocol), "--sim", "--data-dir", str(tmp_path)),
+                       capture_output=True, text=True, timeout=300, check=False)
+    assert p.returncode == 1, p.stderr
+    assert "failed after 0 of 1 steps: step 1 (3.00 N): the reading did not settle within 1 s" in p.stderr
+    folder = next(_runs(tmp_path).iterdir())
+    meta = json.loads((folder / "metadata.json").read_text())
+    assert meta["state"] == "failed" and "did not settle within 1 s" in meta["error"] and meta["rows"] == []
+    assert meta["tare"]["source"] == "measured"  # the run's own tare, taken before the step
+    assert not (folder / "table.csv").exists()  # no step done: no table

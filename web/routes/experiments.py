@@ -1,20 +1,26 @@
 from __future__ import annotations
 
-import logging
-import threading
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
-from daq_service.bench.experiments import ExperimentError, ExperimentRun, RestOperator, Row, SimOperator, load_protocol
+from daq_service.bench.controller import Conflict, NotFound
+from daq_service.bench.experiments import (
+    ExperimentError,
+    RestOperator,
+    Row,
+    RunRecord,
+    RunState,
+    SimOperator,
+    load_protocol,
+)
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import StrictBody
 
 router = APIRouter(prefix="/experiments", tags=["experiments"])
-log = logging.getLogger(__name__)
 
 
 class StartRequest(StrictBody):
@@ -27,83 +33,91 @@ class ConfirmRequest(StrictBody):
         None, min_length=2, max_length=3, description="the tip's measured displacement (MD), m")
 
 
-class RunOut(BaseModel):
+class RunSummary(BaseModel):
     id: str
     protocol: str
-    state: Literal["ready", "running", "done", "failed"]
-    error: str = Field(description="why a failed run failed")
-    steps: int
+    state: RunState = Field(description="ready, running, completed, failed, cancelled or interrupted")
+    started_at: str = Field(description="ISO 8601, UTC")
+    finished_at: str | None = Field(description="ISO 8601, UTC; null while it runs")
+    steps_done: int = Field(description="steps measured")
+    steps: int = Field(description="steps in the protocol")
+    error: str = Field(description="why it failed, was cancelled or interrupted; empty when it completed")
+    folder: str = Field(description="the run's files: metadata.json, and table.csv, table.parquet, plot.png once a "
+                                    "step is done")
+
+
+class RunOut(RunSummary):
+    notes: str
     rows: list[Row] = Field(description="one per step measured so far: MF, CF, their error, MD, CD")
     waiting_for_step: int | None = Field(description="the step whose weight the operator is to hang (0-based)")
-    folder: str | None = Field(description="where the run's files are, once it is done")
 
 
-def _describe(run: ExperimentRun) -> RunOut:
-    return RunOut(id=run.id, protocol=run.protocol.name, state=run.state, error=run.error,
-                  steps=len(run.protocol.steps), rows=list(run.rows),
-                  waiting_for_step=getattr(run.operator, "waiting_for", None),
-                  folder=str(run.folder) if run.folder else None)
+def _summary(rec: RunRecord) -> RunSummary:
+    return RunSummary(id=rec.id, protocol=rec.protocol, state=rec.state, started_at=rec.started_at,
+                      finished_at=rec.finished_at, steps_done=rec.steps_done, steps=rec.steps_total, error=rec.error,
+                      folder=str(rec.folder))
+
+
+def _describe(rec: RunRecord) -> RunOut:
+    return RunOut(**_summary(rec).model_dump(), notes=rec.notes, rows=list(rec.rows),
+                  waiting_for_step=rec.waiting_for_step)
+
+
+def _call(fn, *args):
+    try:
+        return fn(*args)
+    except NotFound as exc:
+        raise HTTPException(404, str(exc)) from exc
+    except Conflict as exc:
+        raise HTTPException(409, str(exc)) from exc
 
 
 @router.post("", response_model=RunOut, dependencies=[Authorized],
              responses=errors(401, 404, 409, body=True),
-             summary="Start a protocol; on the simulator it hangs the loads itself")
+             summary="Start a protocol; on the simulator it hangs the loads itself (409 while anything holds the bench)")
 def start(body: StartRequest, service: ServiceDep) -> RunOut:
     try:
         protocol = load_protocol(body.protocol)
     except ExperimentError as exc:
         raise HTTPException(404, str(exc)) from exc
-    if protocol.mechanism != service.mechanism.name:
-        raise HTTPException(409, f"protocol {protocol.name} is for {protocol.mechanism}; this bench is "
-                                 f"{service.mechanism.name}")
-    with service.experiment_lock:  # the check and the start as one: two requests cannot both pass it
-        if busy := [r.id for r in service.experiments.values() if r.state in ("ready", "running")]:
-            raise HTTPException(409, f"experiment {busy[0]} is already running: one at a time")
-        operator = SimOperator(service) if service.sim_bench is not None else RestOperator()
-        run = ExperimentRun(protocol, service, operator, service.settings.data_dir, body.notes)
-        service.experiments[run.id] = run
-    threading.Thread(target=_run_quietly, args=(run,), daemon=True, name=f"experiment-{run.id}").start()
-    return _describe(run)
+    bench = service.bench
+    operator = SimOperator() if bench.sim is not None else RestOperator()
+    run = _call(bench.experiments.start, protocol, operator, body.notes, None, service.settings)
+    return _describe(run.record())
 
 
-def _run_quietly(run: ExperimentRun) -> None:
-    try:
-        run.run()
-    except Exception:
-        log.exception("experiment %s failed", run.id)
+@router.get("", response_model=list[RunSummary], summary="Every run in the data directory, newest first")
+def list_runs(service: ServiceDep) -> list[RunSummary]:
+    return [_summary(rec) for rec in service.bench.experiments.list()]
 
 
 @router.get("/{run_id}", response_model=RunOut, responses=errors(404),
-            summary="A run: its state, the step waiting for the operator, its rows")
+            summary="A run, live or past: its state, the step waiting for the operator, its rows")
 def get_run(run_id: str, service: ServiceDep) -> RunOut:
-    if run_id not in service.experiments:
-        raise HTTPException(404, f"no experiment {run_id!r}")
-    return _describe(service.experiments[run_id])
+    return _describe(_call(service.bench.experiments.get, run_id))
 
 
 @router.get("/{run_id}/table.csv", response_class=FileResponse, responses={
-    200: {"content": {"text/csv": {}}, "description": "step, MF, CF, errors: one row per step"}, **errors(404, 409)},
-    summary="The run's table, once it is done")
+    200: {"content": {"text/csv": {}}, "description": "step, MF, CF, errors: one row per step done"}, **errors(404, 409)},
+    summary="The run's table of the steps done (409 before its first step)")
 def table(run_id: str, service: ServiceDep) -> FileResponse:
-    run = service.experiments.get(run_id)
-    if run is None:
-        raise HTTPException(404, f"no experiment {run_id!r}")
-    if run.folder is None:
-        raise HTTPException(409, f"experiment {run_id} is {run.state}: no table yet")
-    return FileResponse(run.folder / "table.csv", media_type="text/csv", filename=f"{run.id}_{run.protocol.name}.csv")
+    rec = _call(service.bench.experiments.get, run_id)
+    path = rec.folder / "table.csv"
+    if not path.is_file():
+        raise HTTPException(409, f"experiment {run_id} is {rec.state} with no step done: no table")
+    return FileResponse(path, media_type="text/csv", filename=f"{rec.id}_{rec.protocol}.csv")
+
+
+@router.post("/{run_id}/cancel", response_model=RunOut, dependencies=[Authorized],
+             responses=errors(401, 404, 409, 413),
+             summary="Cancel a ready or running run: it ends cancelled, its steps done kept, the bench released")
+def cancel(run_id: str, service: ServiceDep) -> RunOut:
+    return _describe(_call(service.bench.experiments.cancel, run_id))
 
 
 @router.post("/{run_id}/steps/{index}/confirm", response_model=RunOut, dependencies=[Authorized],
              responses=errors(401, 404, 409, body=True),
              summary="The operator has hung step index's weight (0-based), optionally with the measured MD")
 def confirm(run_id: str, index: Annotated[int, Path(ge=0)], body: ConfirmRequest, service: ServiceDep) -> RunOut:
-    run = service.experiments.get(run_id)
-    if run is None:
-        raise HTTPException(404, f"no experiment {run_id!r}")
-    if not isinstance(run.operator, RestOperator):
-        raise HTTPException(409, "this run's loads are hung by the simulator: nothing to confirm")
-    try:
-        run.operator.confirm(index, body.measured_displacement)
-    except ExperimentError as exc:
-        raise HTTPException(409, str(exc)) from exc
-    return _describe(run)
+    md = None if body.measured_displacement is None else list(body.measured_displacement)
+    return _describe(_call(service.bench.experiments.confirm, run_id, index, md))
