@@ -35,7 +35,9 @@ def _add_run(sub) -> None:
     p.add_argument("--model", choices=["exact", "paper"], help="wrench model")
     p.add_argument("--rate", type=float, dest="rate_hz", help="sample rate of the simulated bench, Hz")
     p.add_argument("--duration", type=float, dest="duration_s", help="stop after this many seconds")
-    p.add_argument("--schedule", choices=["bench_ii", "none"], help="load schedule of the simulated bench")
+    p.add_argument("--schedule", choices=["bench_ii", "none"],
+                   help="load schedule of the simulated bench: none (the default: nothing hung until sim-load) or "
+                        "bench_ii (a new load every 2 s)")
     p.add_argument("--sim-damping", type=float, metavar="N_S_PER_M",
                    help="simulate the bench's dynamics, with this damping per cable (N s/m)")
     p.add_argument("--sim-ramp", type=float, metavar="S", help="with --sim-damping: each load ramps over S seconds")
@@ -102,7 +104,8 @@ def _add_estimate(sub) -> None:
 
 
 def _add_client(p) -> None:
-    p.add_argument("--url", default="http://127.0.0.1:8000", help="the running service")
+    p.add_argument("--url", default=os.environ.get("DAQ_URL", "http://127.0.0.1:8000"),
+                   help="the running service (or DAQ_URL)")
     p.add_argument("--token", help="bearer token (or DAQ_TOKEN)")
 
 
@@ -125,15 +128,37 @@ def parser() -> argparse.ArgumentParser:
     ex.add_argument("--sim-stiffness-scale", type=float, metavar="S")
     ex.add_argument("--stiffness-uncertainty", type=float, metavar="U")
     ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
-    ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare)")
+    ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare), or show or roll back its zeros")
+    ta.add_argument("action", nargs="?", choices=["take", "show", "history", "rollback"], default="take",
+                    help="take (the default) a new zero; show the one in use; history of those before; "
+                         "rollback to the one before")
     ta.add_argument("--samples", type=int, default=500)
-    ta.add_argument("--allow-loaded", action="store_true", help="on the simulator, tare even with a load hung")
+    ta.add_argument("--allow-loaded", action="store_true",
+                    help="tare even though the bench looks loaded (a simulated load hung, or far from the zero in use)")
     _add_client(ta)
+    ru = sub.add_parser("runs", help="experiments on a running service: start one and follow it, list, show, cancel")
+    ru.add_argument("action", choices=["start", "list", "show", "cancel"])
+    ru.add_argument("what", nargs="?", help="start: the protocol (bench_i, bench_ii); show, cancel: the run's id")
+    ru.add_argument("--notes", default="", help="start: notes kept in the run's metadata.json")
+    ru.add_argument("--no-wait", action="store_true", help="start: return at once instead of following the run")
+    _add_client(ru)
+    sl = sub.add_parser("sim-load", help="hang a load on a running service's simulated bench (POST /api/v1/sim/load)")
+    sl.add_argument("force", type=float, nargs="*", metavar="F",
+                    help="FX FY [FZ], N at P, B frame (0 0 0 takes the load off); none: show what is hung")
+    sl.add_argument("--schedule", action="store_true", help="give the bench back to its schedule")
+    _add_client(sl)
     ca = sub.add_parser("calibrate", help="calibration on a running service, step by step")
     ca.add_argument("action", choices=["new", "point", "fit", "apply", "show", "history", "rollback"])
     ca.add_argument("--session", help="session id (point, fit, apply)")
     ca.add_argument("--force", type=float, nargs="+", metavar="F", help="point: the applied force at P, N")
     ca.add_argument("--displacement", type=float, nargs="+", metavar="D", help="point: measured tip displacement, m")
+    ca.add_argument("--torque", type=float, nargs=3, metavar="T", help="point: the applied torque at P, N m (to correct torque)")
+    ca.add_argument("--implausible-ok", action="store_true",
+                    help="point: add it even when its estimate is far from the applied force")
+    ca.add_argument("--kind", choices=["auto", "matrix", "gain"], default="auto",
+                    help="fit: a matrix (refused, naming the missing directions, when the points do not span the "
+                         "force space), the gain VF, or auto: the matrix when it may be made")
+    ca.add_argument("--print-id", action="store_true", help="new: print only the new session's id (for a script)")
     ca.add_argument("--samples", type=int, default=500)
     _add_client(ca)
     rl = sub.add_parser("replay", help="a python-can log through the CAN decoder and the estimator, to CSV")
@@ -223,6 +248,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     service.start()
     print(f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
           f"device '{settings.device_id}'", file=sys.stderr)
+    if settings.driver.type == "sim":
+        print(simulator_says(settings.driver.schedule), file=sys.stderr)
     if settings.zenoh.enabled:
         z = settings.zenoh
         where = ", ".join(z.listen) if z.listen else ("as its configuration file says" if service.zenoh_config_file
@@ -263,6 +290,14 @@ def cmd_run(a: argparse.Namespace) -> int:
     finally:
         service.stop()
     return 0 if server.started else 1
+
+
+def simulator_says(schedule: str) -> str:
+    """What the simulated bench is doing, in a line, at start."""
+    if schedule == "bench_ii":
+        return ("simulator: schedule bench_ii hangs a new load every 2 s (a tare is refused while one is hung; "
+                "daq-service sim-load 0 0 0 takes it off and holds the bench unloaded)")
+    return "simulator: nothing hung at P; hang a load with daq-service sim-load FX FY FZ (N), 0 0 0 takes it off"
 
 
 def cmd_sim(a: argparse.Namespace) -> int:
@@ -347,7 +382,7 @@ def cmd_estimate(a: argparse.Namespace) -> int:
 
 
 def cmd_experiment(a: argparse.Namespace) -> int:
-    from daq_service.bench.experiments import ExperimentRun, SimOperator, TerminalOperator, load_protocol
+    from daq_service.bench.experiments import SimOperator, TerminalOperator, load_protocol
     from daq_service.service import Service
     from daq_service.settings import load_settings
 
@@ -366,31 +401,62 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     if driver:
         over["driver"] = driver
     settings = load_settings(a.config, **over)
-    service = Service(settings)
-    service.start()
     simulated = settings.driver.type == "sim"
-    operator = SimOperator(service) if simulated else TerminalOperator()
+    service = run = None
+    signals: list[int] = []
+
+    def stop(signum: int, _frame) -> None:
+        """The first Ctrl-C or SIGTERM ends the run at its next wait, its files written. Before the
+        run there is nothing to save, and a second signal stops at once: either raises here."""
+        signals.append(signum)
+        if run is None or len(signals) > 1:
+            raise KeyboardInterrupt
+        run.stop("interrupted", f"interrupted by {signal.Signals(signum).name}")
 
     def progress(done, total):
         bar = "#" * done + "." * (total - done)
         print(f"\r[{bar}] step {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
-    run = ExperimentRun(protocol, service, operator, settings.data_dir, a.notes, progress)
+    handlers = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        print(f"{protocol.name}: {protocol.description} ({len(protocol.steps)} steps, "
-              f"{'simulated' if simulated else 'operator'})", file=sys.stderr)
-        progress(0, len(protocol.steps))
-        folder = run.run()
+        try:
+            service = Service(settings)
+            service.start()
+            operator = SimOperator() if simulated else TerminalOperator()
+            run = service.bench.experiments.begin(protocol, operator, a.notes, progress, settings)
+            print(f"{protocol.name}: {protocol.description} ({len(protocol.steps)} steps, "
+                  f"{'simulated' if simulated else 'operator'}), run {run.id}", file=sys.stderr)
+            progress(0, len(protocol.steps))
+            record = run.execute()
+        except KeyboardInterrupt:
+            if run is None:
+                print("\ndaq-service: interrupted before the run began: nothing recorded", file=sys.stderr)
+                return 128 + (signals[0] if signals else signal.SIGINT)
+            record = run.record()  # a second signal while it ended: what it wrote is in its folder
+        finally:
+            for s, handler in handlers.items():
+                signal.signal(s, handler)
+        if record.rows:
+            print(f"{'step':>4} {'MF (N)':>8} {'CF (N)':>8} {'err %':>7} {'MD (mm)':>8} {'CD (mm)':>8} {'err (mm)':>8}")
+        for r in record.rows:
+            md = "-" if r.md_m is None else f"{np.linalg.norm(r.md_m) * 1e3:.3f}"
+            de = "-" if r.displacement_error_m is None else f"{r.displacement_error_m * 1e3:.4f}"
+            print(f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
+                  f"{np.linalg.norm(r.cd_m) * 1e3:8.3f} {de:>8}")
+        done = f"{record.steps_done} of {record.steps_total} steps"
+        if record.state == "completed":
+            print(f"run folder: {record.folder}")
+            return 0
+        if signals:
+            print(f"\ndaq-service: experiment {record.id} {record.state} after {done} ({record.error}): its "
+                  f"{'table, plot and ' if record.rows else ''}metadata.json are in {record.folder}", file=sys.stderr)
+            return 128 + signals[0]
+        print(f"\ndaq-service: error: experiment {record.id} {record.state} after {done}: {record.error}; its "
+              f"{'table, plot and ' if record.rows else ''}metadata.json are in {record.folder}", file=sys.stderr)
+        return 1
     finally:
-        service.stop()
-    print(f"{'step':>4} {'MF (N)':>8} {'CF (N)':>8} {'err %':>7} {'MD (mm)':>8} {'CD (mm)':>8} {'err (mm)':>8}")
-    for r in run.rows:
-        md = "-" if r.md_m is None else f"{np.linalg.norm(r.md_m) * 1e3:.3f}"
-        de = "-" if r.displacement_error_m is None else f"{r.displacement_error_m * 1e3:.4f}"
-        print(f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
-              f"{np.linalg.norm(r.cd_m) * 1e3:8.3f} {de:>8}")
-    print(f"run folder: {folder}")
-    return 0
+        if service is not None:
+            service.stop()
 
 
 def cmd_tare(a: argparse.Namespace) -> int:
@@ -398,8 +464,78 @@ def cmd_tare(a: argparse.Namespace) -> int:
 
     from daq_service.client import call
 
-    body = {"samples": a.samples, **({"allow_loaded": True} if a.allow_loaded else {})}
-    print(json.dumps(call(a.url, "POST", "/api/v1/tare", a.token, body), indent=1))
+    if a.action == "take":
+        body = {"samples": a.samples, **({"allow_loaded": True} if a.allow_loaded else {})}
+        out = call(a.url, "POST", "/api/v1/tare", a.token, body)
+    elif a.action == "rollback":
+        out = call(a.url, "POST", "/api/v1/tare/rollback", a.token)
+    else:
+        out = call(a.url, "GET", "/api/v1/tare" + ("/history" if a.action == "history" else ""), a.token)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+def cmd_runs(a: argparse.Namespace) -> int:
+    """Experiments on a running service. ``start`` follows the run to its end (a Ctrl-C cancels it)
+    and prints its rows; the run's own folder has the table, plot and metadata."""
+    import json
+    import time
+
+    from daq_service.client import call
+
+    if a.action in ("start", "show", "cancel") and not a.what:
+        raise CliError(f"runs {a.action} needs " + ("a protocol (bench_i, bench_ii)" if a.action == "start"
+                                                    else "a run id (from 'runs list')"))
+    if a.action == "list":
+        for r in call(a.url, "GET", "/api/v1/experiments", a.token):
+            print(f"{r['id']}  {r['protocol']:10s} {r['state']:11s} {r.get('steps_done', len(r.get('rows', [])))}/"
+                  f"{r.get('steps', '?')} steps  {r.get('error') or ''}")
+        return 0
+    if a.action == "show":
+        print(json.dumps(call(a.url, "GET", f"/api/v1/experiments/{a.what}", a.token), indent=1))
+        return 0
+    if a.action == "cancel":
+        print(json.dumps(call(a.url, "POST", f"/api/v1/experiments/{a.what}/cancel", a.token)))
+        return 0
+    run = call(a.url, "POST", "/api/v1/experiments", a.token, {"protocol": a.what, "notes": a.notes})
+    print(f"run {run['id']}: {run['protocol']}, {run['steps']} steps", file=sys.stderr)
+    if a.no_wait:
+        print(run["id"])
+        return 0
+    try:
+        while run["state"] in ("ready", "running"):
+            time.sleep(0.5)
+            run = call(a.url, "GET", f"/api/v1/experiments/{run['id']}", a.token)
+            waiting = run.get("waiting_for_step")
+            print(f"\r{run['state']} {len(run['rows'])}/{run['steps']}"
+                  + (f": hang step {waiting + 1}'s weight, then confirm it" if waiting is not None else ""),
+                  end="", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        call(a.url, "POST", f"/api/v1/experiments/{run['id']}/cancel", a.token)
+        print(f"\nrun {run['id']} cancelled", file=sys.stderr)
+        return 130
+    print(file=sys.stderr)
+    for r in run["rows"]:
+        print(f"step {r['step']}: MF {r['mf_magnitude_n']:.3f} N, CF {r['cf_magnitude_n']:.3f} N, "
+              f"error {r['force_error_pct']:.3f} %")
+    print(f"{run['state']}{': ' + run['error'] if run.get('error') else ''}; folder: {run.get('folder')}")
+    return 0 if run["state"] == "completed" else 1
+
+
+def cmd_sim_load(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.client import call
+
+    if a.schedule and a.force:
+        raise CliError("sim-load: give a force or --schedule, not both")
+    if a.force and len(a.force) not in (2, 3):
+        raise CliError(f"sim-load: expected FX FY [FZ] (2 or 3 numbers, N), got {len(a.force)}")
+    if a.force or a.schedule:
+        out = call(a.url, "POST", "/api/v1/sim/load", a.token, {"force": a.force or None})
+    else:
+        out = call(a.url, "GET", "/api/v1/sim/load", a.token)
+    print(json.dumps(out))
     return 0
 
 
@@ -415,13 +551,19 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
     if a.action == "new":
         out = call(a.url, "POST", "/api/v1/calibration/sessions", a.token)
+        if a.print_id:
+            print(out["id"])
+            return 0
     elif a.action == "point":
         if not a.force:
             raise CliError("calibrate point needs --force FX FY [FZ] (N)")
-        body = {"applied_force": a.force, "measured_displacement": a.displacement, "samples": a.samples}
+        body = {"applied_force": a.force, "measured_displacement": a.displacement, "samples": a.samples,
+                "applied_torque": a.torque, "force": a.implausible_ok}
         out = call(a.url, "POST", need_session() + "/points", a.token, body)
-    elif a.action in ("fit", "apply"):
-        out = call(a.url, "POST", need_session() + f"/{a.action}", a.token)
+    elif a.action == "fit":
+        out = call(a.url, "POST", need_session() + "/fit", a.token, {"kind": a.kind})
+    elif a.action == "apply":
+        out = call(a.url, "POST", need_session() + "/apply", a.token)
     elif a.action == "show":
         out = call(a.url, "GET", "/api/v1/calibration", a.token)
     elif a.action == "history":
@@ -513,7 +655,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 COMMANDS = {"campaign": cmd_campaign, "run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
-            "experiment": cmd_experiment, "tare": cmd_tare, "calibrate": cmd_calibrate,
+            "experiment": cmd_experiment, "tare": cmd_tare, "sim-load": cmd_sim_load, "runs": cmd_runs, "calibrate": cmd_calibrate,
             "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
             "reproduce": cmd_reproduce, "console": cmd_console, "soak": cmd_soak,
             "bench": cmd_bench}

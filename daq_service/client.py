@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 import urllib.error
 import urllib.request
 
@@ -14,6 +15,25 @@ class ApiError(RuntimeError):
 
 def call(url: str, method: str, path: str, token: str | None = None, body: dict | None = None,
          timeout: float = 120.0) -> dict | list:
+    """The answer to one request; a 202 (a job: an average too long for one request) is followed
+    to its result, polling its URL."""
+    status, out = _request(url, method, path, token, body, timeout)
+    if status != 202:
+        return out
+    deadline = time.monotonic() + timeout
+    while out["state"] == "running":
+        if time.monotonic() > deadline:
+            raise ApiError(f"{method} {path}: job {out['id']} not done after {timeout:.0f} s "
+                           f"({out['done']} of {out['total']} samples)")
+        time.sleep(0.2)
+        _, out = _request(url, "GET", out["url"], token, None, timeout)
+    if out["state"] == "failed":
+        raise ApiError(f"{method} {path}: {out['status']} {out['error']}")
+    return out["result"]
+
+
+def _request(url: str, method: str, path: str, token: str | None, body: dict | None,
+             timeout: float) -> tuple[int, dict | list]:
     token = token or os.environ.get("DAQ_TOKEN")
     headers = {"Content-Type": "application/json"}
     if token:
@@ -22,7 +42,7 @@ def call(url: str, method: str, path: str, token: str | None = None, body: dict 
     req = urllib.request.Request(url.rstrip("/") + path, data=data, method=method, headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout) as resp:
-            return json.loads(resp.read() or b"null")
+            return resp.status, json.loads(resp.read() or b"null")
     except urllib.error.HTTPError as exc:
         try:
             detail = json.loads(exc.read()).get("detail")

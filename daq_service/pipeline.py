@@ -15,6 +15,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from daq_service.reading import Reading
@@ -164,14 +165,17 @@ class Pipeline:
         elif not valid:
             self.counters.invalid_estimates += 1
         self._stage = "calibration"
-        force, displacement = estimate.force, estimate.displacement
+        force, torque, displacement = estimate.force, estimate.torque, estimate.displacement
+        sigma_force, sigma_torque = estimate.sigma_force, estimate.sigma_torque
         if (fit := self.correction) is not None:
-            force, displacement = fit.correct_force(force), fit.correct_displacement(displacement)
+            force, torque, displacement, sigma_force, sigma_torque = fit.correct(
+                force, torque, displacement, sigma_force, sigma_torque)
         self._stage = "limits"
         # Limits judge valid readings only: a garbage wrench crossing a threshold is no event.
         exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None and valid else ()
         self._stage = "sinks"
-        reading = Reading(sample, estimate, valid, reason, force, displacement, exceeded)
+        reading = Reading(sample, estimate, valid, reason, force, displacement, exceeded, torque, sigma_force,
+                          sigma_torque)
         self.counters.samples += 1
         for collector in self._collectors:
             readings, wanted, done = collector
@@ -185,9 +189,10 @@ class Pipeline:
             runner.offer(reading)
         return reading
 
-    def collect(self, n: int, stall_s: float) -> list[Reading]:
+    def collect(self, n: int, stall_s: float, progress: Callable[[int], None] | None = None) -> list[Reading]:
         """The next ``n`` readings, as the loop makes them (for tare, calibration and experiments).
-        However long ``n`` takes at the device's rate, it fails only when no reading arrives for ``stall_s``."""
+        However long ``n`` takes at the device's rate, it fails only when no reading arrives for
+        ``stall_s``. ``progress`` is told the count so far, about ten times a second."""
         entry: tuple[list, int, threading.Event] = ([], n, threading.Event())
         self._collectors = [*self._collectors, entry]
         try:
@@ -195,6 +200,8 @@ class Pipeline:
             while not entry[2].wait(min(stall_s, 0.1)):
                 if len(entry[0]) != got:
                     got, since = len(entry[0]), time.monotonic()
+                    if progress is not None:
+                        progress(got)
                 elif time.monotonic() - since >= stall_s:
                     raise TimeoutError(f"only {got} of {n} samples, and none for {stall_s:.1f} s")
             return entry[0]

@@ -6,13 +6,13 @@ import logging
 import os
 import secrets
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from daq_service.bench.controller import BenchState
+from daq_service.bench.controller import BenchController
+from daq_service.bench.jobs import Jobs
 from daq_service.pipeline import Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import SinkRunner
@@ -97,10 +97,6 @@ def _env_config():
     return Path(path) if path else None
 
 
-class NotSimulated(RuntimeError):
-    pass
-
-
 class Service:
     """Everything that runs while the service runs; started and stopped as one."""
 
@@ -127,16 +123,14 @@ class Service:
             lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
             self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
                                               z.encoding, lowpass, self._state, snapshot=self.pipeline.snapshot)))
-        sim = self.sim_bench
-        self.bench = BenchState(settings.data_dir, self.pipeline,
-                                (lambda: sim.load_at(sim.seq / sim.rate_hz)) if sim is not None else None)
+        self.bench = BenchController(settings.data_dir, settings.device_id, self.pipeline, self.sim_bench,
+                                     settings.driver.stiffness_uncertainty)
+        self.jobs = Jobs()  # averages too long for a request (REST answers 202 with the job's URL)
         self.rerun_sink = None
         if settings.rerun:
             self._add_rerun(settings.rerun)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
-        self.experiments: dict = {}  # id -> experiments.ExperimentRun
-        self.experiment_lock = threading.Lock()  # one experiment at a time: its check and start are one step
         self.can_device = None
         if settings.driver.type == "can" and settings.driver.simulate:
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
@@ -160,13 +154,6 @@ class Service:
         p = self.pipeline
         return {"state": p.state.value, "fault": p.fault}
 
-    def set_sim_load(self, force) -> None:
-        """Hang a load on the simulated bench (N at P, B frame), or None for its schedule."""
-        bench = self.sim_bench
-        if bench is None:
-            raise NotSimulated(f"the driver is {self.settings.driver.type!r}, not the simulator: hang real weights")
-        bench.set_load(None if force is None else np.asarray(force, float))
-
     def start(self) -> None:
         """Start acquisition; calling it again while running does nothing."""
         if self.running:
@@ -184,6 +171,7 @@ class Service:
         if not self.running:
             return
         self.running = False
+        self.bench.experiments.interrupt("the service stopped")  # a run under way ends with its files
         if self.can_device is not None:
             self.can_device.close()
         if self.status is not None:

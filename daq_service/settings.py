@@ -33,7 +33,8 @@ class DriverSettings(_Section):
     baudrate: int = Field(921600, gt=0)
     scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
     noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")
-    schedule: Literal["bench_ii", "none"] = "bench_ii"
+    # "none": nothing hung until asked (sim-load); "bench_ii": a new load every 2 s, to watch the stream move.
+    schedule: Literal["bench_ii", "none"] = "none"
     damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
     ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
     stiffness_scale: float = Field(1.0, gt=0, description="the simulated springs are this many times stiffer")

@@ -58,6 +58,15 @@ class SimulatedBench:
         override = self._override
         return override[0] if override is not None else self.schedule.force_at(t)
 
+    def hung_load(self) -> np.ndarray:
+        """The load hung at P at the device's present tick (N, B frame)."""
+        return self.load_at(self.seq / self.rate_hz)
+
+    def override(self) -> np.ndarray | None:
+        """The load set by hand (set_load), or None while the schedule runs."""
+        override = self._override
+        return None if override is None else override[0].copy()
+
     def measure(self) -> tuple[int, float, np.ndarray]:
         """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""
         seq, t = self.seq, self.seq / self.rate_hz

@@ -15,7 +15,7 @@ from daq_service.service import Service
 from daq_service.settings import Settings
 from web.errors import api_fallback
 from web.limits import BodyLimit
-from web.routes import calibration, experiments, health, readings, sim, stream, tare
+from web.routes import calibration, experiments, health, jobs, readings, sim, stream, tare
 
 STATIC = Path(__file__).parent / "static"
 
@@ -44,6 +44,7 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.include_router(calibration.router, prefix="/api/v1")
     app.include_router(sim.router, prefix="/api/v1")
     app.include_router(experiments.router, prefix="/api/v1")
+    app.include_router(jobs.router, prefix="/api/v1")
     app.include_router(stream.router, prefix="/api/v1")
     app.include_router(api_fallback("/api"))  # after every endpoint, before the dashboard
     app.mount("/", StaticFiles(directory=STATIC, html=True), name="dashboard")  # after the API: it takes the rest

@@ -1,38 +1,62 @@
-"""The bench's tare and calibrations: applied to the running pipeline, persisted in the data
-directory (one folder per mechanism), and kept across restarts.
+"""The bench's one owner: its tare, calibrations, simulated loads and experiments.
 
-    DATA_DIR/<mechanism>/tare.json
-    DATA_DIR/<mechanism>/calibrations/<id>.json     every calibration: points, fit, times, version
-    DATA_DIR/<mechanism>/calibrations/active.json   {"applied": [id, ...]}: the last is active
+Every operation that changes the bench, or depends on it staying as it is for a while, goes
+through the controller, which runs one at a time: a second is refused (409) with the name of the
+one that holds the bench, never queued and never interleaved. An experiment holds the bench for
+its whole run; its own tare and loads go through its lease. The controller is the only code that
+swaps the pipeline's zero or correction.
+
+Files, one folder per device and mechanism (two benches of one design keep separate zeros):
+
+    DATA_DIR/<device id>/<mechanism>/tare.json              the zero in use
+    DATA_DIR/<device id>/<mechanism>/tare_history.json      the zeros before it, oldest first
+    DATA_DIR/<device id>/<mechanism>/calibrations/<id>.json  every calibration: points, fit, times
+    DATA_DIR/<device id>/<mechanism>/calibrations/active.json  {"applied": [id, ...]}: the last is active
+    DATA_DIR/<device id>/<mechanism>/runs/<id>_<protocol>/    each experiment's table, plot, metadata
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
-from dataclasses import asdict
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from daq_service import __version__
+from daq_service.bench import records
 from daq_service.bench.calibration import Calibration, CalibrationError, Point, fit_points, new_calibration
 from daq_service.bench.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 from daq_service.pipeline import Pipeline
-from daq_service.store import read_json, write_json
+from daq_service.reading import Reading
+from daq_service.store import write_json
 
-STALL_S = 5.0  # a tare or a point fails when no sample arrives for this long, however many it wants
+STALL_S = 5.0  # an average fails when no sample arrives for this long, however many it wants
 # An average may lose a few samples to the validity tests' false alarms (about 0.2 % on a clean
 # bench): it is refused only when more than this share is invalid, and averages the valid ones.
 MAX_INVALID_FRACTION = 0.02
+# A new zero far from the one in use: the force it reads under the old zero beyond this many of
+# its own sigma (sensor noise and the stated stiffness uncertainty) means the bench is loaded.
+TARE_MAX_SIGMAS = 5.0
+# A calibration point is refused when its estimate is further than this share of the applied load
+# from it (no weight hung, or the last one still on): the exact model is within a few per cent
+# of a bench whose springs are 10 % off; the paper's formulas, before their VF, read up to ~60 % low.
+PLAUSIBLE_RELATIVE = {"exact": 0.5, "paper": 1.0}
+MAX_TARE_HISTORY = 100  # zeros kept for rollback
+MAX_POINTS = 100  # points in one session
+MAX_SESSIONS = 200  # calibration sessions kept in memory (and loaded at start): the oldest unapplied go first
 
 
 class TooManyInvalid(RuntimeError):
     pass
 
 
-def valid_only(readings: list) -> list:
+def valid_only(readings: list[Reading]) -> list[Reading]:
     """The valid readings of an average, or TooManyInvalid naming how many were not and why."""
     bad = [r for r in readings if not r.valid]
     if len(bad) > MAX_INVALID_FRACTION * len(readings):
@@ -49,57 +73,132 @@ class Conflict(RuntimeError):
     """The request is well formed but the bench is not in a state to do it (HTTP 409)."""
 
 
-class BenchState:
-    def __init__(self, data_dir: Path, pipeline: Pipeline, hung_load: Callable[[], np.ndarray] | None = None) -> None:
-        """``hung_load``: on the simulator, the load it has hung at P now (N), so that no tare zeroes it."""
-        self.pipeline = pipeline
-        self.hung_load = hung_load
+class SimControl(Protocol):
+    """The simulator's side of the bench: what it has hung at P and how to hang another."""
+
+    def hung_load(self) -> np.ndarray:
+        """The load hung at P now, N, B frame (the schedule's or the one set)."""
+        ...
+
+    def set_load(self, force: np.ndarray | None) -> None:
+        """Hang ``force`` (N at P, B frame), or give the bench back to its schedule (None)."""
+        ...
+
+    def override(self) -> np.ndarray | None:
+        """The load set by hand, or None while the schedule runs."""
+        ...
+
+
+@dataclass
+class TareHistory:
+    tares: list[Tare] = field(default_factory=list)  # the zeros before the one in use, oldest first
+
+
+@dataclass
+class Applied:
+    applied: list[str] = field(default_factory=list)  # calibration ids in the order applied; the last is active
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Proof of holding the bench: operations given it run inside the holder's work."""
+
+    holder: str
+
+
+class BenchController:
+    def __init__(self, data_dir: Path, device_id: str, pipeline: Pipeline, sim: SimControl | None = None,
+                 stiffness_uncertainty: float = 0.0) -> None:
+        self.pipeline, self.sim = pipeline, sim
         mech = pipeline.estimator.mech
         self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
-        self.dir = Path(data_dir) / mech.name
+        self.device_id = device_id
+        self.dir = Path(data_dir) / device_id / mech.name
+        self.stiffness_uncertainty = stiffness_uncertainty
         self.warnings: list[str] = []
+        self._owner = threading.Lock()  # held by whoever holds the bench
+        self._holder: str | None = None
         self._lock = threading.Lock()  # held briefly, while the state and its files change
-        self._collecting = threading.Lock()  # one average at a time; another is refused, not queued
         self.tare = model_tare(pipeline.model_offsets, self.cables)
+        self.tare_history: list[Tare] = []
         self.sessions: dict[str, Calibration] = {}
+        self.applied: list[str] = []
+        legacy = Path(data_dir) / mech.name
+        if (legacy / "tare.json").exists() or (legacy / "calibrations").exists():
+            self._warn(f"{legacy} holds a tare or calibrations from before per-device folders: not used; move "
+                       f"its files into {self.dir} to use them")
         self._load()
+        from daq_service.bench.experiments import Experiments
+
+        self.experiments = Experiments(self)
+
+    # ownership
+    @property
+    def holder(self) -> str | None:
+        """What holds the bench now (an experiment, a tare, a calibration point), or None."""
+        return self._holder
+
+    def acquire(self, holder: str) -> Lease:
+        """Take the bench for ``holder`` (released with ``release``, from any thread), or Conflict
+        naming who holds it."""
+        if not self._owner.acquire(blocking=False):
+            raise Conflict(f"the bench is busy: {self._holder} holds it; wait for it to finish"
+                           + (" or cancel it" if (self._holder or "").startswith("experiment") else ""))
+        self._holder = holder
+        return Lease(holder)
+
+    def release(self, lease: Lease) -> None:
+        if self._holder != lease.holder:
+            raise RuntimeError(f"{lease.holder} does not hold the bench ({self._holder} does)")
+        self._holder = None
+        self._owner.release()
+
+    @contextmanager
+    def hold(self, holder: str, lease: Lease | None = None) -> Iterator[Lease]:
+        """Hold the bench for ``holder`` while the block runs, or Conflict naming who holds it.
+        Given the current holder's lease, the block runs as part of the holder's work."""
+        if lease is not None and lease.holder == self._holder:
+            yield lease
+            return
+        lease = self.acquire(holder)
+        try:
+            yield lease
+        finally:
+            self.release(lease)
 
     # persistence
     def _load(self) -> None:
         for leftover in self.dir.rglob(".*.tmp") if self.dir.exists() else ():
             leftover.unlink(missing_ok=True)  # a write that a kill interrupted: never renamed, never read
-        doc, warning = read_json(self.dir / "tare.json")
-        self._warn(warning)
-        if doc is not None and not isinstance(doc, dict):
-            self._warn(f"{self.dir / 'tare.json'} holds no tare object: ignored, the model's zero is used")
-            doc = None
-        if doc is not None:
-            offsets = doc.get("offsets_m")
-            if doc.get("cables") == list(self.cables) and isinstance(offsets, list) and len(offsets) == len(self.cables) \
-                    and all(isinstance(x, int | float) and np.isfinite(x) for x in offsets):
-                try:
-                    tare = Tare(**doc)
-                except TypeError as exc:  # a key missing or unknown: a file edited by hand, or another version's
-                    self._warn(f"{self.dir / 'tare.json'}: {exc}: ignored, the model's zero is used (take a new tare)")
-                else:
-                    self._apply_tare(tare)
-            elif doc.get("cables") == list(self.cables):
-                self._warn(f"{self.dir / 'tare.json'}: offsets_m must be {len(self.cables)} finite numbers, one per "
-                           f"cable: ignored, the model's zero is used (take a new tare)")
-            else:
-                self._warn(f"{self.dir / 'tare.json'} is for cables {doc.get('cables')}: ignored")
+        tare, warnings = records.load(self.dir / "tare.json", Tare)
+        self.warnings += warnings
+        if tare is not None and (problem := self._unusable(tare)):
+            self._warn(f"{self.dir / 'tare.json'}: {problem}: ignored, the model's zero is used (take a new tare)")
+        elif tare is not None and tare.source == "measured":
+            self._use_tare(tare)
+        history, warnings = records.load(self.dir / "tare_history.json", TareHistory)
+        self.warnings += warnings
+        self.tare_history = [t for t in (history.tares if history else []) if not self._unusable(t)]
         for path in sorted((self.dir / "calibrations").glob("*.json")):
             if path.name == "active.json":
                 continue
-            d, warning = read_json(path)
-            self._warn(warning)
-            if d is not None:
-                self.sessions[d["id"]] = Calibration.from_dict(d)
-        active, warning = read_json(self.dir / "calibrations" / "active.json")
-        self._warn(warning)
-        self.applied: list[str] = [i for i in (active or {}).get("applied", []) if i in self.sessions]
+            cal, warnings = records.load(path, Calibration)
+            self.warnings += warnings
+            if cal is not None:
+                self.sessions[cal.id] = cal
+        active, warnings = records.load(self.dir / "calibrations" / "active.json", Applied)
+        self.warnings += warnings
+        self.applied = [i for i in (active.applied if active else []) if i in self.sessions]
+        self._evict_sessions()
         if self.applied:
             self.pipeline.correction = self.sessions[self.applied[-1]].fit
+
+    def _unusable(self, tare: Tare) -> str:
+        if tare.cables != list(self.cables):
+            return f"it is for cables {tare.cables}, this mechanism has {list(self.cables)}"
+        if len(tare.offsets_m) != len(self.cables) or not np.all(np.isfinite(tare.offsets_m)):
+            return f"offsets_m must be {len(self.cables)} finite numbers, one per cable"
+        return ""
 
     def _warn(self, warning: str) -> None:
         if warning:
@@ -111,37 +210,108 @@ class BenchState:
     def _save_active(self) -> None:
         write_json(self.dir / "calibrations" / "active.json", {"applied": self.applied})
 
+    def _evict_sessions(self) -> None:
+        """At most MAX_SESSIONS in memory: the oldest never applied are forgotten (their files stay)."""
+        unapplied = [i for i, c in self.sessions.items() if c.applied_at is None and i not in self.applied]
+        while len(self.sessions) > MAX_SESSIONS and unapplied:
+            self.sessions.pop(unapplied.pop(0))
+
+    # averages
+    def collect(self, samples: int, lease: Lease | None = None,
+                progress: Callable[[int], None] | None = None) -> list[Reading]:
+        """The next ``samples`` readings; refused while someone else holds the bench."""
+        with self.hold(f"an average of {samples} samples", lease):
+            try:
+                return self.pipeline.collect(samples, STALL_S, progress)
+            except TimeoutError as exc:
+                raise Conflict(f"no samples to average: {exc}") from exc
+
+    def seconds_for(self, samples: int) -> float:
+        """How long an average of ``samples`` takes at the device's measured rate."""
+        rate = self.pipeline.rate.rate(time.monotonic())
+        return samples / rate if rate > 0 else float("inf")
+
     # tare
-    def _apply_tare(self, tare: Tare) -> None:
+    def _use_tare(self, tare: Tare) -> None:
         self.tare = tare
         self.pipeline.offsets = np.array(tare.offsets_m)  # one reference swap: between two samples
         self.pipeline.estimator.reset()
 
     def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M,
-                  allow_loaded: bool = False) -> Tare:
-        """Average ``samples`` and make them the zero; on the simulator, refused while it has a load
-        hung (a tare there would zero a loaded bench and make every later reading wrong)."""
-        if self.hung_load is not None and not allow_loaded:
-            load = np.asarray(self.hung_load(), float)
+                  allow_loaded: bool = False, lease: Lease | None = None,
+                  progress: Callable[[int], None] | None = None) -> Tare:
+        """Average ``samples`` and make them the zero. Refused, unless ``allow_loaded``, when the
+        bench is loaded: on the simulator, while it has a load hung; on hardware, when the readings
+        under the zero in use (a measured one) show a force beyond their own sigma."""
+        with self.hold(f"a tare ({samples} samples)", lease) as held:
+            self.check_tare(allow_loaded)
+            readings = self.collect(samples, held, progress)
+            tare = tare_from(readings, self.cables, max_spread_m)
+            # On the simulator the load hung is known (checked above); on hardware, judged from the readings.
+            if not allow_loaded and self.sim is None and (why := self._loaded(readings)):
+                raise Conflict(f"{why}; take the load off, or ask with allow_loaded if the zero really moved")
+            with self._lock:
+                self._push_history()
+                write_json(self.dir / "tare.json", tare.as_dict())
+                self._use_tare(tare)
+            return tare
+
+    def check_tare(self, allow_loaded: bool = False) -> None:
+        """What refuses a tare before any sample is averaged: a load hung on the simulator."""
+        if self.sim is not None and not allow_loaded:
+            load = np.asarray(self.sim.hung_load(), float)
             if np.any(np.abs(load) > 1e-9):
                 raise Conflict(f"the simulator has {np.round(load, 3).tolist()} N hung at P: take it off first "
-                               "(POST /api/v1/sim/load {\"force\": [0, 0, 0]}), or ask with allow_loaded")
-        readings = self._collect(samples)
-        tare = tare_from(readings, self.cables, max_spread_m)
-        with self._lock:
-            write_json(self.dir / "tare.json", tare.as_dict())
-            self._apply_tare(tare)
-        return tare
+                               "(daq-service sim-load 0 0 0, or POST /api/v1/sim/load {\"force\": [0, 0, 0]}), "
+                               "or ask with allow_loaded")
 
-    def _collect(self, samples: int):
-        if not self._collecting.acquire(blocking=False):
-            raise Conflict("a tare or a calibration point is being averaged: wait for it to finish")
-        try:
-            return self.pipeline.collect(samples, STALL_S)
-        except TimeoutError as exc:
-            raise Conflict(f"no samples to average: {exc}") from exc
-        finally:
-            self._collecting.release()
+    def _loaded(self, readings: list[Reading]) -> str:
+        """Why these readings, under the zero in use, look loaded; empty when they do not or when
+        there is no measured zero to judge by."""
+        if self.tare.source != "measured":
+            return ""
+        valid = [r for r in readings if r.valid]
+        if len(valid) < len(readings) / 2:
+            reason = next(r.reason for r in readings if not r.valid)
+            return (f"{len(readings) - len(valid)} of {len(readings)} readings are invalid under the zero in use "
+                    f"({reason}): the bench looks loaded")
+        force = np.mean([r.estimate.force for r in valid], axis=0)
+        sigma = np.mean([r.estimate.sigma_force for r in valid], axis=0)
+        allowed = TARE_MAX_SIGMAS * np.hypot(sigma, self.stiffness_uncertainty * np.abs(force))
+        if np.any(np.abs(force) > allowed):
+            axis = int(np.argmax(np.abs(force) / np.maximum(allowed, 1e-12)))
+            return (f"the bench reads {np.round(force, 3).tolist()} N under the zero in use, {'xyz'[axis]} beyond "
+                    f"{TARE_MAX_SIGMAS:g} sigma ({allowed[axis]:.3f} N): it looks loaded")
+        return ""
+
+    def _push_history(self) -> None:
+        if self.tare.source == "measured":
+            self.tare_history = [*self.tare_history, self.tare][-MAX_TARE_HISTORY:]
+            write_json(self.dir / "tare_history.json", records.dump(TareHistory(self.tare_history)))
+
+    def rollback_tare(self) -> Tare:
+        """Go back to the zero before the one in use (the model's when there was none)."""
+        with self.hold("a tare rollback"), self._lock:
+            if self.tare.source != "measured":
+                raise Conflict("no tare has been taken: the model's zero is in use, nothing to roll back")
+            previous = self.tare_history[-1] if self.tare_history else model_tare(self.pipeline.model_offsets,
+                                                                                  self.cables)
+            self.tare_history = self.tare_history[:-1]
+            write_json(self.dir / "tare_history.json", records.dump(TareHistory(self.tare_history)))
+            write_json(self.dir / "tare.json", previous.as_dict())
+            self._use_tare(previous)
+            return previous
+
+    def describe_tare(self) -> dict:
+        return {**asdict(self.tare), "warnings": self.warnings}
+
+    # simulated loads
+    def set_sim_load(self, force: list[float] | None, lease: Lease | None = None) -> None:
+        """Hang a load on the simulator (N at P, B frame), or None for its schedule."""
+        if self.sim is None:
+            raise NotSimulated("the driver is not the simulator: hang real weights")
+        with self.hold("a simulated load", lease):
+            self.sim.set_load(None if force is None else np.asarray(force, float))
 
     # calibration
     def new_session(self) -> Calibration:
@@ -149,6 +319,7 @@ class BenchState:
         with self._lock:
             self.sessions[cal.id] = cal
             self._save_calibration(cal)
+            self._evict_sessions()
         return cal
 
     def session(self, cal_id: str) -> Calibration:
@@ -157,45 +328,55 @@ class BenchState:
         return self.sessions[cal_id]
 
     def add_point(self, cal_id: str, applied_force: list[float], measured_displacement: list[float] | None,
-                  samples: int, max_spread_n: float) -> Point:
+                  samples: int, max_spread_n: float, applied_torque: list[float] | None = None,
+                  force: bool = False, progress: Callable[[int], None] | None = None) -> Point:
+        """Average ``samples`` under a known load into a point of session ``cal_id``; refused while
+        the reading moves, and (unless ``force``) when the estimate is implausibly far from the load."""
+        from daq_service.bench.calibration import implausible, point_from_readings
+
         cal = self.session(cal_id)
         if cal.applied_at is not None:
             raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
-        readings = self._collect(samples)
-        with self._lock:
-            if cal.applied_at is not None:
-                raise Conflict(f"calibration {cal_id} was applied while this point was averaged: not added")
+        if len(cal.points) >= MAX_POINTS:
+            raise Conflict(f"calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it, "
+                           "or start a new session")
+        with self.hold(f"a calibration point of session {cal_id}") as held:
+            readings = self.collect(samples, held, progress)
             try:
                 readings = valid_only(readings)
             except TooManyInvalid as exc:
                 raise Conflict(str(exc)) from exc
-            forces = np.array([r.estimate.force for r in readings])
-            spread = forces.std(axis=0)
+            point = point_from_readings(applied_force, readings, measured_displacement, applied_torque)
+            spread = np.asarray(point.spread_force)
             if np.any(spread > max_spread_n):
                 raise Conflict(f"the reading moves: force spreads {spread.max():.4f} N (1 sigma), "
                                f"more than {max_spread_n} N; wait for the load to settle")
-            point = Point(list(map(float, applied_force)), forces.mean(axis=0).tolist(), spread.tolist(),
-                          np.mean([r.estimate.displacement for r in readings], axis=0).tolist(), len(readings),
-                          measured_displacement)
-            cal.points.append(point)
-            cal.fit = None
-            self._save_calibration(cal)
+            # The paper's model reads bench II about 60 % low before its VF: a wider tolerance for it.
+            tolerance = PLAUSIBLE_RELATIVE[self.pipeline.estimator.model]
+            if not force and (why := implausible(point, max_relative=tolerance)):
+                raise Conflict(why)
+            with self._lock:
+                cal.points.append(point)
+                cal.fit = None
+                self._save_calibration(cal)
             return point
 
-    def fit(self, cal_id: str):
+    def fit(self, cal_id: str, kind: str = "auto"):
         cal = self.session(cal_id)
         try:
-            cal.fit = fit_points(cal.points, self.dim)
+            fit = fit_points(cal.points, self.dim, kind)
         except CalibrationError as exc:
             raise Conflict(str(exc)) from exc
-        self._save_calibration(cal)
-        return cal.fit
+        with self._lock:
+            cal.fit = fit
+            self._save_calibration(cal)
+        return fit
 
     def apply(self, cal_id: str) -> Calibration:
         cal = self.session(cal_id)
         if cal.fit is None:
             raise Conflict(f"calibration {cal_id} has no fit: fit it first")
-        with self._lock:
+        with self.hold(f"applying calibration {cal_id}"), self._lock:
             cal.applied_at = datetime.now(UTC).isoformat()
             self._save_calibration(cal)
             self.applied.append(cal_id)
@@ -210,7 +391,7 @@ class BenchState:
         return [self.sessions[i] for i in self.applied]
 
     def rollback(self) -> Calibration | None:
-        with self._lock:
+        with self.hold("a calibration rollback"), self._lock:
             if not self.applied:
                 raise Conflict("no calibration is active: nothing to roll back")
             self.applied.pop()
@@ -219,8 +400,9 @@ class BenchState:
             self.pipeline.correction = active.fit if active else None
             return active
 
-    def describe_tare(self) -> dict:
-        return {**asdict(self.tare), "warnings": self.warnings}
+
+class NotSimulated(Conflict):
+    pass
 
 
-__all__ = ["BenchState", "Conflict", "NotFound", "TareRefused"]
+__all__ = ["BenchController", "Conflict", "Lease", "NotFound", "NotSimulated", "SimControl", "TareRefused"]

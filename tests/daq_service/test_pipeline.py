@@ -134,18 +134,18 @@ def test_an_average_may_outlast_the_stall_timeout_and_fails_only_on_a_stall():
 def test_a_second_average_is_refused_at_once_and_nothing_else_waits_for_the_first(tmp_path):
     import threading
 
-    from daq_service.bench.controller import BenchState, Conflict
+    from daq_service.bench.controller import BenchController, Conflict
 
     mech = load_mechanism("mm2_bench_ii")
     pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech))
-    bench = BenchState(tmp_path, pipe)
+    bench = BenchController(tmp_path, "bench", pipe)
     pipe.start()
     try:
         first = threading.Thread(target=bench.take_tare, args=(2000,))
         first.start()
-        assert wait_until_true(lambda: bench._collecting.locked(), 5)
+        assert wait_until_true(lambda: bench.holder is not None, 5)
         t0 = time.monotonic()
-        with pytest.raises(Conflict, match="being averaged"):
+        with pytest.raises(Conflict, match=r"busy: a tare \(2000 samples\) holds it"):
             bench.take_tare(100)
         session = bench.new_session()
         assert time.monotonic() - t0 < 0.5  # neither the refusal nor a new session waited the 2 s

@@ -62,12 +62,9 @@ class FaultyCorrection:
     def __init__(self, hit):
         self.hit = hit
 
-    def correct_force(self, f):
+    def correct(self, force, torque, displacement, sigma_force, sigma_torque):
         self.hit()
-        return f
-
-    def correct_displacement(self, d):
-        return d
+        return force, torque, displacement, sigma_force, sigma_torque
 
 
 class FaultyLimits(Limits):
@@ -200,14 +197,14 @@ def test_a_port_of_garbage_returns_from_read_and_faults_with_the_bad_frame_count
 def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_path):
     import json
 
-    from daq_service.bench.controller import BenchState
+    from daq_service.bench.controller import BenchController
 
-    (tmp_path / MECH.name).mkdir()
+    (tmp_path / "bench" / MECH.name).mkdir(parents=True)
     doc = {"offsets_m": [0.001] * 7, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
            "samples": 100, "spread_m": [0.0] * 7, "source": "measured"}
-    (tmp_path / MECH.name / "tare.json").write_text(json.dumps(doc))
+    (tmp_path / "bench" / MECH.name / "tare.json").write_text(json.dumps(doc))
     pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
-    bench = BenchState(tmp_path, pipe)
+    bench = BenchController(tmp_path, "bench", pipe)
     assert any("offsets_m must be 8 finite numbers" in w for w in bench.warnings)
     assert pipe.offsets.shape == (8,) and bench.tare.source == "model"
 
@@ -301,11 +298,11 @@ def test_a_gap_resets_the_warm_start():
 def test_a_tare_file_with_a_key_missing_is_refused_at_start_not_a_crash(tmp_path):
     import json
 
-    from daq_service.bench.controller import BenchState
+    from daq_service.bench.controller import BenchController
 
-    (tmp_path / MECH.name).mkdir()
+    (tmp_path / "bench" / MECH.name).mkdir(parents=True)
     doc = {"offsets_m": [0.001] * 8, "cables": list(MECH.cable_names), "samples": 100}  # no taken_at, spread_m
-    (tmp_path / MECH.name / "tare.json").write_text(json.dumps(doc))
-    bench = BenchState(tmp_path, Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
+    (tmp_path / "bench" / MECH.name / "tare.json").write_text(json.dumps(doc))
+    bench = BenchController(tmp_path, "bench", Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
     assert any("tare.json" in w and "taken_at" in w for w in bench.warnings)
     assert bench.tare.source == "model"

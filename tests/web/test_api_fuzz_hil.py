@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import os
 from collections import Counter
+from pathlib import Path
 
 import httpx
 import pytest
@@ -46,9 +47,19 @@ def server():
         assert httpx.get(f"{base}/openapi.json").json() == SPEC  # the fuzzer reads what the service serves
         auth = {"Authorization": f"Bearer {TOKEN}"}
         session = httpx.post(f"{base}/api/v1/calibration/sessions", headers=auth).json()["id"]
-        yield {"base": base, "proc": proc, "session": session, "ids": itertools.cycle([True, False])}
+        for path in ("/openapi.json", "/api/v1/health", "/api/v1/readings/latest", "/api/v1/tare", "/api/v1/experiments"):
+            httpx.get(base + path, timeout=10)  # the first answers build what every later one reuses
+        yield {"base": base, "proc": proc, "session": session, "ids": itertools.cycle([True, False]),
+               "rss_start": rss_mib(proc.pid)}
     finally:
         procs.close()
+
+
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text(encoding="ascii").splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError(f"no VmRSS for {pid}")
 
 
 def _with_real_ids(case, server) -> None:
@@ -104,6 +115,11 @@ def test_acquisition_went_on_through_the_fuzz(server):
     assert health["operating_state"] == "ENABLED" and health["counters"]["bad_frames"] == 0
     assert 4500 < health["sample_rate_hz"] < 5500
     print("fuzzed requests by (token, method, status):", dict(sorted(statuses.items())))
+    # Every store a client can fill (sessions, points, jobs, runs, streams) is bounded.
+    rss = rss_mib(server["proc"].pid)
+    print(f"service resident memory: {server['rss_start']:.0f} MiB at start, {rss:.0f} MiB after the fuzz "
+          f"({(rss / server['rss_start'] - 1) * 100:+.1f} %)")
+    assert rss < 1.10 * server["rss_start"]
     assert sum(statuses.values()) > 200 and not any(status >= 500 for _, _, status in statuses)
     # Both sides were exercised: requests with the token got through (2xx), and none without it did.
     assert any(who == "token" and method == "POST" and status == 200 for who, method, status in statuses)

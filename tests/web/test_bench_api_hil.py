@@ -125,9 +125,9 @@ def test_an_experiment_over_rest_on_the_simulator(procs, tmp_path):
     b.post("/experiments", {"protocol": "bench_i"}, status=409)  # for another mechanism
     b.post("/experiments", {"protocol": "../../etc/passwd"}, status=422)
     run = b.post("/experiments", {"protocol": "bench_ii", "notes": "CI"})
-    done = wait_until(lambda: (r := b.get(f"/experiments/{run['id']}"))["state"] in ("done", "failed") and r,
+    done = wait_until(lambda: (r := b.get(f"/experiments/{run['id']}"))["state"] not in ("ready", "running") and r,
                       timeout=120, interval=0.5)
-    assert done["state"] == "done", done["error"]
+    assert done["state"] == "completed", done["error"]
     assert len(done["rows"]) == 7 and all(r["force_error_pct"] < 1.0 for r in done["rows"])
     assert all(r["displacement_error_m"] < 1e-5 for r in done["rows"])
 
@@ -149,7 +149,7 @@ def test_tare_and_calibration_from_the_cli(procs, tmp_path):
     assert cli("tare", "--samples", "100")["source"] == "measured"
     sid = cli("calibrate", "new")["id"]
     b.load([0.0, 0.0, -5.0])
-    assert cli("calibrate", "point", "--session", sid, "--force", "0", "0", "-5", "--samples", "100")["samples"] == 100
+    assert cli("calibrate", "point", "--session", sid, "--force", "0", "0", "-5", "--samples", "100")["samples"] >= 98  # a false alarm or two left out
     assert cli("calibrate", "fit", "--session", sid)["kind"] == "gain"  # one point: the paper's VF
     assert cli("calibrate", "apply", "--session", sid)["id"] == sid
     assert cli("calibrate", "show")["active"]["fit"]["vf"] == pytest.approx(1.0, abs=0.01)
@@ -177,7 +177,7 @@ def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
         ok = httpx.post(f"{url}/steps/{step}/confirm", json={"measured_displacement": [0, 0, -0.001]},
                         headers=AUTH, timeout=10)
         assert ok.status_code == 200
-    done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "done" and r, timeout=60)
+    done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "completed" and r, timeout=60)
     assert len(done["rows"]) == 7 and done["rows"][0]["md_m"] == [0.0, 0.0, -0.001]
     assert done["folder"] and all(r["force_error_pct"] > 90 for r in done["rows"])  # nothing was hung
 
@@ -230,8 +230,8 @@ def test_a_tare_under_a_hung_load_is_refused_with_the_load_named(procs, tmp_path
 
 
 def test_two_experiments_started_at_once_make_one_run(procs, tmp_path):
-    """Four starts released together: one run. (The window the lock closes, between the check and the
-    run's thread marking itself running, is too narrow to hit on demand; this checks the rule.)"""
+    """Four starts released together: one run; the others are refused naming it (the bench is taken
+    in one step, so no two starts can both find it free). The list holds that one run."""
     import threading
 
     b = Bench(procs, tmp_path)
@@ -248,4 +248,6 @@ def test_two_experiments_started_at_once_make_one_run(procs, tmp_path):
     for t in threads:
         t.join(60)
     assert sorted(c for c, _ in codes) == [200, 409, 409, 409], codes
-    assert all("already running" in body["detail"] for c, body in codes if c == 409)
+    started = next(body["id"] for c, body in codes if c == 200)
+    assert all(f"experiment {started} (bench_ii) holds it" in body["detail"] for c, body in codes if c == 409), codes
+    assert [r["id"] for r in b.get("/experiments")] == [started]

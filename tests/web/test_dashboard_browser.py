@@ -84,7 +84,7 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
         # The calibration wizard, on the simulator, to the end.
         page.get_by_test_id("cal-new").click()
         wait_until(lambda: "session" in text(page, "cal-status"), timeout=10)
-        for f in ([0, 0, -3], [0, 0, -6], [2, 0, -5], [0, 2, -5]):
+        for f in ([0, 0, -3], [0, 0, -6], [2, 0, -5], [0, 2, -5], [-2, -2, -7]):  # dim + 2: a matrix
             for axis, v in zip("xyz", f):
                 page.get_by_test_id(f"cal-f{axis}").fill(str(v))
             n = page.get_by_test_id("cal-points").locator("tr").count()
@@ -94,11 +94,13 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
             except TimeoutError:
                 raise AssertionError(f"no point added: {text(page, 'cal-status')}") from None
         page.get_by_test_id("cal-fit").click()
-        wait_until(lambda: "matrix: residuals" in text(page, "cal-residuals"), timeout=10)
+        wait_until(lambda: "matrix: leave-one-out residuals" in text(page, "cal-residuals"), timeout=10)
         page.get_by_test_id("cal-apply").click()
         wait_until(lambda: "applied" in text(page, "cal-status"), timeout=10)
         active = httpx.get(f"{service}/api/v1/calibration", timeout=5).json()["active"]
-        assert active and len(active["points"]) == 4
+        assert active and len(active["points"]) == 5
+        # The wizard gave the bench back as it found it: the 5 N hung before it, none of its own.
+        assert httpx.get(f"{service}/api/v1/sim/load", timeout=5).json()["force"] == [0.0, 0.0, -5.0]
         assert "upper_000" in text(page, "tensions") and "samples" in text(page, "counters")
 
         shot = Path(os.environ.get("DASHBOARD_SCREENSHOT", tmp_path / "dashboard.png"))
@@ -124,7 +126,7 @@ def test_the_experiment_runner_on_the_page(procs, tmp_path):
         page.get_by_test_id("token").fill(TOKEN)
         page.get_by_test_id("exp-protocol").select_option("bench_ii")
         page.get_by_test_id("exp-start").click()
-        wait_until(lambda: "done 7/7" in text(page, "exp-status"), timeout=120, interval=0.5)
+        wait_until(lambda: "completed 7/7" in text(page, "exp-status"), timeout=120, interval=0.5)
         rows = page.get_by_test_id("exp-table").locator("tr")
         assert rows.count() == 8  # a header and seven steps
         errors_pct = [float(rows.nth(i).locator("td").nth(3).inner_text()) for i in range(1, 8)]

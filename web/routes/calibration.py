@@ -1,10 +1,9 @@
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, Field
-from starlette.concurrency import run_in_threadpool
 
 from daq_service.bench.calibration import Calibration, Fit, Point
 from daq_service.bench.controller import Conflict, NotFound
@@ -12,11 +11,13 @@ from daq_service.bench.tare import MAX_SAMPLES
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import Count, StrictBody
+from web.routes.jobs import accepted, average
 
 router = APIRouter(prefix="/calibration", tags=["calibration"])
 
 Newtons = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 Metres = Annotated[float, Field(ge=-1.0, le=1.0)]
+NewtonMetres = Annotated[float, Field(ge=-100.0, le=100.0)]
 
 
 class PointRequest(StrictBody):
@@ -25,6 +26,15 @@ class PointRequest(StrictBody):
                                                        description="the tip's measured displacement, m (for VD)")
     samples: Count = Field(500, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
     max_spread_n: float = Field(0.05, gt=0, le=1000.0, description="refuse while the force's 1 sigma exceeds this, N")
+    applied_torque: list[NewtonMetres] | None = Field(None, min_length=3, max_length=3,
+                                                      description="the known torque at P, N m, B frame (to correct torque)")
+    force: bool = Field(False, description="add the point even when its estimate is implausibly far from the load")
+
+
+class FitRequest(StrictBody):
+    kind: Literal["auto", "matrix", "gain"] = Field(
+        "auto", description="'matrix' (refused, naming the missing directions, when the points do not span the "
+                            "force space well), 'gain' (the paper's VF), or 'auto': the matrix when it may be made")
 
 
 class SessionId(BaseModel):
@@ -57,21 +67,27 @@ def get_session(session_id: str, service: ServiceDep) -> Calibration:
 
 
 @router.post("/sessions/{session_id}/points", response_model=Point, dependencies=[Authorized],
-             responses=errors(401, 404, 409, body=True),
-             summary="Record an averaged sample under a known load, with its spread")
-async def add_point(session_id: str, body: PointRequest, service: ServiceDep) -> Point:
+             responses={**accepted(), **errors(401, 404, 409, body=True)},
+             summary="Record an averaged sample under a known load, with its spread (409 while it moves or when its "
+                     "estimate is implausibly far from the load; 202 with a job when it takes more than about a second)")
+async def add_point(session_id: str, body: PointRequest, service: ServiceDep):
     def pad(v):
         return None if v is None else [*v, 0.0][:3]
 
-    return await run_in_threadpool(_call, service.bench.add_point, session_id, pad(body.applied_force),
-                                   pad(body.measured_displacement), body.samples, body.max_spread_n)
+    _call(service.bench.session, session_id)  # an unknown session is 404 now, not a job that fails
+
+    def work(progress):
+        return service.bench.add_point(session_id, pad(body.applied_force), pad(body.measured_displacement),
+                                       body.samples, body.max_spread_n, body.applied_torque, body.force, progress)
+
+    return await average(service, "calibration point", body.samples, work)
 
 
 @router.post("/sessions/{session_id}/fit", response_model=Fit, dependencies=[Authorized],
              responses=errors(401, 404, 409, 413),
-             summary="Fit the correction (a matrix by least squares, or the gain VF) and its residuals per axis")
-def fit(session_id: str, service: ServiceDep) -> Fit:
-    return _call(service.bench.fit, session_id)
+             summary="Fit the correction (a matrix by least squares, or the gain VF) and its leave-one-out residuals")
+def fit(session_id: str, service: ServiceDep, body: FitRequest | None = None) -> Fit:
+    return _call(service.bench.fit, session_id, (body or FitRequest()).kind)
 
 
 @router.post("/sessions/{session_id}/apply", response_model=Calibration, dependencies=[Authorized],

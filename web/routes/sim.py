@@ -7,7 +7,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from daq_service.service import NotSimulated
+from daq_service.bench.controller import Conflict
 from simulated_hw.physics import NoBalance
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
@@ -24,19 +24,36 @@ class LoadRequest(StrictBody):
 
 
 class LoadOut(BaseModel):
-    force: list[float] | None = Field(description="the load now hung, N at P, B frame; null: the schedule's")
+    force: list[float] | None = Field(description="the load set by hand, N at P, B frame; null: the schedule's")
+    hung: list[float] = Field(description="the load hung at P now (the hand-set one or the schedule's), N, B frame")
+    schedule: str = Field(description="the simulator's load schedule: 'none' (nothing hung unless set) or 'bench_ii'")
+
+
+def _describe(service) -> LoadOut:
+    sim = service.bench.sim
+    if sim is None:
+        raise HTTPException(409, f"the driver is {service.settings.driver.type!r}, not the simulator: "
+                                 "there is no simulated load")
+    override = sim.override()
+    return LoadOut(force=None if override is None else override.tolist(), hung=sim.hung_load().tolist(),
+                   schedule=service.settings.driver.schedule)
+
+
+@router.get("/load", response_model=LoadOut, responses=errors(409), summary="The load the simulated bench applies")
+def get_load(service: ServiceDep) -> LoadOut:
+    return _describe(service)
 
 
 @router.post("/load", response_model=LoadOut, dependencies=[Authorized],
              responses=errors(401, 409, body=True),
-             summary="Set the load the simulated bench applies")
+             summary="Set the load the simulated bench applies (409 while an experiment or an average holds the bench)")
 async def set_load(body: LoadRequest, service: ServiceDep) -> LoadOut:
     force = None if body.force is None else [*body.force, 0.0][:3]
     try:
-        await run_in_threadpool(service.set_sim_load, force)
-    except NotSimulated as exc:
-        raise HTTPException(409, str(exc)) from exc
+        await run_in_threadpool(service.bench.set_sim_load, force)
+    except Conflict as exc:
+        raise HTTPException(409, f"load not set: {exc}") from exc
     except NoBalance as exc:  # in range, but the mechanism has no rest pose under it (a cable would go slack)
         raise RequestValidationError([{"type": "value_error", "loc": ("body", "force"), "msg": str(exc),
                                        "input": body.force}]) from exc
-    return LoadOut(force=force)
+    return _describe(service)

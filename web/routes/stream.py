@@ -9,13 +9,17 @@ import asyncio
 import json
 import math
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 
 from web.deps import ServiceDep
+from web.errors import Problem
 
 router = APIRouter(tags=["stream"])
+
+MAX_STREAMS = 32  # open event streams at once: each costs a task and a JSON encoding per event
+_open = {"streams": 0}  # the app's event loop is one thread: a plain count
 
 
 def event(service, snapshot, reading_fields: dict | None) -> dict:
@@ -33,20 +37,27 @@ def event(service, snapshot, reading_fields: dict | None) -> dict:
             responses={200: {"content": {"text/event-stream": {}},
                              "description": "`data: {\"reading\": ... or null, \"freshness\": {\"valid\", "
                                             "\"reason\", \"stale\", \"age_s\", \"operating_state\"}, "
-                                            "\"health\": ...}` every 1/hz s, fresh or stale"}},
+                                            "\"health\": ...}` every 1/hz s, fresh or stale"},
+                        503: {"model": Problem, "description": f"{MAX_STREAMS} streams already open"}},
             summary="Server-Sent Events: the latest reading, how fresh it is, and health, 1-60 times a second")
 async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, ge=1.0, le=60.0)) -> StreamingResponse:
     cables = list(service.mechanism.cable_names)
+    if _open["streams"] >= MAX_STREAMS:
+        raise HTTPException(503, f"{MAX_STREAMS} event streams are open already: close one (a dashboard tab)")
+    _open["streams"] += 1
 
     async def events():
         last, fields = None, None  # the reading behind ``fields``: as_dict once per reading, not per event
-        while not await request.is_disconnected():
-            snap = service.pipeline.snapshot()
-            if snap.reading is not last:
-                last = snap.reading
-                fields = None if last is None else {**last.as_dict(), "cables": cables}
-            yield f"data: {json.dumps(event(service, snap, fields))}\n\n"
-            await asyncio.sleep(1.0 / hz)
+        try:
+            while not await request.is_disconnected():
+                snap = service.pipeline.snapshot()
+                if snap.reading is not last:
+                    last = snap.reading
+                    fields = None if last is None else {**last.as_dict(), "cables": cables}
+                yield f"data: {json.dumps(event(service, snap, fields))}\n\n"
+                await asyncio.sleep(1.0 / hz)
+        finally:
+            _open["streams"] -= 1
 
     return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 

@@ -16,10 +16,19 @@ async function call(method, path, body) {
   const headers = { "Content-Type": "application/json" };
   if (token()) headers.Authorization = `Bearer ${token()}`;
   const r = await fetch(API + path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
-  const data = await r.json().catch(() => null);
+  let data = await r.json().catch(() => null);
   if (!r.ok) {
     const detail = data && data.detail;
     throw new Error(`${r.status}: ${typeof detail === "string" ? detail : JSON.stringify(detail)}`);
+  }
+  // 202: an average longer than about a second runs as a job; follow it to its result.
+  while (r.status === 202 && data.state === "running") {
+    await new Promise((ok) => setTimeout(ok, 250));
+    data = await (await fetch(data.url)).json();
+  }
+  if (r.status === 202) {
+    if (data.state === "failed") throw new Error(`${data.status}: ${data.error}`);
+    return data.result;
   }
   return data;
 }
@@ -192,8 +201,11 @@ $("cal-new").onclick = async () => {
 $("cal-point").onclick = async () => {
   if (!calSession) return calMessage("start a session first");
   const force = calForce();
+  const simulate = $("cal-sim").checked && mech.simulated;
+  // The wizard hangs the load itself on the simulator and gives the bench back as it found it.
+  const before = simulate ? (await call("GET", "/sim/load")).force : null;
   try {
-    if ($("cal-sim").checked && mech.simulated) {
+    if (simulate) {
       await call("POST", "/sim/load", { force });
       await new Promise((ok) => setTimeout(ok, 300));
     }
@@ -202,12 +214,17 @@ $("cal-point").onclick = async () => {
     $("cal-points").insertAdjacentHTML("beforeend",
       `<tr><td>${p.applied_force.map((v) => fmt(v, 2)).join(" ")}</td><td>${p.estimated_force.map((v) => fmt(v, 3)).join(" ")}</td></tr>`);
     calMessage(`${$("cal-points").rows.length} points`);
-  } catch (e) { calMessage(e.message); }
+  } catch (e) { calMessage(`point refused: ${e.message}`); }
+  finally {
+    if (simulate) await call("POST", "/sim/load", { force: before }).catch((e) => calMessage(e.message));
+  }
 };
 $("cal-fit").onclick = async () => {
   try {
     const fit = await call("POST", `/calibration/sessions/${calSession}/fit`);
-    $("cal-residuals").textContent = `${fit.kind}: residuals rms (N) ${fit.residual_rms_n.map((v) => fmt(v, 4)).join(" ")}`;
+    const loo = fit.residual_rms_n.map((v) => fmt(v, 4)).join(" ");
+    $("cal-residuals").textContent = `${fit.kind}: leave-one-out residuals rms (N) ${loo}` +
+      (fit.notes && fit.notes.length ? ` — ${fit.notes.join("; ")}` : "");
     calMessage("fitted");
   } catch (e) { calMessage(e.message); }
 };
@@ -234,20 +251,27 @@ $("exp-confirm").onclick = async () => {
   catch (e) { $("exp-status").textContent = e.message; }
 };
 
+$("exp-cancel").onclick = async () => {
+  try { await call("POST", `/experiments/${experiment}/cancel`); }
+  catch (e) { $("exp-status").textContent = e.message; }
+};
+
 async function pollExperiment() {
   const run = await call("GET", `/experiments/${experiment}`);
   $("exp-status").textContent = `${run.protocol}: ${run.state} ${run.rows.length}/${run.steps}` +
     (run.waiting_for_step !== null ? ` — hang step ${run.waiting_for_step + 1}'s weight, then confirm` : "") +
     (run.error ? ` — ${run.error}` : "");
   $("exp-confirm").disabled = run.waiting_for_step === null;
+  $("exp-cancel").disabled = !["ready", "running"].includes(run.state);
   $("exp-table").innerHTML = "<tr><th>step</th><th>MF N</th><th>CF N</th><th>err %</th><th>CD mm</th></tr>" +
     run.rows.map((r) => `<tr><td>${r.step}</td><td>${fmt(r.mf_magnitude_n, 2)}</td><td>${fmt(r.cf_magnitude_n, 3)}</td>` +
       `<td>${fmt(r.force_error_pct, 3)}</td><td>${fmt(Math.hypot(...r.cd_m) * 1e3, 3)}</td></tr>`).join("");
   drawExperiment(run.rows);
-  if (run.state === "done") {
+  if (run.rows.length && !["ready", "running"].includes(run.state)) {
     $("exp-csv").href = `${API}/experiments/${experiment}/table.csv`;
     $("exp-csv").hidden = false;
-  } else if (run.state !== "failed") {
+  }
+  if (["ready", "running"].includes(run.state)) {
     setTimeout(pollExperiment, 500);
   }
 }

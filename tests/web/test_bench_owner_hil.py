@@ -1,0 +1,177 @@
+"""The bench has one owner: its zeros kept and rolled back, averages as jobs, the simulated load
+under the controller, and two devices of one design on one data directory kept apart."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from daq_service.bench.controller import BenchController, Conflict
+from daq_service.pipeline import Pipeline, wait_for_samples
+from drivers.sim import SimDriver
+from estimators import Estimator, load_mechanism
+
+from ..conftest import daq_command, wait_until
+from .test_bench_api_hil import AUTH, TOKEN, Bench
+
+pytestmark = pytest.mark.hil
+MECH = load_mechanism("mm2_bench_ii")
+
+
+def test_the_default_service_holds_the_bench_unloaded_and_says_so(procs, tmp_path):
+    from ..conftest import free_port
+
+    port = free_port()
+    proc = procs.start("run", "--api-port", str(port), "--no-zenoh", "--quiet", "--duration", "60",
+                       "--data-dir", str(tmp_path), "--token", TOKEN)
+    base = f"http://127.0.0.1:{port}/api/v1"
+    wait_until(lambda: _answers(base, proc), timeout=40)
+    load = httpx.get(base + "/sim/load", timeout=5).json()
+    assert load == {"force": None, "hung": [0.0, 0.0, 0.0], "schedule": "none"}
+    r = httpx.post(base + "/tare", json={"samples": 200}, headers=AUTH, timeout=30)
+    assert r.status_code == 200, r.text
+    proc.terminate()
+    err = proc.communicate(timeout=10)[1]
+    assert "simulator: nothing hung at P" in err and "sim-load" in err
+
+
+def _answers(base, proc):
+    assert proc.poll() is None, proc.stderr.read()
+    try:
+        return httpx.get(base + "/readings/latest", timeout=2).status_code == 200
+    except httpx.TransportError:
+        return False
+
+
+def test_sim_load_from_the_command_line_and_a_tare_history_rolled_back(procs, tmp_path):
+    import subprocess
+
+    bench = Bench(procs, tmp_path)
+    url = f"http://127.0.0.1:{bench.port}"
+
+    def cli(*args):
+        return subprocess.run(daq_command(*args, "--url", url, "--token", TOKEN), capture_output=True, text=True, check=False,
+                              timeout=60)
+
+    first = json.loads(cli("tare", "--samples", "200").stdout)
+    assert first["source"] == "measured"
+    out = cli("sim-load", "0", "0", "-1.5")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["hung"] == [0.0, 0.0, -1.5]
+    refused = cli("tare", "--samples", "200")
+    assert refused.returncode == 2 and "[0.0, 0.0, -1.5] N hung at P" in refused.stderr
+    assert cli("sim-load", "0", "0", "0").returncode == 0
+    second = json.loads(cli("tare", "--samples", "200").stdout)
+    assert second["taken_at"] != first["taken_at"]
+    history = json.loads(cli("tare", "history").stdout)
+    assert [t["taken_at"] for t in history] == [first["taken_at"]]
+    back = json.loads(cli("tare", "rollback").stdout)
+    assert back["taken_at"] == first["taken_at"] and back["offsets_m"] == first["offsets_m"]
+    model = json.loads(cli("tare", "rollback").stdout)
+    assert model["source"] == "model"
+    again = cli("tare", "rollback")
+    assert again.returncode == 2 and "nothing to roll back" in again.stderr
+    bad = cli("sim-load", "1")
+    assert bad.returncode == 2 and "FX FY [FZ]" in bad.stderr
+    bench.stop()
+
+
+def test_a_long_average_is_a_job_with_progress_and_a_conflict_meanwhile(procs, tmp_path):
+    bench = Bench(procs, tmp_path)
+    r = httpx.post(bench.base + "/tare", json={"samples": 4000}, headers=AUTH, timeout=5)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    assert r.headers["location"] == job["url"] == f"/api/v1/jobs/{job['id']}" and job["total"] == 4000
+    base = bench.base.removesuffix("/api/v1")
+    # While it runs the bench is held: a simulated load and another tare are refused, naming it.
+    assert wait_until(lambda: httpx.get(base + job["url"], timeout=5).json()["done"] > 0, timeout=30)
+    load = httpx.post(bench.base + "/sim/load", json={"force": [0, 0, -1]}, headers=AUTH, timeout=5)
+    assert load.status_code == 409 and "a tare (4000 samples) holds it" in load.json()["detail"]
+    other = httpx.post(bench.base + "/tare", json={"samples": 4000}, headers=AUTH, timeout=5)
+    assert other.status_code == 409 and "a tare (4000 samples)" in other.json()["detail"]
+    seen = []
+    while (j := httpx.get(base + job["url"], timeout=5).json())["state"] == "running":
+        seen.append(j["done"])
+        time.sleep(0.1)
+    assert j["state"] == "done" and j["status"] == 200 and j["result"]["samples"] == 4000
+    assert seen == sorted(seen) and len(set(seen)) > 1  # progress, in order
+    assert bench.get("/tare")["taken_at"] == j["result"]["taken_at"]
+    missing = httpx.get(base + "/api/v1/jobs/nope", timeout=5)
+    assert missing.status_code == 404
+    # What can be refused before any sample is refused at once; a refusal found while averaging is the
+    # job's outcome: failed, 409, the reason, and the zero in use kept.
+    bench.load([0, 0, -1])
+    refused = httpx.post(bench.base + "/tare", json={"samples": 4000}, headers=AUTH, timeout=5)
+    assert refused.status_code == 409 and "hung at P" in refused.json()["detail"]
+    bench.load([0, 0, 0])
+    moving = httpx.post(bench.base + "/tare", json={"samples": 4000, "max_spread_m": 1e-9}, headers=AUTH, timeout=5)
+    assert moving.status_code == 202, moving.text
+    failed = wait_until(lambda: (j := httpx.get(base + moving.json()["url"], timeout=5).json())["state"] != "running"
+                        and j, timeout=60)
+    assert failed["state"] == "failed" and failed["status"] == 409 and "the reading moves" in failed["error"]
+    assert bench.get("/tare")["taken_at"] == j["result"]["taken_at"]
+    bench.stop()
+
+
+def test_two_devices_of_one_design_keep_their_own_zero_on_one_data_directory(procs, tmp_path):
+    a = Bench(procs, tmp_path, "--device-id", "left")
+    b = Bench(procs, tmp_path, "--device-id", "right")
+    ta = a.post("/tare", {"samples": 200})
+    a.stop()
+    assert b.get("/tare")["source"] == "model"
+    b.load([0.0, 0.0, -0.5])
+    tb = b.post("/tare", {"samples": 200, "allow_loaded": True})
+    b.stop()
+    assert ta["offsets_m"] != tb["offsets_m"]
+    assert (tmp_path / "left" / MECH.name / "tare.json").exists()
+    assert (tmp_path / "right" / MECH.name / "tare.json").exists()
+    again = Bench(procs, tmp_path, "--device-id", "left")
+    assert again.get("/tare")["offsets_m"] == ta["offsets_m"]
+    again.stop()
+
+
+def test_a_tare_on_hardware_far_from_the_zero_in_use_is_refused_unless_asked(tmp_path):
+    """No simulator control: the bench is loaded behind the controller's back, as weights hung by
+    hand would be; the new zero reads far from the one in use and is refused."""
+    driver = SimDriver(MECH, 1000.0, "none")
+    pipe = Pipeline(driver, Estimator(MECH))
+    bench = BenchController(tmp_path, "hw", pipe)  # sim=None: hardware
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 200, 20)
+        first = bench.take_tare(300)
+        driver.bench.set_load(np.array([0.3, 0.0, -1.0]))
+        assert wait_for_samples(pipe, pipe.counters.samples + 200, 20)
+        with pytest.raises(Conflict, match=r"looks loaded") as refused:
+            bench.take_tare(300)
+        assert bench.tare is first and "allow_loaded" in str(refused.value)
+        moved = bench.take_tare(300, allow_loaded=True)
+        assert bench.tare is moved and bench.tare_history == [first]
+        # Back to unloaded: the zero near the first one is accepted again, once the model's is rolled back to.
+        driver.bench.set_load(np.zeros(3))
+        assert wait_for_samples(pipe, pipe.counters.samples + 200, 20)
+        assert bench.rollback_tare() == first
+        bench.take_tare(300)
+    finally:
+        pipe.stop()
+
+
+def test_a_file_that_breaks_its_schema_is_named_and_the_last_good_version_used(tmp_path):
+    folder = tmp_path / "bench" / MECH.name
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
+    bench = BenchController(tmp_path, "bench", pipe)
+    cal = bench.new_session()
+    good = json.loads((folder / "calibrations" / f"{cal.id}.json").read_text())
+    bench._save_calibration(cal)  # a second write: the first is kept as .prev
+    broken = {**good, "points": [{"applied_force": "two newtons"}]}
+    (folder / "calibrations" / f"{cal.id}.json").write_text(json.dumps(broken))
+    (folder / "calibrations" / "active.json").write_text('{"applied": "not a list"}')
+    again = BenchController(tmp_path, "bench", Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
+    named = [w for w in again.warnings if f"{cal.id}.json" in w]
+    assert named and "key 'points.0" in named[0] and "trying the last good version" in named[0]
+    assert again.session(cal.id).points == []  # the good version, whole
+    assert any("active.json" in w and "key 'applied'" in w for w in again.warnings)
