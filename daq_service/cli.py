@@ -449,10 +449,10 @@ def cmd_experiment(a: argparse.Namespace) -> int:
             return 0
         if signals:
             print(f"\ndaq-service: experiment {record.id} {record.state} after {done} ({record.error}): its "
-                  f"{'table, plot and ' if record.rows else ''}metadata.json are in {record.folder}", file=sys.stderr)
+                  f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}", file=sys.stderr)
             return 128 + signals[0]
         print(f"\ndaq-service: error: experiment {record.id} {record.state} after {done}: {record.error}; its "
-              f"{'table, plot and ' if record.rows else ''}metadata.json are in {record.folder}", file=sys.stderr)
+              f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}", file=sys.stderr)
         return 1
     finally:
         if service is not None:

@@ -180,6 +180,7 @@ class Service:
         if self.session is not None:
             self.session.close()
             self.session = None
+        self.bench.close()
         c = self.pipeline.health()["counters"]
         print(f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
               f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)", file=sys.stderr)

@@ -36,7 +36,7 @@ def _rss_mib(pid: int) -> float:
 def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: float = 0.0) -> dict:
     api, zp = _port(), _port()
     base, ep = f"http://127.0.0.1:{api}/api/v1", f"tcp/127.0.0.1:{zp}"
-    proc = subprocess.Popen([sys.executable, "-m", "daq_service.cli", "run", "--rate", str(rate_hz), "--duration",
+    proc = subprocess.Popen([sys.executable, "-m", "daq_service.cli", "run", "--schedule", "bench_ii", "--rate", str(rate_hz), "--duration",
                              str(duration_s + WARMUP_S + 30), "--api-port", str(api), "--zenoh-listen", ep, "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     stop = threading.Event()

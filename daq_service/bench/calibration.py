@@ -34,13 +34,14 @@ import numpy as np
 # along -z, the hangers a degree or two off it) are above it: there a gain is what the points
 # determine.
 MAX_CONDITION = 10.0
-# A point is implausible when its estimate is off the applied force by more than half the applied
-# force (an uncalibrated estimator with springs 10 % off the file is off by 5-10 %: plausible; no
-# load hung, or the previous one still on, is off by about 100 %: refused), and by more than 0.2 N
-# (below it a load is too small for a relative test: the noise of an average after a tare, a
-# hanger's own weight) and by more than 5 of the estimator's own 1 sigma (the error the estimator
-# declares it may have, e.g. from a declared spring-rate uncertainty).
-MAX_RELATIVE = 0.5
+# A point is implausible when its estimate is off the applied force by more than a quarter of the
+# applied force (an uncalibrated estimator with springs 10 % off the file reads 4-6 % off once
+# tared: plausible; no load hung, the previous one still on, or a 3 N weight declared as 2 N are off
+# by a third or more: refused), and by more than 0.2 N (below it a load is too small for a
+# relative test: the noise of an average after a tare, a hanger's own weight) and by more than 5
+# of the estimator's own 1 sigma (the error the estimator declares it may have, e.g. from a
+# declared spring-rate uncertainty). The controller widens the share for the paper's formulas.
+MAX_RELATIVE = 0.25
 FLOOR_N = 0.2
 SIGMAS = 5.0
 AXIS_DEGREES = 25.0  # a direction within this angle of an axis is named after it
@@ -111,7 +112,8 @@ def implausible(point: Point, max_relative: float = MAX_RELATIVE, floor_n: float
     if off <= allowed:
         return None
     return (f"the estimate {_vec(estimated)} N is {off:.3f} N from the applied force {_vec(applied)} N, more than "
-            f"the {allowed:.3f} N allowed: hang the load, or add the point with force: true")
+            f"the {allowed:.3f} N allowed: hang the load, or add the point anyway (\"force\": true, or "
+            "daq-service calibrate point --implausible-ok)")
 
 
 def _condition(E: np.ndarray, axes: list[int]) -> tuple[float, np.ndarray, np.ndarray]:

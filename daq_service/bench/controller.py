@@ -17,6 +17,8 @@ Files, one folder per device and mechanism (two benches of one design keep separ
 
 from __future__ import annotations
 
+import fcntl
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -44,9 +46,9 @@ MAX_INVALID_FRACTION = 0.02
 # its own sigma (sensor noise and the stated stiffness uncertainty) means the bench is loaded.
 TARE_MAX_SIGMAS = 5.0
 # A calibration point is refused when its estimate is further than this share of the applied load
-# from it (no weight hung, or the last one still on): the exact model is within a few per cent
-# of a bench whose springs are 10 % off; the paper's formulas, before their VF, read up to ~60 % low.
-PLAUSIBLE_RELATIVE = {"exact": 0.5, "paper": 1.0}
+# from it (calibration.implausible): the exact model is within a few per cent of a bench whose
+# springs are 10 % off; the paper's formulas, before their VF, read bench II up to ~60 % low.
+PLAUSIBLE_RELATIVE = {"exact": 0.25, "paper": 0.75}
 MAX_TARE_HISTORY = 100  # zeros kept for rollback
 MAX_POINTS = 100  # points in one session
 MAX_SESSIONS = 200  # calibration sessions kept in memory (and loaded at start): the oldest unapplied go first
@@ -123,6 +125,7 @@ class BenchController:
         self.tare_history: list[Tare] = []
         self.sessions: dict[str, Calibration] = {}
         self.applied: list[str] = []
+        self._lockfile = self._lock_folder()
         legacy = Path(data_dir) / mech.name
         if (legacy / "tare.json").exists() or (legacy / "calibrations").exists():
             self._warn(f"{legacy} holds a tare or calibrations from before per-device folders: not used; move "
@@ -131,6 +134,30 @@ class BenchController:
         from daq_service.bench.experiments import Experiments
 
         self.experiments = Experiments(self)
+
+    def _lock_folder(self):
+        """One service per device folder: a second (the same --device-id twice) would overwrite the
+        first's zero and calibrations. Held until close() or the process ends, however it ends."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fh = open(self.dir / ".lock", "a+", encoding="ascii")  # noqa: SIM115 - held open for the service's life
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            other = fh.read().strip() or "another process"
+            fh.close()
+            raise DeviceInUse(f"{self.dir} is in use by {other} with device id '{self.device_id}': give this "
+                              "service its own --device-id, or stop the other") from None
+        fh.truncate(0)
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        return fh
+
+    def close(self) -> None:
+        """Let another service use this device's folder."""
+        if not self._lockfile.closed:
+            fcntl.flock(self._lockfile, fcntl.LOCK_UN)
+            self._lockfile.close()
 
     # ownership
     @property
@@ -170,10 +197,10 @@ class BenchController:
     def _load(self) -> None:
         for leftover in self.dir.rglob(".*.tmp") if self.dir.exists() else ():
             leftover.unlink(missing_ok=True)  # a write that a kill interrupted: never renamed, never read
-        tare, warnings = records.load(self.dir / "tare.json", Tare)
+        tare, warnings = records.load(self.dir / "tare.json", Tare, self._unusable)
         self.warnings += warnings
-        if tare is not None and (problem := self._unusable(tare)):
-            self._warn(f"{self.dir / 'tare.json'}: {problem}: ignored, the model's zero is used (take a new tare)")
+        if tare is None and warnings:
+            self._warn(f"{self.dir / 'tare.json'}: the model's zero is used (take a new tare)")
         elif tare is not None and tare.source == "measured":
             self._use_tare(tare)
         history, warnings = records.load(self.dir / "tare_history.json", TareHistory)
@@ -182,7 +209,7 @@ class BenchController:
         for path in sorted((self.dir / "calibrations").glob("*.json")):
             if path.name == "active.json":
                 continue
-            cal, warnings = records.load(path, Calibration)
+            cal, warnings = records.load(path, Calibration, self._bad_calibration, Calibration.from_dict)
             self.warnings += warnings
             if cal is not None:
                 self.sessions[cal.id] = cal
@@ -198,6 +225,29 @@ class BenchController:
             return f"it is for cables {tare.cables}, this mechanism has {list(self.cables)}"
         if len(tare.offsets_m) != len(self.cables) or not np.all(np.isfinite(tare.offsets_m)):
             return f"offsets_m must be {len(self.cables)} finite numbers, one per cable"
+        return ""
+
+    @staticmethod
+    def _bad_calibration(cal: Calibration) -> str:
+        """What in a calibration file would fault every sample it corrects: a map of the wrong shape,
+        a number that is not finite."""
+        fit = cal.fit
+        if fit is None:
+            return ""
+        for name, value, shape in (("fit.matrix", fit.matrix, (3, 3)), ("fit.bias", fit.bias, (3,)),
+                                   ("fit.torque_matrix", fit.torque_matrix, (3, 3)),
+                                   ("fit.torque_bias", fit.torque_bias, (3,))):
+            try:
+                a = np.asarray(value, dtype=float)
+            except ValueError:
+                return f"key '{name}': not a {'x'.join(map(str, shape))} array of numbers"
+            if a.shape != shape:
+                return f"key '{name}': shape {'x'.join(map(str, a.shape))}, not {'x'.join(map(str, shape))}"
+            if not np.all(np.isfinite(a)):
+                return f"key '{name}': a number that is not finite"
+        for name, value in (("fit.vf", fit.vf), ("fit.vd", fit.vd)):
+            if value is not None and not np.isfinite(value):
+                return f"key '{name}': not finite"
         return ""
 
     def _warn(self, warning: str) -> None:
@@ -292,7 +342,7 @@ class BenchController:
     def rollback_tare(self) -> Tare:
         """Go back to the zero before the one in use (the model's when there was none)."""
         with self.hold("a tare rollback"), self._lock:
-            if self.tare.source != "measured":
+            if self.tare.source != "measured" and not self.tare_history:
                 raise Conflict("no tare has been taken: the model's zero is in use, nothing to roll back")
             previous = self.tare_history[-1] if self.tare_history else model_tare(self.pipeline.model_offsets,
                                                                                   self.cables)
@@ -315,10 +365,11 @@ class BenchController:
 
     # calibration
     def new_session(self) -> Calibration:
+        """A session, in memory until its first point: an empty one is never written (a client making
+        sessions in a loop fills no disk)."""
         cal = new_calibration(self.mechanism, __version__)
         with self._lock:
             self.sessions[cal.id] = cal
-            self._save_calibration(cal)
             self._evict_sessions()
         return cal
 
@@ -334,12 +385,7 @@ class BenchController:
         the reading moves, and (unless ``force``) when the estimate is implausibly far from the load."""
         from daq_service.bench.calibration import implausible, point_from_readings
 
-        cal = self.session(cal_id)
-        if cal.applied_at is not None:
-            raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
-        if len(cal.points) >= MAX_POINTS:
-            raise Conflict(f"calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it, "
-                           "or start a new session")
+        cal = self.check_point(cal_id)
         with self.hold(f"a calibration point of session {cal_id}") as held:
             readings = self.collect(samples, held, progress)
             try:
@@ -361,8 +407,21 @@ class BenchController:
                 self._save_calibration(cal)
             return point
 
+    def check_point(self, cal_id: str) -> Calibration:
+        """What refuses a point before any sample is averaged (NotFound, Conflict); the session."""
+        cal = self.session(cal_id)
+        if cal.applied_at is not None:
+            raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
+        if len(cal.points) >= MAX_POINTS:
+            raise Conflict(f"calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it, "
+                           "or start a new session")
+        return cal
+
     def fit(self, cal_id: str, kind: str = "auto"):
         cal = self.session(cal_id)
+        if cal.applied_at is not None:
+            raise Conflict(f"calibration {cal_id} has been applied: its fit is the one in use; start a new "
+                           "session to fit another")
         try:
             fit = fit_points(cal.points, self.dim, kind)
         except CalibrationError as exc:
@@ -405,4 +464,8 @@ class NotSimulated(Conflict):
     pass
 
 
-__all__ = ["BenchController", "Conflict", "Lease", "NotFound", "NotSimulated", "SimControl", "TareRefused"]
+class DeviceInUse(Conflict):
+    """Another service has this device's folder."""
+
+
+__all__ = ["BenchController", "Conflict", "DeviceInUse", "Lease", "NotFound", "NotSimulated", "SimControl", "TareRefused"]

@@ -310,6 +310,8 @@ class Metadata:
     error: str  # why it failed, was cancelled or interrupted; empty when it completed
     pid: int  # the process that ran it: a run still "running" on disk whose process is gone was killed
     rows: list[Row]
+    # The process beyond its pid, which another may reuse: the boot and its start tick ("" if unknown).
+    process: str = ""
 
 
 @dataclass
@@ -557,9 +559,23 @@ def _replace(path: Path, write: Callable[[Path], None]) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _alive(pid: int) -> bool:
-    """Whether process ``pid`` still runs (this one is never asked about its own runs: they are in memory)."""
+def process_identity(pid: int) -> str:
+    """The boot and the start time (in clock ticks since boot) of process ``pid``: with its pid, a
+    name no later process has, even after a reboot or a pid reused. "" where /proc cannot say."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text(encoding="ascii").strip()
+        stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii")
+        return f"{boot}:{stat.rsplit(')', 1)[1].split()[19]}"  # field 22, counted after the command's name
+    except (OSError, IndexError):
+        return ""
+
+
+def _alive(pid: int, process: str = "") -> bool:
+    """Whether process ``pid`` still runs and is the one that started the run (this one is never
+    asked about its own runs: they are in memory)."""
     if pid == os.getpid():
+        return False
+    if process and process_identity(pid) != process:
         return False
     try:
         os.kill(pid, 0)
@@ -598,7 +614,7 @@ class Experiments:
                             self.bench.pipeline.estimator.model, __version__, notes, operator.name,
                             self.bench.describe_tare(), None if cal is None else records.dump(cal),
                             configuration(settings) if settings is not None else {}, _now(), None, "ready", "",
-                            os.getpid(), [])
+                            os.getpid(), [], process_identity(os.getpid()))
             folder = self.folder / f"{run_id}_{protocol.name}"
             folder.mkdir(parents=True, exist_ok=False)
             run = ExperimentRun(protocol, self.bench, operator, lease, meta, folder, progress)
@@ -686,7 +702,7 @@ class Experiments:
         if meta is None:
             return None
         rec = RunRecord.of(meta, folder)
-        if rec.state in LIVE and not _alive(meta.pid):
+        if rec.state in LIVE and not _alive(meta.pid, meta.process):
             rec.state = "interrupted"
             rec.error = (f"its process (pid {meta.pid}) ended before the run did (killed, or the machine stopped); "
                          f"metadata.json holds the {rec.steps_done} steps done")

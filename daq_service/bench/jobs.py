@@ -53,7 +53,7 @@ class Jobs:
         def run() -> None:
             try:
                 job.result = work(job)
-                job.state = "done"
+                job.done, job.state = job.total, "done"
             except Exception as exc:
                 status = refusal(exc)
                 if status is None:

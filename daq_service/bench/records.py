@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
@@ -26,9 +27,13 @@ def _fault(exc: ValidationError) -> str:
     return f"key '{key}': {e['msg'].lower()}{more}"
 
 
-def load(path: Path, schema: type[T]) -> tuple[T | None, list[str]]:
+def load(path: Path, schema: type[T], check: Callable[[T], str] | None = None,
+         build: Callable[[dict], T] | None = None) -> tuple[T | None, list[str]]:
     """(the record, warnings): the current version if it is good, else the previous one with a
-    warning naming what was wrong with the current, else (None, warnings)."""
+    warning naming what was wrong with the current, else (None, warnings). Good is: it fits the
+    schema, and ``check`` (what the schema cannot say: shapes, this mechanism's cables) finds no
+    fault in it. ``build`` makes the record from the validated file's JSON when it needs more than
+    the schema's defaults (a file of an earlier version, migrated)."""
     adapter = TypeAdapter(schema)
     warnings: list[str] = []
     path = Path(path)
@@ -37,8 +42,13 @@ def load(path: Path, schema: type[T]) -> tuple[T | None, list[str]]:
         if not candidate.exists():
             continue
         try:
+            raw = candidate.read_bytes()
             # JSON in strict mode: numbers are numbers, lists are lists; the dataclass from its keys.
-            return adapter.validate_json(candidate.read_bytes(), strict=True), warnings
+            record = adapter.validate_json(raw, strict=True)
+            if build is not None:
+                record = build(json.loads(raw))
+            if not (fault := check(record) if check is not None else ""):
+                return record, warnings
         except ValidationError as exc:
             fault = ("not valid JSON: " + exc.errors()[0]["msg"]) if exc.errors()[0]["type"] == "json_invalid" \
                 else _fault(exc)

@@ -221,7 +221,13 @@ def test_the_pipeline_reads_out_the_corrected_force_torque_and_sigma():
     assert plain.torque is e.torque and plain.sigma_force is e.sigma_force and plain.sigma_torque is e.sigma_torque
 
 
-def test_a_calibration_written_before_these_fields_still_loads():
+def test_a_calibration_written_before_these_fields_still_loads(tmp_path):
+    """Through the service's own loading (schema, migration, then in use), not a helper beside it."""
+    from daq_service.bench.controller import BenchController
+    from daq_service.pipeline import Pipeline
+    from drivers.sim import SimDriver
+    from estimators import Estimator, load_mechanism
+
     old = {
         "id": "0123456789ab", "mechanism": "mm2_bench_ii", "software_version": "0.1.0",
         "created_at": "2026-01-01T00:00:00+00:00", "applied_at": "2026-01-01T00:10:00+00:00",
@@ -231,7 +237,16 @@ def test_a_calibration_written_before_these_fields_still_loads():
         "fit": {"kind": "gain", "matrix": (1.0417 * np.eye(3)).tolist(), "bias": [0.0, 0.0, 0.0], "vf": 1.0417,
                 "vd": None, "residual_rms_n": [0.0, 0.0, 0.0], "residual_max_n": [0.0, 0.0, 0.0]},
     }
-    cal = Calibration.from_dict(old)
+    folder = tmp_path / "bench" / "mm2_bench_ii" / "calibrations"
+    folder.mkdir(parents=True)
+    (folder / "0123456789ab.json").write_text(json.dumps(old))
+    (folder / "active.json").write_text(json.dumps({"applied": ["0123456789ab"]}))
+    mech = load_mechanism("mm2_bench_ii")
+    pipe = Pipeline(SimDriver(mech, 1000.0, "none"), Estimator(mech))
+    bench = BenchController(tmp_path, "bench", pipe)
+    assert bench.warnings == []
+    cal = bench.active()
+    assert pipe.correction is cal.fit
     assert cal.points[0].applied_torque is None and cal.points[0].sigma_force is None
     fit = cal.fit
     assert fit.vf == 1.0417 and fit.torque_matrix == np.eye(3).tolist()
@@ -248,7 +263,7 @@ def test_the_issue_point_is_implausible_and_a_ten_percent_error_is_not(rig):
     why = implausible(point(ISSUE_APPLIED, ISSUE_ESTIMATED))
     assert why is not None
     assert "(-0.470, +1.740, -3.860) N" in why and "(+0.000, +0.000, -2.000) N" in why
-    assert why.endswith("hang the load, or add the point with force: true")
+    assert why.endswith("hang the load, or add the point anyway (\"force\": true, or daq-service calibrate point --implausible-ok)")
     # With the estimator's own sigma there (springs 10 % off, declared): still refused.
     sigma = point_from_readings(ISSUE_APPLIED, rig.readings(ISSUE_ESTIMATED)).sigma_force
     assert implausible(point(ISSUE_APPLIED, ISSUE_ESTIMATED, sigma_force=sigma)) is not None

@@ -68,7 +68,7 @@ def test_cut_and_restored_link(two_hosts, procs):
     router = subprocess.Popen(inside(a, sys.executable, "-c", ROUTER, "router", "listen", ep, "60"), stdout=subprocess.PIPE, text=True)
     procs.procs.append(router)
     assert router.stdout.readline().strip() == "router up"
-    service = subprocess.Popen(inside(a, *daq_command("run", "--rate", "500", "--duration", "30", "--no-api", "--quiet",
+    service = subprocess.Popen(inside(a, *daq_command("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "30", "--no-api", "--quiet",
                                                       "--zenoh-mode", "client", "--zenoh-connect", ep)),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     procs.procs.append(service)

@@ -17,7 +17,7 @@ pytestmark = pytest.mark.hil
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # written so on purpose: see the sink
 def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
     rrd = tmp_path / "bench.rrd"
-    p = subprocess.run(daq_command("run", "--rate", "1000", "--duration", "4", "--no-api", "--no-zenoh", "--quiet",
+    p = subprocess.run(daq_command("run", "--schedule", "bench_ii", "--rate", "1000", "--duration", "4", "--no-api", "--no-zenoh", "--quiet",
                                    "--rerun", f"save:{rrd}"), capture_output=True, text=True, timeout=120, check=False)
     assert p.returncode == 0, p.stderr
     samples = int(re.search(r"stopped: (\d+) samples", p.stderr).group(1))

@@ -38,7 +38,7 @@ def start_from_the_example(procs, d, access_control=True):
     if not access_control:
         text = text.replace("enabled: true", "enabled: false")
     (d / "zenoh.json5").write_text(text)
-    svc = procs.start("run", "--rate", "500", "--duration", "40", "--no-api", "--quiet", "--zenoh-config",
+    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "40", "--no-api", "--quiet", "--zenoh-config",
                       str(d / "zenoh.json5"))
     client_cfg = d / "client.json5"
     client_cfg.write_text(json.dumps({"connect": {"endpoints": [f"tls/localhost:{port}"]},

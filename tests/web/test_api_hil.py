@@ -22,7 +22,7 @@ def get(url):
 def test_health_latest_and_docs(procs):
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    svc = procs.start("run", "--sim", "--rate", "500", "--duration", "30", "--api-port", str(port), "--no-zenoh",
+    svc = procs.start("run", "--schedule", "bench_ii", "--sim", "--rate", "500", "--duration", "30", "--api-port", str(port), "--no-zenoh",
                       "--schedule", "none", "--quiet")
     wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
     h1 = httpx.get(f"{base}/api/v1/health").json()

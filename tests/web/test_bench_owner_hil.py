@@ -121,12 +121,17 @@ def test_two_devices_of_one_design_keep_their_own_zero_on_one_data_directory(pro
     a = Bench(procs, tmp_path, "--device-id", "left")
     b = Bench(procs, tmp_path, "--device-id", "right")
     ta = a.post("/tare", {"samples": 200})
+    # The same device id twice on one folder would overwrite each other's zero: the second is refused.
+    twin = procs.start("run", "--no-api", "--no-zenoh", "--quiet", "--duration", "30", "--data-dir", str(tmp_path),
+                       "--device-id", "left")
+    assert twin.wait(60) == 2
+    assert f"is in use by pid {a.proc.pid} with device id 'left'" in twin.stderr.read()
     a.stop()
     assert b.get("/tare")["source"] == "model"
     b.load([0.0, 0.0, -0.5])
     tb = b.post("/tare", {"samples": 200, "allow_loaded": True})
     b.stop()
-    assert ta["offsets_m"] != tb["offsets_m"]
+    assert np.max(np.abs(np.subtract(ta["offsets_m"], tb["offsets_m"]))) > 1e-5  # 0.5 N of stretch, not noise
     assert (tmp_path / "left" / MECH.name / "tare.json").exists()
     assert (tmp_path / "right" / MECH.name / "tare.json").exists()
     again = Bench(procs, tmp_path, "--device-id", "left")
@@ -165,13 +170,44 @@ def test_a_file_that_breaks_its_schema_is_named_and_the_last_good_version_used(t
     pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
     bench = BenchController(tmp_path, "bench", pipe)
     cal = bench.new_session()
-    good = json.loads((folder / "calibrations" / f"{cal.id}.json").read_text())
+    bench._save_calibration(cal)
     bench._save_calibration(cal)  # a second write: the first is kept as .prev
+    good = json.loads((folder / "calibrations" / f"{cal.id}.json").read_text())
     broken = {**good, "points": [{"applied_force": "two newtons"}]}
     (folder / "calibrations" / f"{cal.id}.json").write_text(json.dumps(broken))
     (folder / "calibrations" / "active.json").write_text('{"applied": "not a list"}')
+    # Strict: a count written as a string is refused, not read as the number it spells.
+    tare = {"offsets_m": [0.001] * 8, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
+            "samples": "500", "spread_m": [0.0] * 8, "source": "measured"}
+    (folder / "tare.json").write_text(json.dumps(tare))
+    bench.close()
     again = BenchController(tmp_path, "bench", Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
     named = [w for w in again.warnings if f"{cal.id}.json" in w]
     assert named and "key 'points.0" in named[0] and "trying the last good version" in named[0]
     assert again.session(cal.id).points == []  # the good version, whole
     assert any("active.json" in w and "key 'applied'" in w for w in again.warnings)
+    assert any("tare.json" in w and "key 'samples'" in w for w in again.warnings)
+    assert again.tare.source == "model"
+    again.close()
+
+
+def test_a_calibration_of_the_wrong_shape_is_refused_at_start_not_a_fault_per_sample(tmp_path):
+    folder = tmp_path / "bench" / MECH.name / "calibrations"
+    folder.mkdir(parents=True)
+    fit = {"kind": "matrix", "matrix": [[1.0, 0.0], [0.0, 1.0]], "bias": [0.0, 0.0, 0.0], "vf": None, "vd": None,
+           "residual_rms_n": [0.0] * 3, "residual_max_n": [0.0] * 3, "fit_residual_rms_n": [0.0] * 3}
+    cal = {"id": "c0ffee", "mechanism": MECH.name, "software_version": "x", "created_at": "", "points": [],
+           "fit": fit, "applied_at": "2026-01-01T00:00:00+00:00"}
+    (folder / "c0ffee.json").write_text(json.dumps(cal))
+    (folder / "active.json").write_text(json.dumps({"applied": ["c0ffee"]}))
+    pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
+    bench = BenchController(tmp_path, "bench", pipe)
+    assert any("c0ffee.json" in w and "key 'fit.matrix': shape 2x2, not 3x3" in w for w in bench.warnings)
+    assert pipe.correction is None and bench.active() is None
+    pipe.start()
+    try:
+        assert wait_for_samples(pipe, 200, 20)
+        assert pipe.counters.loop_errors == 0
+    finally:
+        pipe.stop()
+        bench.close()

@@ -74,17 +74,18 @@ async def add_point(session_id: str, body: PointRequest, service: ServiceDep):
     def pad(v):
         return None if v is None else [*v, 0.0][:3]
 
-    _call(service.bench.session, session_id)  # an unknown session is 404 now, not a job that fails
 
     def work(progress):
         return service.bench.add_point(session_id, pad(body.applied_force), pad(body.measured_displacement),
                                        body.samples, body.max_spread_n, body.applied_torque, body.force, progress)
 
-    return await average(service, "calibration point", body.samples, work)
+    # An unknown session (404) or one that takes no more points (409) is refused now, not as a job.
+    return await average(service, "calibration point", body.samples, work,
+                         check=lambda: service.bench.check_point(session_id))
 
 
 @router.post("/sessions/{session_id}/fit", response_model=Fit, dependencies=[Authorized],
-             responses=errors(401, 404, 409, 413),
+             responses=errors(401, 404, 409, body=True),
              summary="Fit the correction (a matrix by least squares, or the gain VF) and its leave-one-out residuals")
 def fit(session_id: str, service: ServiceDep, body: FitRequest | None = None) -> Fit:
     return _call(service.bench.fit, session_id, (body or FitRequest()).kind)

@@ -67,7 +67,7 @@ def _call(fn, *args):
     try:
         return fn(*args)
     except NotFound as exc:
-        raise HTTPException(404, str(exc)) from exc
+        raise HTTPException(404, exc.args[0]) from exc
     except Conflict as exc:
         raise HTTPException(409, str(exc)) from exc
 

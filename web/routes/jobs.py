@@ -52,19 +52,19 @@ async def average(service, kind: str, samples: int, work: Callable[[Callable[[in
     ``refused`` before its message; ``check`` refuses what can be refused before any sample, at once."""
     bench = service.bench
     try:
+        if bench.holder is not None:  # who holds the bench comes first: nothing else matters until it lets go
+            raise Conflict(f"the bench is busy: {bench.holder} holds it; wait for it to finish")
         if check is not None:
             check()
-    except Conflict as exc:
-        raise HTTPException(409, f"{refused}{exc}") from exc
+    except (Conflict, NotFound) as exc:
+        raise HTTPException(_refusal(exc), f"{refused}{exc.args[0]}") from exc
     if bench.seconds_for(samples) <= MAX_WAIT_S:
         try:
             return await run_in_threadpool(work, None)
         except Exception as exc:
             if (status := _refusal(exc)) is None:
                 raise
-            raise HTTPException(status, f"{refused}{exc}") from exc
-    if bench.holder is not None:  # refused now rather than as a job that fails at once
-        raise HTTPException(409, f"{refused}the bench is busy: {bench.holder} holds it; wait for it to finish")
+            raise HTTPException(status, f"{refused}{exc.args[0] if isinstance(exc, NotFound) else exc}") from exc
     job = service.jobs.submit(kind, samples, lambda job: work(job.progress), _refusal)
     out = describe(job)
     return JSONResponse(out.model_dump(), status_code=202, headers={"Location": out.url})

@@ -48,5 +48,6 @@ class ReadingOut(BaseModel):
 def latest(service: ServiceDep) -> ReadingOut:
     snap = service.pipeline.snapshot()
     if snap.reading is None:
-        raise HTTPException(503, "no reading yet: the driver has delivered no sample")
+        why = f"{snap.state.value}: {snap.fault}" if snap.fault else "the driver has delivered no sample"
+        raise HTTPException(503, f"no reading yet: {why}")
     return ReadingOut(cables=list(service.mechanism.cable_names), **{**snap.reading.as_dict(), **snap.freshness()})
