@@ -29,21 +29,33 @@ def _add_run(sub) -> None:
     src.add_argument("--sim", action="store_true", help="the simulated bench in-process (the default driver)")
     src.add_argument("--serial", metavar="PORT", help="a serial device path or pyserial URL")
     src.add_argument("--replay", metavar="LOG", help="stream a python-can log (.asc, .blf, .log, .csv) as if live")
-    src.add_argument("--can-sim", action="store_true",
-                     help="the CAN driver, with the simulated bench on python-can's virtual bus in this process")
+    src.add_argument(
+        "--can-sim",
+        action="store_true",
+        help="the CAN driver, with the simulated bench on python-can's virtual bus in this process",
+    )
     p.add_argument("--mechanism", help="packaged mechanism name or a mechanism file")
     p.add_argument("--model", choices=["exact", "paper"], help="wrench model")
     p.add_argument("--rate", type=float, dest="rate_hz", help="sample rate of the simulated bench, Hz")
     p.add_argument("--duration", type=float, dest="duration_s", help="stop after this many seconds")
-    p.add_argument("--schedule", choices=["bench_ii", "none"],
-                   help="load schedule of the simulated bench: none (the default: nothing hung until sim-load) or "
-                        "bench_ii (a new load every 2 s)")
-    p.add_argument("--sim-damping", type=float, metavar="N_S_PER_M",
-                   help="simulate the bench's dynamics, with this damping per cable (N s/m)")
+    p.add_argument(
+        "--schedule",
+        choices=["bench_ii", "none"],
+        help="load schedule of the simulated bench: none (the default: nothing hung until sim-load) or "
+        "bench_ii (a new load every 2 s)",
+    )
+    p.add_argument(
+        "--sim-damping",
+        type=float,
+        metavar="N_S_PER_M",
+        help="simulate the bench's dynamics, with this damping per cable (N s/m)",
+    )
     p.add_argument("--sim-ramp", type=float, metavar="S", help="with --sim-damping: each load ramps over S seconds")
     p.add_argument("--api-host")
     p.add_argument("--api-port", type=int)
-    p.add_argument("--cors-origin", action="append", metavar="ORIGIN", help="allow this origin cross-origin (repeatable)")
+    p.add_argument(
+        "--cors-origin", action="append", metavar="ORIGIN", help="allow this origin cross-origin (repeatable)"
+    )
     p.add_argument("--no-api", action="store_true", help="no REST server")
     p.add_argument("--zenoh-listen", action="append", metavar="EP", help="zenoh listen endpoint (repeatable)")
     p.add_argument("--zenoh-connect", action="append", metavar="EP", help="zenoh endpoint to connect to (repeatable)")
@@ -57,11 +69,19 @@ def _add_run(sub) -> None:
     p.add_argument("--device-id")
     p.add_argument("--data-dir", type=Path, help="tare, calibrations, runs (default: the user data folder)")
     p.add_argument("--token", help="bearer token for mutating endpoints (or DAQ_TOKEN); random when unset")
-    p.add_argument("--sim-stiffness-scale", type=float, metavar="S",
-                   help="the simulated springs are S times as stiff as the mechanism file says")
-    p.add_argument("--stiffness-uncertainty", type=float, metavar="U",
-                   help="declared uncertainty of the springs' rates, relative 1 sigma (0.1 for +-10 %%): widens sigma "
-                        "and the consistency tests under load")
+    p.add_argument(
+        "--sim-stiffness-scale",
+        type=float,
+        metavar="S",
+        help="the simulated springs are S times as stiff as the mechanism file says",
+    )
+    p.add_argument(
+        "--stiffness-uncertainty",
+        type=float,
+        metavar="U",
+        help="declared uncertainty of the springs' rates, relative 1 sigma (0.1 for +-10 %%): widens sigma "
+        "and the consistency tests under load",
+    )
     p.add_argument("--sensor-noise", type=float, metavar="M", help="declared spring-sensor noise, 1 sigma, m")
     p.add_argument("--rerun", metavar="TARGET", help="the bench in rerun: save:FILE, spawn, connect:URL or serve")
     p.add_argument("--quiet", action="store_true", help="no live status line")
@@ -71,10 +91,16 @@ def _add_sim(sub) -> None:
     p = sub.add_parser("sim", help="the simulated bench as a device in its own process")
     p.add_argument("--mechanism", default="mm2_bench_ii")
     link = p.add_mutually_exclusive_group(required=True)
-    link.add_argument("--serial-link", action="store_true",
-                      help="open a pseudo-terminal and stream serial frames on it (its path is printed)")
-    link.add_argument("--can", choices=["virtual", "slcan", "socketcand"],
-                      help="be a CAN device: slcan on a pseudo-terminal, or a socketcand gateway on 127.0.0.1")
+    link.add_argument(
+        "--serial-link",
+        action="store_true",
+        help="open a pseudo-terminal and stream serial frames on it (its path is printed)",
+    )
+    link.add_argument(
+        "--can",
+        choices=["virtual", "slcan", "socketcand"],
+        help="be a CAN device: slcan on a pseudo-terminal, or a socketcand gateway on 127.0.0.1",
+    )
     p.add_argument("--rate", type=float, default=1000.0, help="Hz")
     p.add_argument("--schedule", choices=["bench_ii", "none"], default="bench_ii")
     p.add_argument("--noise", type=float, default=1e-6, help="sensor noise, m (1 sigma)")
@@ -84,10 +110,12 @@ def _add_sim(sub) -> None:
     p.add_argument("--bus-error-rate", type=float, default=0.0, help="CAN: error frames per cycle")
     p.add_argument("--port", type=int, default=0, help="socketcand: TCP port (0: any free one, printed)")
     p.add_argument("--duration", type=float, help="s")
-    p.epilog = ("While it runs, a CAN device takes one JSON command a line on standard input: "
-                '{"fault": "loss"|"corrupt"|"bus_errors", "rate": F}, {"fault": "stuck", "channel": I}, '
-                '{"fault": "burst", "seconds": S, "sigma_m": M}, {"fault": "disconnect", "seconds": S}, '
-                '{"fault": "shuffle"} (each cycle\'s frames in a random order), {"fault": "clear"}.')
+    p.epilog = (
+        "While it runs, a CAN device takes one JSON command a line on standard input: "
+        '{"fault": "loss"|"corrupt"|"bus_errors", "rate": F}, {"fault": "stuck", "channel": I}, '
+        '{"fault": "burst", "seconds": S, "sigma_m": M}, {"fault": "disconnect", "seconds": S}, '
+        '{"fault": "shuffle"} (each cycle\'s frames in a random order), {"fault": "clear"}.'
+    )
 
 
 def _add_estimate(sub) -> None:
@@ -96,16 +124,20 @@ def _add_estimate(sub) -> None:
     p.add_argument("--input", type=Path, required=True)
     p.add_argument("--output", type=Path, required=True)
     p.add_argument("--model", choices=["exact", "paper"], default="exact")
-    p.add_argument("--sensor-noise-m", type=float,
-                   help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests; 1e-6)")
+    p.add_argument(
+        "--sensor-noise-m",
+        type=float,
+        help="declared noise of each spring sensor, 1 sigma, m (sets sigma and the validity tests; 1e-6)",
+    )
     p.add_argument("--resolution-m", type=float, help="one count of the spring sensors, m (1e-7)")
     p.add_argument("--stiffness-uncertainty", type=float, help="declared spring-rate uncertainty, relative 1 sigma")
     p.add_argument("--config", type=Path, help="the service's TOML: its [validity] and driver noise model apply")
 
 
 def _add_client(p) -> None:
-    p.add_argument("--url", default=os.environ.get("DAQ_URL", "http://127.0.0.1:8000"),
-                   help="the running service (or DAQ_URL)")
+    p.add_argument(
+        "--url", default=os.environ.get("DAQ_URL", "http://127.0.0.1:8000"), help="the running service (or DAQ_URL)"
+    )
     p.add_argument("--token", help="bearer token (or DAQ_TOKEN)")
 
 
@@ -117,7 +149,9 @@ def parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_sim(sub)
     _add_estimate(sub)
-    ex = sub.add_parser("experiment", help="run a bench protocol (bench_i, bench_ii or a file): MF beside CF, MD beside CD")
+    ex = sub.add_parser(
+        "experiment", help="run a bench protocol (bench_i, bench_ii or a file): MF beside CF, MD beside CD"
+    )
     ex.add_argument("--protocol", required=True)
     ex.add_argument("--sim", action="store_true", help="on the simulator, which hangs each load itself")
     ex.add_argument("--serial", metavar="PORT", help="on a serial device: the operator hangs the weights")
@@ -129,12 +163,19 @@ def parser() -> argparse.ArgumentParser:
     ex.add_argument("--stiffness-uncertainty", type=float, metavar="U")
     ex.add_argument("--sim-damping", type=float, metavar="N_S_PER_M")
     ta = sub.add_parser("tare", help="tare a running service (POST /api/v1/tare), or show or roll back its zeros")
-    ta.add_argument("action", nargs="?", choices=["take", "show", "history", "rollback"], default="take",
-                    help="take (the default) a new zero; show the one in use; history of those before; "
-                         "rollback to the one before")
+    ta.add_argument(
+        "action",
+        nargs="?",
+        choices=["take", "show", "history", "rollback"],
+        default="take",
+        help="take (the default) a new zero; show the one in use; history of those before; rollback to the one before",
+    )
     ta.add_argument("--samples", type=int, default=500)
-    ta.add_argument("--allow-loaded", action="store_true",
-                    help="tare even though the bench looks loaded (a simulated load hung, or far from the zero in use)")
+    ta.add_argument(
+        "--allow-loaded",
+        action="store_true",
+        help="tare even though the bench looks loaded (a simulated load hung, or far from the zero in use)",
+    )
     _add_client(ta)
     ru = sub.add_parser("runs", help="experiments on a running service: start one and follow it, list, show, cancel")
     ru.add_argument("action", choices=["start", "list", "show", "cancel"])
@@ -143,8 +184,13 @@ def parser() -> argparse.ArgumentParser:
     ru.add_argument("--no-wait", action="store_true", help="start: return at once instead of following the run")
     _add_client(ru)
     sl = sub.add_parser("sim-load", help="hang a load on a running service's simulated bench (POST /api/v1/sim/load)")
-    sl.add_argument("force", type=float, nargs="*", metavar="F",
-                    help="FX FY [FZ], N at P, B frame (0 0 0 takes the load off); none: show what is hung")
+    sl.add_argument(
+        "force",
+        type=float,
+        nargs="*",
+        metavar="F",
+        help="FX FY [FZ], N at P, B frame (0 0 0 takes the load off); none: show what is hung",
+    )
     sl.add_argument("--schedule", action="store_true", help="give the bench back to its schedule")
     _add_client(sl)
     ca = sub.add_parser("calibrate", help="calibration on a running service, step by step")
@@ -152,12 +198,21 @@ def parser() -> argparse.ArgumentParser:
     ca.add_argument("--session", help="session id (point, fit, apply)")
     ca.add_argument("--force", type=float, nargs="+", metavar="F", help="point: the applied force at P, N")
     ca.add_argument("--displacement", type=float, nargs="+", metavar="D", help="point: measured tip displacement, m")
-    ca.add_argument("--torque", type=float, nargs=3, metavar="T", help="point: the applied torque at P, N m (to correct torque)")
-    ca.add_argument("--implausible-ok", action="store_true",
-                    help="point: add it even when its estimate is far from the applied force")
-    ca.add_argument("--kind", choices=["auto", "matrix", "gain"], default="auto",
-                    help="fit: a matrix (refused, naming the missing directions, when the points do not span the "
-                         "force space), the gain VF, or auto: the matrix when it may be made")
+    ca.add_argument(
+        "--torque", type=float, nargs=3, metavar="T", help="point: the applied torque at P, N m (to correct torque)"
+    )
+    ca.add_argument(
+        "--implausible-ok",
+        action="store_true",
+        help="point: add it even when its estimate is far from the applied force",
+    )
+    ca.add_argument(
+        "--kind",
+        choices=["auto", "matrix", "gain"],
+        default="auto",
+        help="fit: a matrix (refused, naming the missing directions, when the points do not span the "
+        "force space), the gain VF, or auto: the matrix when it may be made",
+    )
     ca.add_argument("--print-id", action="store_true", help="new: print only the new session's id (for a script)")
     ca.add_argument("--samples", type=int, default=500)
     _add_client(ca)
@@ -186,8 +241,12 @@ def parser() -> argparse.ArgumentParser:
     so.add_argument("--sse-clients", type=int, default=0, help="dashboard streams attached")
     so.add_argument("--rest-rps", type=float, default=0.0, help="REST requests a second")
     so.add_argument("--json", action="store_true")
-    cp = sub.add_parser("campaign", help="the fault campaign on the simulator: readings published valid against the truth")
-    cp.add_argument("--samples", type=int, default=6000, help="device samples per fault (the fault in the middle third)")
+    cp = sub.add_parser(
+        "campaign", help="the fault campaign on the simulator: readings published valid against the truth"
+    )
+    cp.add_argument(
+        "--samples", type=int, default=6000, help="device samples per fault (the fault in the middle third)"
+    )
     cp.add_argument("--mechanism", default="mm2_bench_ii")
     cp.add_argument("--only", action="append", metavar="TEXT", help="only faults whose name contains TEXT")
     cp.add_argument("--out", type=Path, help="write each fault's elongations and truth as CSV, and campaign.json")
@@ -198,8 +257,11 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _run_overrides(a: argparse.Namespace) -> dict:
-    o: dict = {k: v for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id", "data_dir", "token", "rerun")
-               if (v := getattr(a, k)) is not None}
+    o: dict = {
+        k: v
+        for k in ("mechanism", "model", "rate_hz", "duration_s", "device_id", "data_dir", "token", "rerun")
+        if (v := getattr(a, k)) is not None
+    }
     driver: dict = {}
     if a.sim:
         driver["type"] = "sim"
@@ -221,11 +283,23 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sensor_noise is not None:
         driver["sensor_noise_m"] = a.sensor_noise
-    api = {k: v for k, v in (("host", a.api_host), ("port", a.api_port), ("cors_origins", a.cors_origin)) if v is not None}
+    api = {
+        k: v for k, v in (("host", a.api_host), ("port", a.api_port), ("cors_origins", a.cors_origin)) if v is not None
+    }
     if a.no_api:
         api["enabled"] = False
-    zen = {k: v for k, v in (("listen", a.zenoh_listen), ("connect", a.zenoh_connect), ("config_file", a.zenoh_config),
-                             ("mode", a.zenoh_mode), ("encoding", a.zenoh_encoding), ("lowpass_hz", a.lowpass)) if v}
+    zen = {
+        k: v
+        for k, v in (
+            ("listen", a.zenoh_listen),
+            ("connect", a.zenoh_connect),
+            ("config_file", a.zenoh_config),
+            ("mode", a.zenoh_mode),
+            ("encoding", a.zenoh_encoding),
+            ("lowpass_hz", a.lowpass),
+        )
+        if v
+    }
     lim = {k: v for k, v in (("force_n", a.force_limit), ("torque_nm", a.torque_limit)) if v}
     if lim:
         o["limits"] = lim
@@ -246,14 +320,20 @@ def cmd_run(a: argparse.Namespace) -> int:
     settings = load_settings(a.config, **_run_overrides(a))
     service = Service(settings)
     service.start()
-    print(f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
-          f"device '{settings.device_id}'", file=sys.stderr)
+    print(
+        f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
+        f"device '{settings.device_id}'",
+        file=sys.stderr,
+    )
     if settings.driver.type == "sim":
         print(simulator_says(settings.driver.schedule), file=sys.stderr)
     if settings.zenoh.enabled:
         z = settings.zenoh
-        where = ", ".join(z.listen) if z.listen else ("as its configuration file says" if service.zenoh_config_file
-                                                       else "tcp/127.0.0.1:7447")
+        where = (
+            ", ".join(z.listen)
+            if z.listen
+            else ("as its configuration file says" if service.zenoh_config_file else "tcp/127.0.0.1:7447")
+        )
         print(f"zenoh: {z.mode}, listening on {where}", file=sys.stderr)
     if not settings.api.enabled:
         stop = threading.Event()
@@ -273,8 +353,14 @@ def cmd_run(a: argparse.Namespace) -> int:
     if (warning := exposure_warning(settings.api.host)) is not None:
         print(warning, file=sys.stderr)
     # A dashboard's event stream never ends by itself: without a bound, a graceful shutdown waits on it forever.
-    config = uvicorn.Config(create_app(settings, service), host=settings.api.host, port=settings.api.port,
-                            log_level="warning", lifespan="on", timeout_graceful_shutdown=2)
+    config = uvicorn.Config(
+        create_app(settings, service),
+        host=settings.api.host,
+        port=settings.api.port,
+        log_level="warning",
+        lifespan="on",
+        timeout_graceful_shutdown=2,
+    )
     server = uvicorn.Server(config)
     if settings.duration_s:
         timer = threading.Timer(settings.duration_s, lambda: setattr(server, "should_exit", True))
@@ -295,8 +381,10 @@ def cmd_run(a: argparse.Namespace) -> int:
 def simulator_says(schedule: str) -> str:
     """What the simulated bench is doing, in a line, at start."""
     if schedule == "bench_ii":
-        return ("simulator: schedule bench_ii hangs a new load every 2 s (a tare is refused while one is hung; "
-                "daq-service sim-load 0 0 0 takes it off and holds the bench unloaded)")
+        return (
+            "simulator: schedule bench_ii hangs a new load every 2 s (a tare is refused while one is hung; "
+            "daq-service sim-load 0 0 0 takes it off and holds the bench unloaded)"
+        )
     return "simulator: nothing hung at P; hang a load with daq-service sim-load FX FY FZ (N), 0 0 0 takes it off"
 
 
@@ -329,8 +417,10 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
     from simulated_hw.can_device import CanFaults, CanFrameSource, SlcanDevice, SocketcandDevice
 
     if a.can == "virtual":
-        raise CliError("python-can's virtual bus does not cross processes: run the simulator on it in the "
-                       "service's own process with `daq-service run --can-sim`")
+        raise CliError(
+            "python-can's virtual bus does not cross processes: run the simulator on it in the "
+            "service's own process with `daq-service run --can-sim`"
+        )
     faults = CanFaults(loss_rate=a.drop_rate, corrupt_rate=a.corrupt_rate, bus_error_rate=a.bus_error_rate)
     source = CanFrameSource(bench, default_channels(mech.cable_names), faults)
     if a.can == "slcan":
@@ -362,8 +452,11 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
         pass
     finally:
         device.close()
-        print(f"sent {faults.sent} frames, dropped {faults.dropped}, corrupted {faults.corrupted}, "
-              f"bus errors {faults.bus_errors}", file=sys.stderr)
+        print(
+            f"sent {faults.sent} frames, dropped {faults.dropped}, corrupted {faults.corrupted}, "
+            f"bus errors {faults.bus_errors}",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -372,11 +465,26 @@ def cmd_estimate(a: argparse.Namespace) -> int:
     from daq_service.settings import load_settings
 
     # The flags go through the service's own Settings: the same bounds, the same one-line errors.
-    flags = {k: v for k, v in (("sensor_noise_m", a.sensor_noise_m), ("stiffness_uncertainty", a.stiffness_uncertainty),
-                                ("scale_m_per_count", a.resolution_m)) if v is not None}
+    flags = {
+        k: v
+        for k, v in (
+            ("sensor_noise_m", a.sensor_noise_m),
+            ("stiffness_uncertainty", a.stiffness_uncertainty),
+            ("scale_m_per_count", a.resolution_m),
+        )
+        if v is not None
+    }
     s = load_settings(a.config, driver=flags) if flags else load_settings(a.config)
-    rows, seconds = estimate_file(a.mechanism, a.input, a.output, a.model, s.driver.sensor_noise_m,
-                                  s.driver.scale_m_per_count, s.driver.stiffness_uncertainty, s.validity.config())
+    rows, seconds = estimate_file(
+        a.mechanism,
+        a.input,
+        a.output,
+        a.model,
+        s.driver.sensor_noise_m,
+        s.driver.scale_m_per_count,
+        s.driver.stiffness_uncertainty,
+        s.validity.config(),
+    )
     print(f"{rows} rows in {seconds:.2f} s ({rows / max(seconds, 1e-9):,.0f} rows/s) -> {a.output}", file=sys.stderr)
     return 0
 
@@ -424,8 +532,11 @@ def cmd_experiment(a: argparse.Namespace) -> int:
             service.start()
             operator = SimOperator() if simulated else TerminalOperator()
             run = service.bench.experiments.begin(protocol, operator, a.notes, progress, settings)
-            print(f"{protocol.name}: {protocol.description} ({len(protocol.steps)} steps, "
-                  f"{'simulated' if simulated else 'operator'}), run {run.id}", file=sys.stderr)
+            print(
+                f"{protocol.name}: {protocol.description} ({len(protocol.steps)} steps, "
+                f"{'simulated' if simulated else 'operator'}), run {run.id}",
+                file=sys.stderr,
+            )
             progress(0, len(protocol.steps))
             record = run.execute()
         except KeyboardInterrupt:
@@ -441,18 +552,26 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         for r in record.rows:
             md = "-" if r.md_m is None else f"{np.linalg.norm(r.md_m) * 1e3:.3f}"
             de = "-" if r.displacement_error_m is None else f"{r.displacement_error_m * 1e3:.4f}"
-            print(f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
-                  f"{np.linalg.norm(r.cd_m) * 1e3:8.3f} {de:>8}")
+            print(
+                f"{r.step:>4} {r.mf_magnitude_n:8.3f} {r.cf_magnitude_n:8.3f} {r.force_error_pct:7.3f} {md:>8} "
+                f"{np.linalg.norm(r.cd_m) * 1e3:8.3f} {de:>8}"
+            )
         done = f"{record.steps_done} of {record.steps_total} steps"
         if record.state == "completed":
             print(f"run folder: {record.folder}")
             return 0
         if signals:
-            print(f"\ndaq-service: experiment {record.id} {record.state} after {done} ({record.error}): its "
-                  f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}", file=sys.stderr)
+            print(
+                f"\ndaq-service: experiment {record.id} {record.state} after {done} ({record.error}): its "
+                f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}",
+                file=sys.stderr,
+            )
             return 128 + signals[0]
-        print(f"\ndaq-service: error: experiment {record.id} {record.state} after {done}: {record.error}; its "
-              f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}", file=sys.stderr)
+        print(
+            f"\ndaq-service: error: experiment {record.id} {record.state} after {done}: {record.error}; its "
+            f"{'table, plot and metadata.json are' if record.rows else 'metadata.json is'} in {record.folder}",
+            file=sys.stderr,
+        )
         return 1
     finally:
         if service is not None:
@@ -484,12 +603,16 @@ def cmd_runs(a: argparse.Namespace) -> int:
     from daq_service.client import call
 
     if a.action in ("start", "show", "cancel") and not a.what:
-        raise CliError(f"runs {a.action} needs " + ("a protocol (bench_i, bench_ii)" if a.action == "start"
-                                                    else "a run id (from 'runs list')"))
+        raise CliError(
+            f"runs {a.action} needs "
+            + ("a protocol (bench_i, bench_ii)" if a.action == "start" else "a run id (from 'runs list')")
+        )
     if a.action == "list":
         for r in call(a.url, "GET", "/api/v1/experiments", a.token):
-            print(f"{r['id']}  {r['protocol']:10s} {r['state']:11s} {r.get('steps_done', len(r.get('rows', [])))}/"
-                  f"{r.get('steps', '?')} steps  {r.get('error') or ''}")
+            print(
+                f"{r['id']}  {r['protocol']:10s} {r['state']:11s} {r.get('steps_done', len(r.get('rows', [])))}/"
+                f"{r.get('steps', '?')} steps  {r.get('error') or ''}"
+            )
         return 0
     if a.action == "show":
         print(json.dumps(call(a.url, "GET", f"/api/v1/experiments/{a.what}", a.token), indent=1))
@@ -507,17 +630,23 @@ def cmd_runs(a: argparse.Namespace) -> int:
             time.sleep(0.5)
             run = call(a.url, "GET", f"/api/v1/experiments/{run['id']}", a.token)
             waiting = run.get("waiting_for_step")
-            print(f"\r{run['state']} {len(run['rows'])}/{run['steps']}"
-                  + (f": hang step {waiting + 1}'s weight, then confirm it" if waiting is not None else ""),
-                  end="", file=sys.stderr, flush=True)
+            print(
+                f"\r{run['state']} {len(run['rows'])}/{run['steps']}"
+                + (f": hang step {waiting + 1}'s weight, then confirm it" if waiting is not None else ""),
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
     except KeyboardInterrupt:
         call(a.url, "POST", f"/api/v1/experiments/{run['id']}/cancel", a.token)
         print(f"\nrun {run['id']} cancelled", file=sys.stderr)
         return 130
     print(file=sys.stderr)
     for r in run["rows"]:
-        print(f"step {r['step']}: MF {r['mf_magnitude_n']:.3f} N, CF {r['cf_magnitude_n']:.3f} N, "
-              f"error {r['force_error_pct']:.3f} %")
+        print(
+            f"step {r['step']}: MF {r['mf_magnitude_n']:.3f} N, CF {r['cf_magnitude_n']:.3f} N, "
+            f"error {r['force_error_pct']:.3f} %"
+        )
     print(f"{run['state']}{': ' + run['error'] if run.get('error') else ''}; folder: {run.get('folder')}")
     return 0 if run["state"] == "completed" else 1
 
@@ -557,8 +686,13 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
     elif a.action == "point":
         if not a.force:
             raise CliError("calibrate point needs --force FX FY [FZ] (N)")
-        body = {"applied_force": a.force, "measured_displacement": a.displacement, "samples": a.samples,
-                "applied_torque": a.torque, "force": a.implausible_ok}
+        body = {
+            "applied_force": a.force,
+            "measured_displacement": a.displacement,
+            "samples": a.samples,
+            "applied_torque": a.torque,
+            "force": a.implausible_ok,
+        }
         out = call(a.url, "POST", need_session() + "/points", a.token, body)
     elif a.action == "fit":
         out = call(a.url, "POST", need_session() + "/fit", a.token, {"kind": a.kind})
@@ -625,8 +759,13 @@ def cmd_campaign(a: argparse.Namespace) -> int:
     if a.out is not None:
         a.out.mkdir(parents=True, exist_ok=True)
     logging.getLogger("daq_service.pipeline").setLevel(logging.CRITICAL)  # the faults are the point here
-    outcomes = run_campaign(a.mechanism, a.samples, a.out, a.only,
-                            progress=None if a.json else lambda name: print(f"fault: {name}", file=sys.stderr))
+    outcomes = run_campaign(
+        a.mechanism,
+        a.samples,
+        a.out,
+        a.only,
+        progress=None if a.json else lambda name: print(f"fault: {name}", file=sys.stderr),
+    )
     print(json.dumps([o.as_dict() for o in outcomes], indent=1) if a.json else table(outcomes))
     return 0
 
@@ -654,11 +793,24 @@ def cmd_bench(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"campaign": cmd_campaign, "run": cmd_run, "sim": cmd_sim, "estimate": cmd_estimate, "replay": cmd_replay,
-            "experiment": cmd_experiment, "tare": cmd_tare, "sim-load": cmd_sim_load, "runs": cmd_runs, "calibrate": cmd_calibrate,
-            "mechanisms": cmd_mechanisms, "analyze": cmd_analyze,
-            "reproduce": cmd_reproduce, "console": cmd_console, "soak": cmd_soak,
-            "bench": cmd_bench}
+COMMANDS = {
+    "campaign": cmd_campaign,
+    "run": cmd_run,
+    "sim": cmd_sim,
+    "estimate": cmd_estimate,
+    "replay": cmd_replay,
+    "experiment": cmd_experiment,
+    "tare": cmd_tare,
+    "sim-load": cmd_sim_load,
+    "runs": cmd_runs,
+    "calibrate": cmd_calibrate,
+    "mechanisms": cmd_mechanisms,
+    "analyze": cmd_analyze,
+    "reproduce": cmd_reproduce,
+    "console": cmd_console,
+    "soak": cmd_soak,
+    "bench": cmd_bench,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -669,11 +821,22 @@ def main(argv: list[str] | None = None) -> int:
     from estimators.mechanism import MechanismError
 
     a = parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     try:
         return COMMANDS[a.command](a)
-    except (CliError, MechanismError, DriverError, SettingsError, ApiError, Conflict, TareRefused, ValueError,
-            OSError) as exc:
+    except (
+        CliError,
+        MechanismError,
+        DriverError,
+        SettingsError,
+        ApiError,
+        Conflict,
+        TareRefused,
+        ValueError,
+        OSError,
+    ) as exc:
         if isinstance(exc, ValidationError):
             exc = _settings_message(exc)
         print(f"daq-service: error: {exc}", file=sys.stderr)
@@ -683,8 +846,15 @@ def main(argv: list[str] | None = None) -> int:
 def _settings_message(exc: ValidationError) -> str:
     """One line. A setting that takes one value or a list fails in both shapes at once: say only
     what is wrong with the value in the shape it was given (not that it is not the other shape)."""
-    errors = [(".".join(str(p) for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p.startswith("constrained")))),
-               e["msg"]) for e in exc.errors()]
+    errors = [
+        (
+            ".".join(
+                str(p) for p in e["loc"] if not (isinstance(p, str) and ("[" in p or p.startswith("constrained")))
+            ),
+            e["msg"],
+        )
+        for e in exc.errors()
+    ]
     shape = ("Input should be a valid list", "Input should be a valid number")
     kept = [(loc, msg) for loc, msg in errors if not msg.startswith(shape)] or errors
     return "; ".join(dict.fromkeys(f"setting '{loc}': {msg}" for loc, msg in kept))

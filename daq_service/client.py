@@ -13,8 +13,9 @@ class ApiError(RuntimeError):
     pass
 
 
-def call(url: str, method: str, path: str, token: str | None = None, body: dict | None = None,
-         timeout: float = 120.0) -> dict | list:
+def call(
+    url: str, method: str, path: str, token: str | None = None, body: dict | None = None, timeout: float = 120.0
+) -> dict | list:
     """The answer to one request; a 202 (a job: an average too long for one request) is followed
     to its result, polling its URL."""
     status, out = _request(url, method, path, token, body, timeout)
@@ -23,8 +24,10 @@ def call(url: str, method: str, path: str, token: str | None = None, body: dict 
     deadline = time.monotonic() + timeout
     while out["state"] == "running":
         if time.monotonic() > deadline:
-            raise ApiError(f"{method} {path}: job {out['id']} not done after {timeout:.0f} s "
-                           f"({out['done']} of {out['total']} samples)")
+            raise ApiError(
+                f"{method} {path}: job {out['id']} not done after {timeout:.0f} s "
+                f"({out['done']} of {out['total']} samples)"
+            )
         time.sleep(0.2)
         _, out = _request(url, "GET", out["url"], token, None, timeout)
     if out["state"] == "failed":
@@ -32,8 +35,9 @@ def call(url: str, method: str, path: str, token: str | None = None, body: dict 
     return out["result"]
 
 
-def _request(url: str, method: str, path: str, token: str | None, body: dict | None,
-             timeout: float) -> tuple[int, dict | list]:
+def _request(
+    url: str, method: str, path: str, token: str | None, body: dict | None, timeout: float
+) -> tuple[int, dict | list]:
     token = token or os.environ.get("DAQ_TOKEN")
     headers = {"Content-Type": "application/json"}
     if token:

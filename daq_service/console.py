@@ -90,15 +90,17 @@ class Console:
             for name, d in sorted(self.devices.items()):
                 recent = [t for t in d.arrivals if now - t <= 1.0]
                 rate = len(recent) / 1.0
-                lat = np.array(d.latencies)[-len(recent):] * 1e3 if recent else np.array([np.nan])
+                lat = np.array(d.latencies)[-len(recent) :] * 1e3 if recent else np.array([np.nan])
                 f = d.force
                 quality = self.quality(d, now)
                 state = f"{d.state:8s}" if d.state == "ENABLED" else red(f"{d.state:8s}")
-                out.append(f"{name:12s} {'alive' if d.alive else 'GONE ':5s} {state} "
-                           f"F=[{f[0]:+7.3f} {f[1]:+7.3f} {f[2]:+7.3f}] |F|={np.linalg.norm(f):6.3f} N "
-                           f"{red(quality) if quality.startswith('STALE') else quality} {rate:7.1f} Hz latency p50 "
-                           f"{np.nanmedian(lat):6.2f} p99 {np.nanpercentile(lat, 99):6.2f} ms gaps {d.gaps}"
-                           + (f" fault: {d.fault}" if d.fault and d.state != "ENABLED" else ""))
+                out.append(
+                    f"{name:12s} {'alive' if d.alive else 'GONE ':5s} {state} "
+                    f"F=[{f[0]:+7.3f} {f[1]:+7.3f} {f[2]:+7.3f}] |F|={np.linalg.norm(f):6.3f} N "
+                    f"{red(quality) if quality.startswith('STALE') else quality} {rate:7.1f} Hz latency p50 "
+                    f"{np.nanmedian(lat):6.2f} p99 {np.nanpercentile(lat, 99):6.2f} ms gaps {d.gaps}"
+                    + (f" fault: {d.fault}" if d.fault and d.state != "ENABLED" else "")
+                )
         return out or ["no device yet"]
 
     def close(self) -> None:

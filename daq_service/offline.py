@@ -26,7 +26,9 @@ def read_elongations(path: Path, cable_names: tuple[str, ...]) -> tuple[pa.Table
         raise InputError(f"{path}: cannot be read as CSV: {exc}") from exc
     missing = [c for c in cable_names if c not in table.column_names]
     if missing:
-        raise InputError(f"{path}: missing cable column(s) {', '.join(missing)}; the mechanism's cables are {', '.join(cable_names)}")
+        raise InputError(
+            f"{path}: missing cable column(s) {', '.join(missing)}; the mechanism's cables are {', '.join(cable_names)}"
+        )
     cols = []
     for name in cable_names:
         col = table.column(name)
@@ -67,15 +69,25 @@ def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact
     offsets = est.T0 / est.mech.k_spring
     b = est.estimate_batch(np.array([s.values for s in samples]) - offsets)
     usable = np.array([not Status(s.status).unusable for s in samples])
-    first = {"seq": np.array([s.seq for s in samples]), "t_device": np.array([s.t_device for s in samples]),
-             "status": np.array([int(s.status) for s in samples])}
+    first = {
+        "seq": np.array([s.seq for s in samples]),
+        "t_device": np.array([s.t_device for s in samples]),
+        "status": np.array([int(s.status) for s in samples]),
+    }
     write_estimates(b, dst, first, valid=b.valid & usable)
     return len(samples), decoder.counters.as_dict()
 
 
-def estimate_file(mechanism: str | Path, src: Path, dst: Path, model: str = "exact", sensor_noise_m: float = 1e-6,
-                  resolution_m: float = 1e-7, stiffness_uncertainty: float = 0.0,
-                  validity: ValidityConfig = DEFAULT_VALIDITY) -> tuple[int, float]:
+def estimate_file(
+    mechanism: str | Path,
+    src: Path,
+    dst: Path,
+    model: str = "exact",
+    sensor_noise_m: float = 1e-6,
+    resolution_m: float = 1e-7,
+    stiffness_uncertainty: float = 0.0,
+    validity: ValidityConfig = DEFAULT_VALIDITY,
+) -> tuple[int, float]:
     """Estimate every row, with the live service's validity tests in row order; returns (rows,
     seconds spent estimating, I/O excluded)."""
     est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m, validity, stiffness_uncertainty)

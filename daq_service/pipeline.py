@@ -29,7 +29,7 @@ STALL_S = 0.5  # no sample for this long: FAULT
 RECONNECT_BACKOFF_S = (0.1, 0.2, 0.5, 1.0, 2.0)
 
 
-class OperatingState(str, enum.Enum):
+class OperatingState(enum.StrEnum):
     """CRTK operating states."""
 
     DISABLED = "DISABLED"
@@ -72,8 +72,13 @@ class Snapshot:
 
     def freshness(self) -> dict:
         """What every "latest" answer carries beside the reading's own fields."""
-        return {"valid": self.valid, "reason": self.reason, "stale": self.stale, "age_s": self.age_s,
-                "operating_state": self.state.value}
+        return {
+            "valid": self.valid,
+            "reason": self.reason,
+            "stale": self.stale,
+            "age_s": self.age_s,
+            "operating_state": self.state.value,
+        }
 
 
 @dataclass
@@ -169,13 +174,15 @@ class Pipeline:
         sigma_force, sigma_torque = estimate.sigma_force, estimate.sigma_torque
         if (fit := self.correction) is not None:
             force, torque, displacement, sigma_force, sigma_torque = fit.correct(
-                force, torque, displacement, sigma_force, sigma_torque)
+                force, torque, displacement, sigma_force, sigma_torque
+            )
         self._stage = "limits"
         # Limits judge valid readings only: a garbage wrench crossing a threshold is no event.
         exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None and valid else ()
         self._stage = "sinks"
-        reading = Reading(sample, estimate, valid, reason, force, displacement, exceeded, torque, sigma_force,
-                          sigma_torque)
+        reading = Reading(
+            sample, estimate, valid, reason, force, displacement, exceeded, torque, sigma_force, sigma_torque
+        )
         self.counters.samples += 1
         for collector in self._collectors:
             readings, wanted, done = collector
@@ -233,8 +240,10 @@ class Pipeline:
                     bad = self.driver.counters.bad_frames - bad_before
                     why = f"no sample for {now - last:.1f} s"
                     if bad:
-                        why += (f", and {bad} bad frames (CRC or framing) in that time: is this the bench's"
-                                " device, at the right baud rate?")
+                        why += (
+                            f", and {bad} bad frames (CRC or framing) in that time: is this the bench's"
+                            " device, at the right baud rate?"
+                        )
                     self._fault(why)
                 continue
             last, bad_before = now, self.driver.counters.bad_frames
@@ -253,8 +262,9 @@ class Pipeline:
         kind = (self._stage, type(exc))
         if kind not in self._logged:
             self._logged.add(kind)
-            log.error("the %s stage failed on a sample (logged once; counted in loop_errors)", self._stage,
-                      exc_info=exc)
+            log.error(
+                "the %s stage failed on a sample (logged once; counted in loop_errors)", self._stage, exc_info=exc
+            )
         self._fault(f"{self._stage} failed: {type(exc).__name__}: {exc}")
 
     def _fault(self, why: str) -> None:
@@ -311,4 +321,3 @@ def wait_for_samples(pipeline: Pipeline, count: int, timeout: float) -> bool:
             return False
         time.sleep(0.01)
     return True
-

@@ -92,7 +92,9 @@ def run_scenario(s: Scenario) -> dict:
     result = {"scenario": asdict(s) | {"name": s.name}, "t": t[shown].tolist(), "models": {}}
     for model in ("exact", "paper"):
         with np.errstate(all="ignore"):
-            b = Estimator(mech, model).estimate_batch(np.nan_to_num(stretch - tare_stretch, nan=0.0, posinf=0.0, neginf=0.0))
+            b = Estimator(mech, model).estimate_batch(
+                np.nan_to_num(stretch - tare_stretch, nan=0.0, posinf=0.0, neginf=0.0)
+            )
         err = np.linalg.norm(b.force - mf, axis=1) / s.load_n * 100
         within = err < SETTLE_PCT
         settled_from = None
@@ -132,11 +134,11 @@ def _plot(fig: str, results: list[dict], path: Path) -> None:
 
     sweeps = sorted({r["scenario"]["sweep"] for r in results})
     f, axes = plt.subplots(1, len(sweeps), figsize=(6 * len(sweeps), 4), squeeze=False)
-    for ax, sweep in zip(axes[0], sweeps):
+    for ax, sweep in zip(axes[0], sweeps, strict=True):
         for r in (r for r in results if r["scenario"]["sweep"] == sweep):
             sc = r["scenario"]
             label = {"c": f"c = {sc['c']:g}", "k": f"k = {sc['k']:g}", "load": f"MF = {sc['load_n']:g} N"}[sweep]
-            line, = ax.plot(r["t"], np.abs(r["models"]["exact"]["cf_along_load_n"]), label=label)
+            (line,) = ax.plot(r["t"], np.abs(r["models"]["exact"]["cf_along_load_n"]), label=label)
             ax.axhline(sc["load_n"], color=line.get_color(), lw=0.6, ls=":")
         ax.set_xscale("log")
         ax.set_xlabel("time after the load step, s")
@@ -153,9 +155,18 @@ def _write_table(results: list[dict], path: Path) -> list[dict]:
     for r in results:
         sc = r["scenario"]
         for model, m in r["models"].items():
-            rows.append({"mechanism": sc["mechanism"], "model": model, "scenario": sc["name"], "figure": sc["figure"],
-                         "sweep": sc["sweep"], "k_n_mm_per_deg": sc["k"], "c_n_mm_s_per_deg": sc["c"],
-                         **{k: v for k, v in m.items() if k != "cf_along_load_n"}})
+            rows.append(
+                {
+                    "mechanism": sc["mechanism"],
+                    "model": model,
+                    "scenario": sc["name"],
+                    "figure": sc["figure"],
+                    "sweep": sc["sweep"],
+                    "k_n_mm_per_deg": sc["k"],
+                    "c_n_mm_s_per_deg": sc["c"],
+                    **{k: v for k, v in m.items() if k != "cf_along_load_n"},
+                }
+            )
     with path.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -173,12 +184,20 @@ def reproduce(out: Path, workers: int = 2) -> dict:
         mine = [r for r in results if r["scenario"]["figure"] == fig]
         rows += _write_table(mine, out / f"{fig}.csv")
         _plot(fig, mine, out / f"{fig}.png")
-    stability = [analyze(load_mechanism(n)).as_dict() for n in
-                 ("mm1_reduced", "mm2_reduced", "mm2_bench_i", "mm2_bench_ii", "mm3_planar")]
+    stability = [
+        analyze(load_mechanism(n)).as_dict()
+        for n in ("mm1_reduced", "mm2_reduced", "mm2_bench_i", "mm2_bench_ii", "mm3_planar")
+    ]
     for st in stability:
         st.pop("stiffness_n_per_m")
-    summary = {"software_version": __version__, "window_s": WINDOW_S, "dt_s": DT_S, "rows": rows,
-               "stability": stability, "seconds": time.perf_counter() - t0}
+    summary = {
+        "software_version": __version__,
+        "window_s": WINDOW_S,
+        "dt_s": DT_S,
+        "rows": rows,
+        "stability": stability,
+        "seconds": time.perf_counter() - t0,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     (out / "README.md").write_text(report_text(summary))
     return summary
@@ -188,8 +207,10 @@ def report_text(summary: dict) -> str:
     rows = summary["rows"]
 
     def table(fig):
-        lines = ["| scenario | model | MF (N) | CF (N) | error % | MD (mm) | CD (mm) | error (mm) | settled after (s) |",
-                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines = [
+            "| scenario | model | MF (N) | CF (N) | error % | MD (mm) | CD (mm) | error (mm) | settled after (s) |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
         for r in (r for r in rows if r["figure"] == fig):
             if r["diverged_after_s"] is not None:
                 settle = f"diverged after {r['diverged_after_s']:.2f}"
@@ -198,41 +219,59 @@ def report_text(summary: dict) -> str:
             if r["diverged_after_s"] is not None:
                 numbers = "- | - | - | - | -"
             else:
-                numbers = (f"{r['calculated_force_n']:.3f} | {r['error_pct']:.2f} | {r['measured_displacement_mm']:.3f} | "
-                           f"{r['calculated_displacement_mm']:.3f} | {r['displacement_error_mm']:.3f}")
-            lines.append(f"| {r['sweep']} k={r['k_n_mm_per_deg']:g} c={r['c_n_mm_s_per_deg']:g} | {r['model']} | "
-                         f"{r['applied_force_n']:.2f} | {numbers} | {settle} |")
+                numbers = (
+                    f"{r['calculated_force_n']:.3f} | {r['error_pct']:.2f} | {r['measured_displacement_mm']:.3f} | "
+                    f"{r['calculated_displacement_mm']:.3f} | {r['displacement_error_mm']:.3f}"
+                )
+            lines.append(
+                f"| {r['sweep']} k={r['k_n_mm_per_deg']:g} c={r['c_n_mm_s_per_deg']:g} | {r['model']} | "
+                f"{r['applied_force_n']:.2f} | {numbers} | {settle} |"
+            )
         return "\n".join(lines)
 
-    stab = "\n".join(f"| {s['mechanism']} | {s['min_eigenvalue']:.4g} | {'yes' if s['stable'] else 'no'} | "
-                     f"{s['condition_q']:.3g} |" for s in summary["stability"])
+    stab = "\n".join(
+        f"| {s['mechanism']} | {s['min_eigenvalue']:.4g} | {'yes' if s['stable'] else 'no'} | {s['condition_q']:.3g} |"
+        for s in summary["stability"]
+    )
     bench_i = [r for r in rows if r["figure"] == "fig21" and r["model"] == "exact"]
     worst_bench_i = max(r["error_pct"] for r in bench_i)
-    held = [r["k_n_mm_per_deg"] for r in rows if r["figure"] == "fig17" and r["sweep"] == "k"
-            and r["model"] == "exact" and r["diverged_after_s"] is None]
+    held = [
+        r["k_n_mm_per_deg"]
+        for r in rows
+        if r["figure"] == "fig17" and r["sweep"] == "k" and r["model"] == "exact" and r["diverged_after_s"] is None
+    ]
     mm1_stable_k = f"{min(held):g}" if held else "none"
     parts = [
         "# Reproduction of the paper's multibody results",
-        (f"Generated by `daq-service reproduce` (version {summary['software_version']}) in "
-        f"{summary['seconds']:.0f} s. Each scenario applies a load step at P and integrates the damped "
-        f"dynamics for {summary['window_s']:g} s at {summary['dt_s'] * 1e3:g} ms steps; MF is the applied force, "
-        "CF the estimate at the end of the window, MD and CD the tip's simulated and estimated displacement. "
-        "`paper` is eq. 5 times VF (displacement times VD); `exact` is the exact estimator. Plots show the exact "
-        "CF over time (log scale) beside MF."),
+        (
+            f"Generated by `daq-service reproduce` (version {summary['software_version']}) in "
+            f"{summary['seconds']:.0f} s. Each scenario applies a load step at P and integrates the damped "
+            f"dynamics for {summary['window_s']:g} s at {summary['dt_s'] * 1e3:g} ms steps; MF is the applied force, "
+            "CF the estimate at the end of the window, MD and CD the tip's simulated and estimated displacement. "
+            "`paper` is eq. 5 times VF (displacement times VD); `exact` is the exact estimator. Plots show the exact "
+            "CF over time (log scale) beside MF."
+        ),
         "## Where our results differ from the paper's",
-        ("- The paper's damping values make these mechanisms strongly overdamped: with c = 1 N mm s/deg a "
-        "cable's damping is thousands of N s/m against a few thousand N/m of stiffness, so a stable "
-        "mechanism (MM2) settles in seconds to minutes, and more damping settles it *later*, not sooner."),
-        ("- MM1 with its cable lines crossing near the centre of rotation has a negative-stiffness mode at its "
-        "starting balance (the preload's geometric term, `daq-service analyze`): its balance is not stable, "
-        "as section 2.4 says. In the dynamics, from a micro-radian of misalignment, it turns away and leaves "
-        "the mechanism; damping only slows this, so with the highest damping it still looks settled at the end "
-        "of the window. That is the sense in which we reproduce 'MM1 needs high damping to converge'; with "
-        f"stiff joints (k of {mm1_stable_k} N mm/deg and more, in the k sweep) the elastic term wins and MM1 holds."),
-        ("- The paper's amplification values VF and VD belong to its own formulation and dimensions, which the "
-        "text does not give; applied to eq. 5 on our assumed geometries they do not make the paper's model "
-        "accurate. The exact model needs no amplification values."),
-        f"- MM2 bench I, exact model, bench I's loads: worst error {worst_bench_i:.3f} % (the issue asks for under 1 %).",
+        (
+            "- The paper's damping values make these mechanisms strongly overdamped: with c = 1 N mm s/deg a "
+            "cable's damping is thousands of N s/m against a few thousand N/m of stiffness, so a stable "
+            "mechanism (MM2) settles in seconds to minutes, and more damping settles it *later*, not sooner."
+        ),
+        (
+            "- MM1 with its cable lines crossing near the centre of rotation has a negative-stiffness mode at its "
+            "starting balance (the preload's geometric term, `daq-service analyze`): its balance is not stable, "
+            "as section 2.4 says. In the dynamics, from a micro-radian of misalignment, it turns away and leaves "
+            "the mechanism; damping only slows this, so with the highest damping it still looks settled at the end "
+            "of the window. That is the sense in which we reproduce 'MM1 needs high damping to converge'; with "
+            f"stiff joints (k of {mm1_stable_k} N mm/deg and more, in the k sweep) the elastic term wins and MM1 holds."
+        ),
+        (
+            "- The paper's amplification values VF and VD belong to its own formulation and dimensions, which the "
+            "text does not give; applied to eq. 5 on our assumed geometries they do not make the paper's model "
+            "accurate. The exact model needs no amplification values."
+        ),
+        f"- MM2 bench I, exact model, bench I's loads: worst error {worst_bench_i:.3f} % "
+        "(the issue asks for under 1 %).",
         "## Stability at the unloaded balance (`daq-service analyze`)",
         "| mechanism | smallest eigenvalue of K (N/m) | stable | cond(Q) |\n| --- | --- | --- | --- |\n" + stab,
     ]

@@ -30,14 +30,26 @@ log = logging.getLogger(__name__)
 def build_driver(settings: Settings, mech: Mechanism) -> Driver:
     d = settings.driver
     if d.type == "sim":
-        return create_driver("sim", mechanism=mech, rate_hz=settings.rate_hz, schedule=d.schedule, noise_m=d.noise_m,
-                             damping_n_s_per_m=d.damping_n_s_per_m, ramp_s=d.ramp_s,
-                             stiffness_scale=d.stiffness_scale)
+        return create_driver(
+            "sim",
+            mechanism=mech,
+            rate_hz=settings.rate_hz,
+            schedule=d.schedule,
+            noise_m=d.noise_m,
+            damping_n_s_per_m=d.damping_n_s_per_m,
+            ramp_s=d.ramp_s,
+            stiffness_scale=d.stiffness_scale,
+        )
     if d.type == "replay":
         return create_driver("replay", path=d.port, channel_names=mech.cable_names, channels=settings.channel or None)
     if d.type == "can":
-        return create_driver("can", bus=d.bus, channel_names=mech.cable_names, channels=can_channels(settings, mech),
-                             stuck_after=d.stuck_after)
+        return create_driver(
+            "can",
+            bus=d.bus,
+            channel_names=mech.cable_names,
+            channels=can_channels(settings, mech),
+            stuck_after=d.stuck_after,
+        )
     if not d.port:
         raise ValueError("driver.type is 'serial' but no port is given (--serial PORT)")
     scales = [ChannelScale(d.scale_m_per_count)] * mech.n_cables
@@ -72,9 +84,12 @@ def can_channels(settings: Settings, mech: Mechanism) -> list:
     channels = list(settings.channel) or default_channels(mech.cable_names)
     noise, _ = declared_noise(settings, mech)
     by_cable = dict(zip(mech.cable_names, noise, strict=True))
-    return [c.model_copy(update={"stuck_after": 0})
-            if c.kind == "spring" and c.stuck_after is None and by_cable.get(c.cable, 0.0) < c.m_per_count else c
-            for c in channels]
+    return [
+        c.model_copy(update={"stuck_after": 0})
+        if c.kind == "spring" and c.stuck_after is None and by_cable.get(c.cable, 0.0) < c.m_per_count
+        else c
+        for c in channels
+    ]
 
 
 def simulated_can_device(settings: Settings, mech: Mechanism, driver):
@@ -86,8 +101,13 @@ def simulated_can_device(settings: Settings, mech: Mechanism, driver):
     d = settings.driver
     if d.bus.get("interface") != "virtual":
         raise ValueError("driver.simulate needs driver.bus.interface = 'virtual' (the simulator's bus)")
-    bench = SimulatedBench(mech, make_schedule(d.schedule, mech.planar, d.ramp_s), settings.rate_hz, d.noise_m,
-                           damping_n_s_per_m=d.damping_n_s_per_m)
+    bench = SimulatedBench(
+        mech,
+        make_schedule(d.schedule, mech.planar, d.ramp_s),
+        settings.rate_hz,
+        d.noise_m,
+        damping_n_s_per_m=d.damping_n_s_per_m,
+    )
     return VirtualCanDevice(CanFrameSource(bench, driver.channels), d.bus.get("channel", "miri"))
 
 
@@ -104,8 +124,14 @@ class Service:
         self.settings = settings
         self.mechanism = load_mechanism(settings.mechanism)
         noise, resolution = declared_noise(settings, self.mechanism)
-        self.estimator = Estimator(self.mechanism, settings.model, noise, resolution, settings.validity.config(),
-                                   settings.driver.stiffness_uncertainty)
+        self.estimator = Estimator(
+            self.mechanism,
+            settings.model,
+            noise,
+            resolution,
+            settings.validity.config(),
+            settings.driver.stiffness_uncertainty,
+        )
         self.session: zenoh.Session | None = None
         self.zenoh_config_file = None
         self.status: StatusLine | None = None
@@ -114,17 +140,31 @@ class Service:
         self.pipeline = Pipeline(driver, self.estimator)
         if settings.limits.force_n or settings.limits.torque_nm:
             inf = (float("inf"),) * 3
-            self.pipeline.limits = Limits(tuple(settings.limits.force_n or inf), tuple(settings.limits.torque_nm or inf))
+            self.pipeline.limits = Limits(
+                tuple(settings.limits.force_n or inf), tuple(settings.limits.torque_nm or inf)
+            )
         if settings.zenoh.enabled:
             z = settings.zenoh
             self.zenoh_config_file = z.config_file or _env_config()
             self.session = zenoh.open(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
             # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
             lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
-            self.pipeline.sinks.append(SinkRunner(ZenohSink(self.session, settings.device_id, self.mechanism.cable_names,
-                                              z.encoding, lowpass, self._state, snapshot=self.pipeline.snapshot)))
-        self.bench = BenchController(settings.data_dir, settings.device_id, self.pipeline, self.sim_bench,
-                                     settings.driver.stiffness_uncertainty)
+            self.pipeline.sinks.append(
+                SinkRunner(
+                    ZenohSink(
+                        self.session,
+                        settings.device_id,
+                        self.mechanism.cable_names,
+                        z.encoding,
+                        lowpass,
+                        self._state,
+                        snapshot=self.pipeline.snapshot,
+                    )
+                )
+            )
+        self.bench = BenchController(
+            settings.data_dir, settings.device_id, self.pipeline, self.sim_bench, settings.driver.stiffness_uncertainty
+        )
         self.jobs = Jobs()  # averages too long for a request (REST answers 202 with the job's URL)
         self.rerun_sink = None
         if settings.rerun:
@@ -182,5 +222,8 @@ class Service:
             self.session = None
         self.bench.close()
         c = self.pipeline.health()["counters"]
-        print(f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
-              f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)", file=sys.stderr)
+        print(
+            f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
+            f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)",
+            file=sys.stderr,
+        )

@@ -38,22 +38,32 @@ class DriverSettings(_Section):
     damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
     ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
     stiffness_scale: float = Field(1.0, gt=0, description="the simulated springs are this many times stiffer")
-    bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual", "channel": "miri"},
-                                description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)")
+    bus: dict[str, Any] = Field(
+        default_factory=lambda: {"interface": "virtual", "channel": "miri"},
+        description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)",
+    )
     simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
     stuck_after: int = Field(200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off")
     sensor_noise_m: Metres | list[Metres] = Field(
-        1e-6, description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
-                          "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity")
+        1e-6,
+        description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
+        "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity",
+    )
     stiffness_uncertainty: Relative | list[Relative] = Field(
-        0.0, description="declared uncertainty of each spring's rate against the mechanism file, relative, 1 sigma "
-                         "(0.1 for stock springs of +-10 %): it widens sigma and the consistency tests under load")
+        0.0,
+        description="declared uncertainty of each spring's rate against the mechanism file, relative, 1 sigma "
+        "(0.1 for stock springs of +-10 %): it widens sigma and the consistency tests under load",
+    )
 
 
 class ValiditySettings(_Section):
     alpha: float = Field(1e-3, gt=0, lt=0.1, description="false-alarm rate of each consistency test on a clean bench")
     windows: list[Annotated[int, Field(ge=2, le=100_000)]] = Field(
-        [8, 256], min_length=1, max_length=8, description="sliding windows of the noise-level test, 2 to 100,000 samples")
+        [8, 256],
+        min_length=1,
+        max_length=8,
+        description="sliding windows of the noise-level test, 2 to 100,000 samples",
+    )
     max_condition: float = Field(1e3, gt=1, description="Q's condition number above which a reading is invalid")
 
     def config(self) -> ValidityConfig:
@@ -92,8 +102,10 @@ class Settings(BaseSettings):
     duration_s: float | None = Field(None, gt=0)
     device_id: str = Field("bench", pattern=r"^[A-Za-z0-9_\-]+$")
     status_line: bool = True
-    data_dir: Path = Field(default_factory=lambda: Path(platformdirs.user_data_dir("miri-daq")),
-                           description="tare, calibrations and experiment runs")
+    data_dir: Path = Field(
+        default_factory=lambda: Path(platformdirs.user_data_dir("miri-daq")),
+        description="tare, calibrations and experiment runs",
+    )
     token: str | None = Field(None, description="bearer token for mutating endpoints; DAQ_TOKEN; random if unset")
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
@@ -104,8 +116,9 @@ class Settings(BaseSettings):
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 
     @classmethod
-    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
-                                   file_secret_settings) -> tuple[PydanticBaseSettingsSource, ...]:
+    def settings_customise_sources(
+        cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
         sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
         if (path := _toml_file.get()) is not None:
             sources.append(TomlConfigSettingsSource(settings_cls, toml_file=path, deep_merge=True))

@@ -36,9 +36,28 @@ def _rss_mib(pid: int) -> float:
 def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: float = 0.0) -> dict:
     api, zp = _port(), _port()
     base, ep = f"http://127.0.0.1:{api}/api/v1", f"tcp/127.0.0.1:{zp}"
-    proc = subprocess.Popen([sys.executable, "-m", "daq_service.cli", "run", "--schedule", "bench_ii", "--rate", str(rate_hz), "--duration",
-                             str(duration_s + WARMUP_S + 30), "--api-port", str(api), "--zenoh-listen", ep, "--quiet"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "daq_service.cli",
+            "run",
+            "--schedule",
+            "bench_ii",
+            "--rate",
+            str(rate_hz),
+            "--duration",
+            str(duration_s + WARMUP_S + 30),
+            "--api-port",
+            str(api),
+            "--zenoh-listen",
+            ep,
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     stop = threading.Event()
     seqs: list[int] = []
     latencies: list[float] = []
@@ -110,21 +129,36 @@ def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: floa
     produced = h1["counters"]["samples"] - h0["counters"]["samples"]
     lat = np.array(latencies[n0:]) * 1e3
     return {
-        "duration_s": duration_s, "rate_hz": rate_hz, "sse_clients": sse_clients, "rest_rps": rest_rps * (2 if rest_rps else 1),
-        "samples_produced": produced, "samples_received": len(window), "lost_samples": lost,
-        "dropped_by_sinks": h1["counters"]["dropped_by_sinks"], "gaps": h1["counters"]["gaps"] - h0["counters"]["gaps"],
-        "rate_min_hz": float(min(rates)), "rate_mean_hz": float(np.mean(rates)),
-        "rss_start_mib": rss0, "rss_end_mib": rss1, "rss_growth_pct": (rss1 - rss0) / rss0 * 100,
-        "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p99_ms": float(np.percentile(lat, 99)),
-        "sse_events_per_client": sse_events, "rest_requests": rest,
+        "duration_s": duration_s,
+        "rate_hz": rate_hz,
+        "sse_clients": sse_clients,
+        "rest_rps": rest_rps * (2 if rest_rps else 1),
+        "samples_produced": produced,
+        "samples_received": len(window),
+        "lost_samples": lost,
+        "dropped_by_sinks": h1["counters"]["dropped_by_sinks"],
+        "gaps": h1["counters"]["gaps"] - h0["counters"]["gaps"],
+        "rate_min_hz": float(min(rates)),
+        "rate_mean_hz": float(np.mean(rates)),
+        "rss_start_mib": rss0,
+        "rss_end_mib": rss1,
+        "rss_growth_pct": (rss1 - rss0) / rss0 * 100,
+        "latency_p50_ms": float(np.percentile(lat, 50)),
+        "latency_p99_ms": float(np.percentile(lat, 99)),
+        "sse_events_per_client": sse_events,
+        "rest_requests": rest,
     }
 
 
 def print_report(r: dict) -> None:
-    print(f"soak: {r['duration_s']:.0f} s at {r['rate_hz']:.0f} Hz, {r['sse_clients']} SSE clients, "
-          f"{r['rest_rps']:.0f} REST requests/s")
-    print(f"  samples produced {r['samples_produced']}, received by the zenoh client {r['samples_received']}, "
-          f"lost {r['lost_samples']}; dropped by sinks {r['dropped_by_sinks']}; gaps {r['gaps']}")
+    print(
+        f"soak: {r['duration_s']:.0f} s at {r['rate_hz']:.0f} Hz, {r['sse_clients']} SSE clients, "
+        f"{r['rest_rps']:.0f} REST requests/s"
+    )
+    print(
+        f"  samples produced {r['samples_produced']}, received by the zenoh client {r['samples_received']}, "
+        f"lost {r['lost_samples']}; dropped by sinks {r['dropped_by_sinks']}; gaps {r['gaps']}"
+    )
     print(f"  acquisition rate: mean {r['rate_mean_hz']:.1f} Hz, lowest second {r['rate_min_hz']:.1f} Hz")
     print(f"  memory: {r['rss_start_mib']:.1f} MiB -> {r['rss_end_mib']:.1f} MiB ({r['rss_growth_pct']:+.2f} %)")
     print(f"  latency frame -> zenoh client: p50 {r['latency_p50_ms']:.3f} ms, p99 {r['latency_p99_ms']:.3f} ms")

@@ -21,14 +21,18 @@ def format_line(pipeline: Pipeline, color: bool = False) -> str:
     state = snap.state.value
     if color and state != "ENABLED":
         state = f"{RED}{state}{RESET}"
-    tail = (f"{h['sample_rate_hz']:7.1f} Hz  {state}  bad={c['bad_frames']} gaps={c['gaps']} "
-            f"invalid={c['invalid_estimates']}")
+    tail = (
+        f"{h['sample_rate_hz']:7.1f} Hz  {state}  bad={c['bad_frames']} gaps={c['gaps']} "
+        f"invalid={c['invalid_estimates']}"
+    )
     r = snap.reading
     if r is None:
         return f"waiting for samples  {tail}" + (f"  ({snap.fault})" if snap.fault else "")
     f, d = r.estimate.force, r.estimate.displacement * 1e3
-    values = (f"F=[{f[0]:+6.3f} {f[1]:+6.3f} {f[2]:+6.3f}] N |F|={np.linalg.norm(f):6.3f} N  "
-              f"tip=[{d[0]:+6.3f} {d[1]:+6.3f} {d[2]:+6.3f}] mm")
+    values = (
+        f"F=[{f[0]:+6.3f} {f[1]:+6.3f} {f[2]:+6.3f}] N |F|={np.linalg.norm(f):6.3f} N  "
+        f"tip=[{d[0]:+6.3f} {d[1]:+6.3f} {d[2]:+6.3f}] mm"
+    )
     if snap.stale:
         head = f"STALE {snap.age_s:5.1f} s old"
         head = f"{RED}{head}{RESET}" if color else head

@@ -58,15 +58,20 @@ class HostTimeMap:
 
     def add(self, t_device: float, t_host: float) -> None:
         d = t_host - t_device
-        if math.isfinite(self.offset_s) and abs(t_host - self.to_host(t_device)) > JUMP_S and \
-                t_host < self.to_host(t_device):
+        if (
+            math.isfinite(self.offset_s)
+            and abs(t_host - self.to_host(t_device)) > JUMP_S
+            and t_host < self.to_host(t_device)
+        ):
             # Received before it was sent, by the fit: the clocks' relation jumped (a device clock
             # that paused or was set, a host clock stepped). Start the fit again from here.
             self.reset()
         if not t_device - self._block_start < FIT_BLOCK_S:  # also true for the first (NaN) block
             if math.isfinite(self._block_t):
-                if math.isfinite(self.offset_s) and \
-                        abs(self._block_t + self._block_min - self.to_host(self._block_t)) > JUMP_S:
+                if (
+                    math.isfinite(self.offset_s)
+                    and abs(self._block_t + self._block_min - self.to_host(self._block_t)) > JUMP_S
+                ):
                     self._blocks.clear()  # a whole second late by more than a jump: a new relation
                 self._blocks.append((self._block_t, self._block_min))
                 self._fit()
@@ -142,8 +147,9 @@ class DeviceClock:
         t_device = raw.t_device + self._t_offset
         self._t_out = t_device
         self.host.add(t_device, raw.t_wall)
-        return dataclasses.replace(raw, seq=seq, t_device=t_device, status=status,
-                                   t_device_host=self.host.to_host(t_device))
+        return dataclasses.replace(
+            raw, seq=seq, t_device=t_device, status=status, t_device_host=self.host.to_host(t_device)
+        )
 
     def _new_epoch_offset(self, raw: Sample) -> float:
         """Device time after a restart or reconnection continues after the last, by the host time between."""

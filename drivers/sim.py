@@ -11,12 +11,27 @@ from simulated_hw.schedule import make_schedule
 
 
 class SimDriver(DriverBase):
-    def __init__(self, mechanism: Mechanism, rate_hz: float = 1000.0, schedule: str = "bench_ii",
-                 noise_m: float = 1e-6, seed: int | None = 0, damping_n_s_per_m: float | None = None,
-                 ramp_s: float = 0.0, stiffness_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        mechanism: Mechanism,
+        rate_hz: float = 1000.0,
+        schedule: str = "bench_ii",
+        noise_m: float = 1e-6,
+        seed: int | None = 0,
+        damping_n_s_per_m: float | None = None,
+        ramp_s: float = 0.0,
+        stiffness_scale: float = 1.0,
+    ) -> None:
         super().__init__(mechanism.cable_names)
-        self.bench = SimulatedBench(mechanism, make_schedule(schedule, mechanism.planar, ramp_s), rate_hz, noise_m,
-                                    seed=seed, damping_n_s_per_m=damping_n_s_per_m, stiffness_scale=stiffness_scale)
+        self.bench = SimulatedBench(
+            mechanism,
+            make_schedule(schedule, mechanism.planar, ramp_s),
+            rate_hz,
+            noise_m,
+            seed=seed,
+            damping_n_s_per_m=damping_n_s_per_m,
+            stiffness_scale=stiffness_scale,
+        )
         self._t0: float | None = None
 
     def open(self) -> None:

@@ -93,9 +93,15 @@ def per_cable(value: float | np.ndarray, name: str, mech: Mechanism) -> np.ndarr
 class Estimator:
     """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
 
-    def __init__(self, mech: Mechanism, model: WrenchModel = "exact", sensor_noise_m: float | np.ndarray = 1e-6,
-                 resolution_m: float | np.ndarray = 1e-7, validity: ValidityConfig = DEFAULT_VALIDITY,
-                 stiffness_uncertainty: float | np.ndarray = 0.0) -> None:
+    def __init__(
+        self,
+        mech: Mechanism,
+        model: WrenchModel = "exact",
+        sensor_noise_m: float | np.ndarray = 1e-6,
+        resolution_m: float | np.ndarray = 1e-7,
+        validity: ValidityConfig = DEFAULT_VALIDITY,
+        stiffness_uncertainty: float | np.ndarray = 0.0,
+    ) -> None:
         if model not in WRENCH_MODELS:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
@@ -117,12 +123,23 @@ class Estimator:
         self.redundancy = mech.n_cables - mech.dof
         self.redundancy_note = redundancy_note(self.redundancy)
         self.consistency = ConsistencyTest(self.redundancy, mech.cable_names, validity)
-        self._springs = np.stack([mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m,
-                                  self.stiffness_uncertainty])
-        self._args = (self.m.fixed, self.m.mobile, self._vectors, self._springs, self.Q0, self.S0, self.m.dofs,
-                      model == "paper")
+        self._springs = np.stack(
+            [mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m, self.stiffness_uncertainty]
+        )
+        self._args = (
+            self.m.fixed,
+            self.m.mobile,
+            self._vectors,
+            self._springs,
+            self.Q0,
+            self.S0,
+            self.m.dofs,
+            model == "paper",
+        )
         self._names = np.array(mech.cable_names)
-        self._closed_form = MM1ClosedForm(mech, self.l0, (self.p0, self.S0)) if mech.model == "MM1" and model == "paper" else None
+        self._closed_form = (
+            MM1ClosedForm(mech, self.l0, (self.p0, self.S0)) if mech.model == "MM1" and model == "paper" else None
+        )
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
@@ -152,8 +169,9 @@ class Estimator:
         reason = self._reason(out[0], tensions, elongation, inconsistent, model_ok[0])
         return self._estimate(out, row, elongation, tensions, reason)
 
-    def _reason(self, row: np.ndarray, tensions: np.ndarray, elongation: np.ndarray, inconsistent: str,
-                model_ok: bool) -> str:
+    def _reason(
+        self, row: np.ndarray, tensions: np.ndarray, elongation: np.ndarray, inconsistent: str, model_ok: bool
+    ) -> str:
         """Why one row is invalid: the first check it fails, in the data path's order; "" when valid."""
         if row[K.SLACK]:
             return "slack cable: " + ", ".join(self._names[tensions <= 0.0])
@@ -165,20 +183,33 @@ class Estimator:
             return self._condition_reason(row[K.COND])
         return "" if model_ok else self._model_reason(row, elongation)
 
-    def _estimate(self, out: np.ndarray, row: np.ndarray, elongation: np.ndarray, tensions: np.ndarray,
-                  reason: str) -> Estimate:
+    def _estimate(
+        self, out: np.ndarray, row: np.ndarray, elongation: np.ndarray, tensions: np.ndarray, reason: str
+    ) -> Estimate:
         """One sample's Estimate, valid exactly when there is no reason against it."""
         return Estimate(
-            force=out[0, K.FORCE], torque=out[0, K.TORQUE], position=out[0, K.POSITION],
-            displacement=out[0, K.DISPLACEMENT], orientation=out[0, K.QUAT], tensions=tensions,
-            elongations=elongation, residual_m=float(row[K.RESIDUAL]), iterations=int(row[K.ITERATIONS]),
-            valid=not reason, reason=reason, sigma_force=out[0, K.SIGMA_FORCE], sigma_torque=out[0, K.SIGMA_TORQUE],
-            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq, chi2=float(row[K.CHI2]),
+            force=out[0, K.FORCE],
+            torque=out[0, K.TORQUE],
+            position=out[0, K.POSITION],
+            displacement=out[0, K.DISPLACEMENT],
+            orientation=out[0, K.QUAT],
+            tensions=tensions,
+            elongations=elongation,
+            residual_m=float(row[K.RESIDUAL]),
+            iterations=int(row[K.ITERATIONS]),
+            valid=not reason,
+            reason=reason,
+            sigma_force=out[0, K.SIGMA_FORCE],
+            sigma_torque=out[0, K.SIGMA_TORQUE],
+            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq,
+            chi2=float(row[K.CHI2]),
         )
 
     def _condition_reason(self, cond: float) -> str:
-        return (f"structure matrix ill-conditioned at this pose: cond(Q) {cond:.3g} above "
-                f"{self.validity.max_condition:g}, the wrench would amplify the sensors' noise beyond use")
+        return (
+            f"structure matrix ill-conditioned at this pose: cond(Q) {cond:.3g} above "
+            f"{self.validity.max_condition:g}, the wrench would amplify the sensors' noise beyond use"
+        )
 
     def _finish(self, rows: np.ndarray, elongation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model-specific last step on kernel rows (a copy): MM1's closed form, MM3's moment
@@ -213,17 +244,27 @@ class Estimator:
         K.estimate_rows(*self._args, elongation, chunk, out)
         out, model_ok = self._finish(out, elongation)
         reasons = ConsistencyTest(self.redundancy, self.mech.cable_names, self.validity).check_rows(
-            out[:, K.CHI2], out[:, K.W_TEST][:, : self.mech.n_cables])
+            out[:, K.CHI2], out[:, K.W_TEST][:, : self.mech.n_cables]
+        )
         converged, slack = out[:, K.CONVERGED] > 0, out[:, K.SLACK] > 0
         tensions = self.T0 + self.mech.k_spring * elongation
         for i in np.flatnonzero(~converged | slack | ~(out[:, K.COND] <= self.validity.max_condition) | ~model_ok):
             reasons[i] = self._reason(out[i], tensions[i], elongation[i], reasons[i], model_ok[i])
         consistent = np.array([not r for r in reasons], dtype=bool)
         return BatchEstimate(
-            force=out[:, K.FORCE], torque=out[:, K.TORQUE], position=out[:, K.POSITION],
-            displacement=out[:, K.DISPLACEMENT], orientation=out[:, K.QUAT],
-            tensions=tensions, residual_m=out[:, K.RESIDUAL],
-            iterations=out[:, K.ITERATIONS].astype(np.int64), converged=converged,
-            slack=slack, sigma_force=out[:, K.SIGMA_FORCE], sigma_torque=out[:, K.SIGMA_TORQUE],
-            consistent=consistent, chi2=out[:, K.CHI2], reason=reasons,
+            force=out[:, K.FORCE],
+            torque=out[:, K.TORQUE],
+            position=out[:, K.POSITION],
+            displacement=out[:, K.DISPLACEMENT],
+            orientation=out[:, K.QUAT],
+            tensions=tensions,
+            residual_m=out[:, K.RESIDUAL],
+            iterations=out[:, K.ITERATIONS].astype(np.int64),
+            converged=converged,
+            slack=slack,
+            sigma_force=out[:, K.SIGMA_FORCE],
+            sigma_torque=out[:, K.SIGMA_TORQUE],
+            consistent=consistent,
+            chi2=out[:, K.CHI2],
+            reason=reasons,
         )

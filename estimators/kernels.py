@@ -419,8 +419,7 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
     if paper:
         J = -Q0 * k_spring
     elif converged:
-        J = noise_jacobian(Q, balance_jacobian(fixed, mobile, com, mg, pw, Sw, T1, dofs), dofs, k_spring, k_eq,
-                           weight)
+        J = noise_jacobian(Q, balance_jacobian(fixed, mobile, com, mg, pw, Sw, T1, dofs), dofs, k_spring, k_eq, weight)
     else:
         J = np.full((6, n), np.nan)
     wrench_sigma(J, sigma_e, arm_p, out)

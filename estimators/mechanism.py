@@ -202,19 +202,36 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
         load_direction = load_direction / np.linalg.norm(load_direction)
     extra = {k: v for k, v in doc.items() if k not in _KNOWN}
     mech = Mechanism(
-        name=name, model=model, planar=planar, mass_kg=mass, com=com, point_p=point_p, gravity=gravity,
-        cable_names=tuple(names), fixed=np.array(fixed), mobile=np.array(mobile), k_spring=np.array(ks),
-        k_cable=np.array(kc), preload=np.array(pre), source=source, vf=vf, vd=vd,
-        load_direction=load_direction, extra=extra,
+        name=name,
+        model=model,
+        planar=planar,
+        mass_kg=mass,
+        com=com,
+        point_p=point_p,
+        gravity=gravity,
+        cable_names=tuple(names),
+        fixed=np.array(fixed),
+        mobile=np.array(mobile),
+        k_spring=np.array(ks),
+        k_cable=np.array(kc),
+        preload=np.array(pre),
+        source=source,
+        vf=vf,
+        vd=vd,
+        load_direction=load_direction,
+        extra=extra,
     )
     if model == "MM1" and "pulley_radius_mm" in doc:
         radius = r.number("pulley_radius_mm", minimum=0.0) * MM
         shortest = int(np.argmin(mech.l_nominal))
         if not radius < mech.l_nominal[shortest]:
-            r.fail("pulley_radius_mm", f"{radius / MM:g} mm is not less than the "
-                   f"{mech.l_nominal[shortest] / MM:.4g} mm of cable '{names[shortest]}' from anchor to pulley: MM1's "
-                   "closed form needs a tangent length a_10 >= R (eq. 11-16); give the radius in mm, or move that "
-                   "exit point")
+            r.fail(
+                "pulley_radius_mm",
+                f"{radius / MM:g} mm is not less than the "
+                f"{mech.l_nominal[shortest] / MM:.4g} mm of cable '{names[shortest]}' from anchor to pulley: MM1's "
+                "closed form needs a tangent length a_10 >= R (eq. 11-16); give the radius in mm, or move that "
+                "exit point",
+            )
     _check_geometry(mech, np.zeros(3), np.eye(3), "the nominal pose")
     return mech
 
@@ -233,7 +250,10 @@ def _check_geometry(mech: Mechanism, p: np.ndarray, S: np.ndarray, where: str) -
     """Refuses a pose (3-D p and S) at which Q is rank-deficient for the degrees of freedom, or MM3's
     lever arm of the load about O is under ``min_arm_m``."""
     r = _Reader({}, mech.source)
-    pad = (lambda v: np.concatenate([v, np.zeros(v.shape[:-1] + (3 - v.shape[-1],))], -1))
+
+    def pad(v):
+        return np.concatenate([v, np.zeros((*v.shape[:-1], 3 - v.shape[-1]))], -1)
+
     anchors = pad(mech.mobile) @ S.T
     lines = pad(mech.fixed) - p - anchors
     unit = lines / np.linalg.norm(lines, axis=1)[:, None]
@@ -241,32 +261,53 @@ def _check_geometry(mech: Mechanism, p: np.ndarray, S: np.ndarray, where: str) -
     smallest = float(np.linalg.svd(Q, compute_uv=False).min())
     if not smallest >= RANK_TOL:
         rank = int(np.sum(np.linalg.svd(Q, compute_uv=False) >= RANK_TOL))
-        fix = ("move anchors (mobile_mm) or exits (fixed_mm) so that not every cable line passes through O"
-               if mech.model == "MM3" else
-               "move anchors (mobile_mm) or exits (fixed_mm) so that the cable lines are neither all "
-               "parallel nor all through one point")
-        r.fail("cable", f"the structure matrix Q has rank {rank} for {mech.dof} degree(s) of freedom at {where} "
-               f"(smallest singular value {smallest:.1e}, moments scaled by {mech.size_m / MM:.4g} mm): the "
-               f"cables cannot resist every motion of A; {fix}")
+        fix = (
+            "move anchors (mobile_mm) or exits (fixed_mm) so that not every cable line passes through O"
+            if mech.model == "MM3"
+            else "move anchors (mobile_mm) or exits (fixed_mm) so that the cable lines are neither all "
+            "parallel nor all through one point"
+        )
+        r.fail(
+            "cable",
+            f"the structure matrix Q has rank {rank} for {mech.dof} degree(s) of freedom at {where} "
+            f"(smallest singular value {smallest:.1e}, moments scaled by {mech.size_m / MM:.4g} mm): the "
+            f"cables cannot resist every motion of A; {fix}",
+        )
     if mech.model != "MM3":
         return
     tip = S @ pad(mech.point_p)
     arm, least = float(np.hypot(tip[0], tip[1])), mech.min_arm_m
     if not arm >= least:
-        r.fail("point_p_mm", f"P is {arm / MM:.3g} mm from the joint O at {where}, within the {least / MM:.3g} mm "
-               f"lever arm MM3's moment balance needs ({MIN_ARM_FRACTION:g} of the size {mech.size_m / MM:.4g} mm):"
-               " the moment about O cannot give the load at P; put P farther from O")
+        r.fail(
+            "point_p_mm",
+            f"P is {arm / MM:.3g} mm from the joint O at {where}, within the {least / MM:.3g} mm "
+            f"lever arm MM3's moment balance needs ({MIN_ARM_FRACTION:g} of the size {mech.size_m / MM:.4g} mm):"
+            " the moment about O cannot give the load at P; put P farther from O",
+        )
     if mech.load_direction is not None:
         d = mech.load_direction
         lever = abs(float(tip[0] * d[1] - tip[1] * d[0]))
         if not lever >= least:
-            r.fail("load_direction", f"{d.round(6).tolist()} is parallel to OP at {where} (lever arm "
-                   f"{lever / MM:.3g} mm, under the {least / MM:.3g} mm MM3's moment balance needs): a load "
-                   "along OP has no moment about O; give the bench's direction across OP, or remove the key")
+            r.fail(
+                "load_direction",
+                f"{d.round(6).tolist()} is parallel to OP at {where} (lever arm "
+                f"{lever / MM:.3g} mm, under the {least / MM:.3g} mm MM3's moment balance needs): a load "
+                "along OP has no moment about O; give the bench's direction across OP, or remove the key",
+            )
 
 
-_KNOWN = {"name", "model", "planar", "mass_kg", "com_mm", "point_p_mm", "gravity", "cable", "amplification",
-          "load_direction"}
+_KNOWN = {
+    "name",
+    "model",
+    "planar",
+    "mass_kg",
+    "com_mm",
+    "point_p_mm",
+    "gravity",
+    "cable",
+    "amplification",
+    "load_direction",
+}
 
 
 class _Reader:

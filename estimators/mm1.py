@@ -64,8 +64,10 @@ from estimators.statics import Model, solve_unloaded_balance
 
 # The one-line reason for a refused row: MM1_ILL_CONDITIONED.format(cable=..., symbol=..., length_mm=...,
 # radius_mm=...), cable the file's name, symbol eq. 7-10's (a11, b11, a21, b21).
-MM1_ILL_CONDITIONED = ("MM1 closed form: the tangent length of cable {cable} ({symbol}, eq. 7-10) is "
-                       "{length_mm:.3g} mm, under the pulley radius {radius_mm:.3g} mm that eq. 11-16 need")
+MM1_ILL_CONDITIONED = (
+    "MM1 closed form: the tangent length of cable {cable} ({symbol}, eq. 7-10) is "
+    "{length_mm:.3g} mm, under the pulley radius {radius_mm:.3g} mm that eq. 11-16 need"
+)
 MM1_NOT_FINITE = "MM1 closed form: eq. 20-21 gave no finite force"
 
 # Eq. 20-21 per cable a, b, c, d: the signs of its unit vector's x and y in terms of its inclination
@@ -79,8 +81,7 @@ class MM1ClosedForm:
     """Eq. 6-22 on the geometry of ``mech``; ``l0`` the cable lengths at the tare (n,), ``tare`` its
     pose (p, S) (solved here when not given)."""
 
-    def __init__(self, mech: Mechanism, l0: np.ndarray,
-                 tare: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    def __init__(self, mech: Mechanism, l0: np.ndarray, tare: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         spec = mech.extra.get("mm1")
         where = f"{mech.source}: key 'mm1.cables'"
         if not isinstance(spec, dict) or not isinstance(spec.get("cables"), list) or len(spec["cables"]) != 4:
@@ -104,7 +105,8 @@ class MM1ClosedForm:
             raise MechanismError(
                 f"{mech.source}: key 'pulley_radius_mm': {self.R / MM:g} mm is more than the "
                 f"{self.l0[short] / MM:.4g} mm tangent length of cable '{self.names[short]}' at the tare: eq. 11-16 "
-                "need a_10 >= R; give the radius in mm, or move that exit point")
+                "need a_10 >= R; give the radius in mm, or move that exit point"
+            )
         model = Model(mech)
         Q0, _ = model.cables(*(solve_unloaded_balance(model) if tare is None else tare))
         r = Q0[:2, self.index]  # the general model's cable directions at the tare
@@ -139,8 +141,9 @@ class MM1ClosedForm:
             ang_c = alpha_c - sc - np.arctan(R / a21)  # c's pulley term, mirrored from d's
             ang_d = np.arctan(R / b21) + (sd + alpha_d - np.pi / 2)
             fx = -dTa * np.sin(ang_a) + dTb * np.cos(ang_b) - dTc * np.cos(ang_c) - dTd * np.sin(ang_d)  # eq. 20
-            fy = (-dTa * np.cos(ang_a) + dTb * np.sin(ang_b) - dTc * np.sin(ang_c) + dTd * np.cos(ang_d)
-                  - self.weight)  # eq. 21
+            fy = (
+                -dTa * np.cos(ang_a) + dTb * np.sin(ang_b) - dTc * np.sin(ang_c) + dTd * np.cos(ang_d) - self.weight
+            )  # eq. 21
         force = np.stack([fx, fy, np.zeros_like(fx)], -1)
         ok &= np.all(np.isfinite(force), axis=1)
         force[~ok] = np.nan
@@ -153,5 +156,6 @@ class MM1ClosedForm:
         if not len(bad):
             return MM1_NOT_FINITE
         i = int(bad[0])
-        return MM1_ILL_CONDITIONED.format(cable=self.names[i], symbol=("a11", "b11", "a21", "b21")[i],
-                                          length_mm=a1[i] / MM, radius_mm=self.R / MM)
+        return MM1_ILL_CONDITIONED.format(
+            cable=self.names[i], symbol=("a11", "b11", "a21", "b21")[i], length_mm=a1[i] / MM, radius_mm=self.R / MM
+        )

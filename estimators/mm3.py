@@ -26,8 +26,9 @@ import numpy as np
 from estimators import kernels as K
 
 # The one-line reason for a refused row: MM3_ILL_CONDITIONED.format(what=..., arm=..., min_arm=...).
-MM3_ILL_CONDITIONED = ("MM3: lever arm of {what} about O is {arm:.1e} m, below the {min_arm:.1e} m the moment "
-                       "balance needs")
+MM3_ILL_CONDITIONED = (
+    "MM3: lever arm of {what} about O is {arm:.1e} m, below the {min_arm:.1e} m the moment balance needs"
+)
 MM3_NOT_FINITE = "MM3: the moment balance about O gave no finite force"
 
 

@@ -43,9 +43,14 @@ class Stability:
 
     def as_dict(self) -> dict:
         return {
-            "mechanism": self.mechanism, "load_n": self.load_n, "length_scale_m": self.length_scale_m,
-            "min_eigenvalue": self.min_eigenvalue, "eigenvalues": self.eigenvalues.tolist(), "stable": self.stable,
-            "condition_q": self.condition_q, "min_tension_n": self.min_tension_n,
+            "mechanism": self.mechanism,
+            "load_n": self.load_n,
+            "length_scale_m": self.length_scale_m,
+            "min_eigenvalue": self.min_eigenvalue,
+            "eigenvalues": self.eigenvalues.tolist(),
+            "stable": self.stable,
+            "condition_q": self.condition_q,
+            "min_tension_n": self.min_tension_n,
             "stiffness_n_per_m": self.stiffness.tolist(),
         }
 
@@ -83,13 +88,15 @@ def analyze(mech: Mechanism, force: np.ndarray | None = None) -> Stability:
 
 
 def format_report(st: Stability) -> str:
-    lines = [f"{st.mechanism}: balance under gravity" + (f" and {st.load_n} N at P" if any(st.load_n) else ""),
-             f"  stable: {'yes' if st.stable else 'NO'} (smallest eigenvalue {st.min_eigenvalue:.4g} N/m)",
-             f"  eigenvalues of K, N/m (rotations scaled by L = {st.length_scale_m * 1e3:.2f} mm): "
-             + ", ".join(f"{e:.4g}" for e in st.eigenvalues),
-             f"  condition number of Q: {st.condition_q:.4g}",
-             f"  lowest cable tension: {st.min_tension_n:.3f} N",
-             "  K = elastic + geometric (N/m):"]
+    lines = [
+        f"{st.mechanism}: balance under gravity" + (f" and {st.load_n} N at P" if any(st.load_n) else ""),
+        f"  stable: {'yes' if st.stable else 'NO'} (smallest eigenvalue {st.min_eigenvalue:.4g} N/m)",
+        f"  eigenvalues of K, N/m (rotations scaled by L = {st.length_scale_m * 1e3:.2f} mm): "
+        + ", ".join(f"{e:.4g}" for e in st.eigenvalues),
+        f"  condition number of Q: {st.condition_q:.4g}",
+        f"  lowest cable tension: {st.min_tension_n:.3f} N",
+        "  K = elastic + geometric (N/m):",
+    ]
     for name, M in (("elastic", st.elastic), ("geometric", st.geometric)):
         lines.append(f"    {name}:")
         lines += ["      " + " ".join(f"{v:11.4g}" for v in row) for row in M]

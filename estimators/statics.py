@@ -11,7 +11,7 @@ from estimators.mechanism import Mechanism
 
 def to3(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
-    return np.concatenate([v, np.zeros(v.shape[:-1] + (3 - v.shape[-1],))], -1)
+    return np.concatenate([v, np.zeros((*v.shape[:-1], 3 - v.shape[-1]))], -1)
 
 
 class Model:

@@ -46,11 +46,15 @@ class ValidityConfig:
 
 def redundancy_note(redundancy: int) -> str:
     if redundancy <= 0:
-        return ("no redundancy: as many cables as degrees of freedom, so a sensor that is off, noisy or stuck "
-                "cannot be detected from the readings; only the device's own status bits mark samples invalid")
+        return (
+            "no redundancy: as many cables as degrees of freedom, so a sensor that is off, noisy or stuck "
+            "cannot be detected from the readings; only the device's own status bits mark samples invalid"
+        )
     if redundancy == 1:
-        return ("one redundant cable: a sensor that is off or noisier than declared is detected, but which "
-                "sensor cannot be told")
+        return (
+            "one redundant cable: a sensor that is off or noisier than declared is detected, but which "
+            "sensor cannot be told"
+        )
     return f"{redundancy} redundant cables: a sensor that is off is detected and, in most poses, named"
 
 
@@ -60,14 +64,18 @@ DEFAULT_VALIDITY = ValidityConfig()
 class ConsistencyTest:
     """The three tests, streaming (``check``) and over recorded rows (``check_rows``), alike."""
 
-    def __init__(self, redundancy: int, cable_names: tuple[str, ...], config: ValidityConfig = DEFAULT_VALIDITY) -> None:
+    def __init__(
+        self, redundancy: int, cable_names: tuple[str, ...], config: ValidityConfig = DEFAULT_VALIDITY
+    ) -> None:
         self.r, self.names, self.config = redundancy, cable_names, config
         self.enabled = redundancy > 0
         a = config.alpha
         self.sample_limit = float(stats.chi2.ppf(1 - a, redundancy)) if self.enabled else np.inf
         shortest = min(config.windows)
-        self.window_limits = [float(stats.chi2.ppf(1 - a * shortest / n, redundancy * n)) if self.enabled else np.inf
-                              for n in config.windows]
+        self.window_limits = [
+            float(stats.chi2.ppf(1 - a * shortest / n, redundancy * n)) if self.enabled else np.inf
+            for n in config.windows
+        ]
         self.reset()
 
     def reset(self) -> None:
@@ -119,8 +127,10 @@ class ConsistencyTest:
         return reasons
 
     def _sample_reason(self, chi2: float, w: np.ndarray) -> str:
-        head = (f"cable lengths disagree: chi2 {chi2:.1f} above {self.sample_limit:.1f} (chi-square, {self.r} "
-                f"dof, false alarm {self.config.alpha:g})")
+        head = (
+            f"cable lengths disagree: chi2 {chi2:.1f} above {self.sample_limit:.1f} (chi-square, {self.r} "
+            f"dof, false alarm {self.config.alpha:g})"
+        )
         order = np.argsort(-np.abs(w))
         if self.r < 2 or abs(w[order[0]]) == 0.0:
             return head + "; the channel cannot be told with one redundant cable" if self.r == 1 else head
@@ -131,5 +141,7 @@ class ConsistencyTest:
         return head + f"; most likely {self.names[first]} (w = {w[first]:+.1f})"
 
     def _window_reason(self, n: int, total: float, limit: float) -> str:
-        return (f"sensor noise above its declared level: over the last {n} samples the length residual's variance "
-                f"is {total / (self.r * n):.2f} times the declared (limit {limit / (self.r * n):.2f})")
+        return (
+            f"sensor noise above its declared level: over the last {n} samples the length residual's variance "
+            f"is {total / (self.r * n):.2f} times the declared (limit {limit / (self.r * n):.2f})"
+        )

@@ -24,9 +24,17 @@ class SimulatedBench:
     bench moves instead (``dynamics``), one integration step per tick, and load steps ring or creep.
     """
 
-    def __init__(self, mech: Mechanism, schedule: LoadSchedule, rate_hz: float = 1000.0,
-                 noise_m: float = 1e-6, scale: ChannelScale | None = None, seed: int | None = 0,
-                 damping_n_s_per_m: float | None = None, stiffness_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        mech: Mechanism,
+        schedule: LoadSchedule,
+        rate_hz: float = 1000.0,
+        noise_m: float = 1e-6,
+        scale: ChannelScale | None = None,
+        seed: int | None = 0,
+        damping_n_s_per_m: float | None = None,
+        stiffness_scale: float = 1.0,
+    ) -> None:
         # The bench's springs may differ from the file: a model error that calibration must find.
         if stiffness_scale != 1.0:
             mech = dataclasses.replace(mech, k_spring=mech.k_spring * stiffness_scale)

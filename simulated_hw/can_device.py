@@ -10,6 +10,7 @@ SocketCAN received the frame; frames on the virtual bus get python-can's send ti
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import socket
@@ -105,7 +106,7 @@ class CanFrameSource:
         counts = np.clip(counts, -COUNT_LIMIT, COUNT_LIMIT)
         frames = []
         counter = seq + self.counter_offset
-        for ch, c, v, sat in zip(self.channels, counts, velocity, saturated):
+        for ch, c, v, sat in zip(self.channels, counts, velocity, saturated, strict=True):
             if ch.kind == "spring":
                 frames.append(spring_frame(ch.node, int(c), int(sat), counter))
             else:
@@ -122,12 +123,16 @@ class CanFrameSource:
             if self._rng.random() < f.corrupt_rate:
                 buf = bytearray(data)
                 buf[int(self._rng.integers(0, len(buf) - 1))] ^= 0x10
-                data = bytes(buf)
                 f.corrupted += 1
-            out.append(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, timestamp=t))
+            else:
+                buf = data
+            out.append(can.Message(arbitration_id=can_id, data=bytes(buf), is_extended_id=False, timestamp=t))
         if self._rng.random() < f.bus_error_rate:
-            out.append(can.Message(arbitration_id=0x20000004, is_error_frame=True, is_extended_id=True, data=b"\x00" * 8,
-                                   timestamp=t))
+            out.append(
+                can.Message(
+                    arbitration_id=0x20000004, is_error_frame=True, is_extended_id=True, data=b"\x00" * 8, timestamp=t
+                )
+            )
             f.bus_errors += 1
         f.sent += len(out)
         return out
@@ -224,7 +229,7 @@ class SlcanDevice(_Paced):
             data = b""
         self._unsent += data
         try:
-            self._unsent = self._unsent[os.write(self.master, self._unsent):] if self._unsent else b""
+            self._unsent = self._unsent[os.write(self.master, self._unsent) :] if self._unsent else b""
         except BlockingIOError:
             pass
         except OSError:
@@ -238,10 +243,8 @@ class SlcanDevice(_Paced):
     def close(self) -> None:
         super().close()
         for fd in (self.master, self._slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
 
 class SocketcandDevice(_Paced):

@@ -71,7 +71,11 @@ class Dynamics:
         ph = self.physics
         size = float(np.max(np.linalg.norm(ph.mobile, axis=1)))
         # A's inertia about its centre of mass: given, or that of a disc of A's size (assumed).
-        self.inertia = inertia_kg_m2 if inertia_kg_m2 is not None else float(mech.extra.get("inertia_kg_m2", 0.5 * mech.mass_kg * size**2))
+        self.inertia = (
+            inertia_kg_m2
+            if inertia_kg_m2 is not None
+            else float(mech.extra.get("inertia_kg_m2", 0.5 * mech.mass_kg * size**2))
+        )
         self.state = DynamicState(0.0, ph.unloaded.coords.copy(), np.zeros(ph.n_coords))
         self.refresh_every = 10
         self._steps = 0

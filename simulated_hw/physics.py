@@ -39,7 +39,7 @@ class Balance:
 
 def _to3(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
-    return np.concatenate([v, np.zeros(v.shape[:-1] + (3 - v.shape[-1],))], -1)
+    return np.concatenate([v, np.zeros((*v.shape[:-1], 3 - v.shape[-1]))], -1)
 
 
 class BenchPhysics:
@@ -53,7 +53,7 @@ class BenchPhysics:
         self.point_p = _to3(mech.point_p)
         self.weight = mech.mass_kg * _to3(mech.gravity)
         ks, kc = mech.k_spring, mech.k_cable
-        self.k_series = np.array([s if np.isinf(c) else 1.0 / (1.0 / s + 1.0 / c) for s, c in zip(ks, kc)])
+        self.k_series = np.array([s if np.isinf(c) else 1.0 / (1.0 / s + 1.0 / c) for s, c in zip(ks, kc, strict=True)])
         self.rest = np.linalg.norm(self.fixed - self.mobile, axis=1)
         # MM3 turns about its revolute joint at O (A's and B's origin); the joint takes the forces.
         self.joint = mech.model == "MM3"
@@ -129,12 +129,20 @@ class BenchPhysics:
 
     def _solve(self, start: np.ndarray, wrench: np.ndarray) -> np.ndarray | None:
         with np.errstate(over="ignore", invalid="ignore"):  # an absurd load overflows: that is a None here
-            sol = least_squares(self._net_wrench, start, args=(wrench[:3], wrench[3:]), method="lm",
-                                xtol=1e-15, ftol=1e-15, gtol=1e-15)
+            sol = least_squares(
+                self._net_wrench, start, args=(wrench[:3], wrench[3:]), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15
+            )
         return sol.x if np.all(np.isfinite(sol.fun)) and np.max(np.abs(sol.fun)) <= 1e-9 else None
 
     def balance_at(self, x: np.ndarray) -> Balance:
         """The bench's state at coordinates x (p and rotation vector; MM3: the angle)."""
         p, R, _, _, lengths, tensions = self.state(x)
-        return Balance(p, R.as_matrix(), lengths, tensions, tensions / self.mech.k_spring, p + R.apply(self.point_p),
-                       np.array(x, dtype=float))
+        return Balance(
+            p,
+            R.as_matrix(),
+            lengths,
+            tensions,
+            tensions / self.mech.k_spring,
+            p + R.apply(self.point_p),
+            np.array(x, dtype=float),
+        )

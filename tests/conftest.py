@@ -54,7 +54,9 @@ class Processes:
 
     def start(self, *args: str, **kw) -> subprocess.Popen:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}
-        p = subprocess.Popen(daq_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **kw)
+        p = subprocess.Popen(
+            daq_command(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **kw
+        )
         self.procs.append(p)
         return p
 
@@ -127,7 +129,7 @@ def open_and_read(driver, seconds: float, at_least: int = 0) -> list:
 def wait_until(predicate, timeout: float, interval: float = 0.05):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if (value := predicate()):
+        if value := predicate():
             return value
         time.sleep(interval)
     raise TimeoutError(f"condition not met within {timeout} s")

@@ -58,8 +58,12 @@ def test_estimate_cli_round_trip(tmp_path):
     loads = np.array([[0, 0, -3.25], [1.0, 2.0, -6.0], [0, 0, 0]])
     rows = [(physics.balance(f).spring_stretch - physics.unloaded.spring_stretch) * 1e3 for f in loads]
     src = tmp_path / "in.csv"
-    src.write_text(",".join(["t", *mech.cable_names]) + "\n" + "\n".join(
-        ",".join([str(i), *(repr(float(x)) for x in r)]) for i, r in enumerate(rows)) + "\n")
+    src.write_text(
+        ",".join(["t", *mech.cable_names])
+        + "\n"
+        + "\n".join(",".join([str(i), *(repr(float(x)) for x in r)]) for i, r in enumerate(rows))
+        + "\n"
+    )
     out = tmp_path / "out.csv"
     p = run("estimate", "--mechanism", "mm2_bench_ii", "--input", str(src), "--output", str(out))
     assert p.returncode == 0, p.stderr

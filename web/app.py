@@ -36,8 +36,12 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app = FastAPI(title="MIRI cable-driven sensing DAQ", version=__version__, lifespan=lifespan)
     app.add_middleware(BodyLimit, max_bytes=settings.api.max_body_bytes)
     if settings.api.cors_origins:  # closed unless configured: no CORS header at all
-        app.add_middleware(CORSMiddleware, allow_origins=settings.api.cors_origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Authorization", "Content-Type"])
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.api.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
     app.include_router(health.router, prefix="/api/v1")
     app.include_router(readings.router, prefix="/api/v1")
     app.include_router(tare.router, prefix="/api/v1")

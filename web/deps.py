@@ -20,12 +20,14 @@ def get_service(request: Request) -> Service:
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def require_token(service: ServiceDep,
-                  credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> None:
+def require_token(
+    service: ServiceDep, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> None:
     """Mutating endpoints: ``Authorization: Bearer <token>``, compared in constant time."""
     if credentials is None or not secrets.compare_digest(credentials.credentials.encode(), service.token.encode()):
-        raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>",
-                            headers={"WWW-Authenticate": "Bearer"})
+        raise HTTPException(
+            401, "a valid token is needed: Authorization: Bearer <token>", headers={"WWW-Authenticate": "Bearer"}
+        )
 
 
 Authorized = Depends(require_token)

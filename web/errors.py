@@ -32,17 +32,25 @@ def api_fallback(prefix: str) -> APIRouter:
     Without it the dashboard, mounted at /, would answer 404 to a known path with a wrong method."""
     router = APIRouter()
 
-    @router.api_route(prefix + "/{rest:path}", methods=["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"],
-                      include_in_schema=False)
+    @router.api_route(
+        prefix + "/{rest:path}",
+        methods=["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"],
+        include_in_schema=False,
+    )
     def fallback(request: Request, rest: str):
         path = request.scope["path"]
-        methods = {m.upper() for template, ops in request.app.openapi()["paths"].items()
-                   if compile_path(template)[0].match(path) for m in ops}
+        methods = {
+            m.upper()
+            for template, ops in request.app.openapi()["paths"].items()
+            if compile_path(template)[0].match(path)
+            for m in ops
+        }
         if not methods:
             raise HTTPException(404, f"no endpoint {path}")
         if "GET" in methods:
             methods.add("HEAD")
-        raise HTTPException(405, f"{request.method} is not allowed on {path}",
-                            headers={"Allow": ", ".join(sorted(methods))})
+        raise HTTPException(
+            405, f"{request.method} is not allowed on {path}", headers={"Allow": ", ".join(sorted(methods))}
+        )
 
     return router

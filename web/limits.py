@@ -52,8 +52,13 @@ class BodyLimit:
 
     async def _refuse(self, send):
         body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes"}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+            }
+        )
         await send({"type": "http.response.body", "body": body})
 
 
@@ -75,6 +80,8 @@ def exposure_warning(host: str) -> str | None:
     if host in LOOPBACK:
         return None
     bar = "!" * 78
-    return (f"{bar}\nWARNING: the REST API listens on {host}, beyond this machine. Reads are open to anyone who can\n"
-            "reach it; mutating endpoints need the token. Put it behind a firewall or a TLS proxy on a\n"
-            f"hospital network, and prefer --api-host 127.0.0.1.\n{bar}")
+    return (
+        f"{bar}\nWARNING: the REST API listens on {host}, beyond this machine. Reads are open to anyone who can\n"
+        "reach it; mutating endpoints need the token. Put it behind a firewall or a TLS proxy on a\n"
+        f"hospital network, and prefer --api-host 127.0.0.1.\n{bar}"
+    )

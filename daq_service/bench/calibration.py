@@ -78,8 +78,12 @@ def _mean_or_none(rows: list) -> list[float] | None:
     return m.tolist() if np.all(np.isfinite(m)) else None
 
 
-def point_from_readings(applied_force: list[float], readings: list, measured_displacement: list[float] | None = None,
-                        applied_torque: list[float] | None = None) -> Point:
+def point_from_readings(
+    applied_force: list[float],
+    readings: list,
+    measured_displacement: list[float] | None = None,
+    applied_torque: list[float] | None = None,
+) -> Point:
     """A point from valid readings (``daq_service.reading.Reading``) under a known load: the
     estimator's uncalibrated values averaged, the force's spread their standard deviation."""
     if not readings:
@@ -87,13 +91,17 @@ def point_from_readings(applied_force: list[float], readings: list, measured_dis
     es = [r.estimate for r in readings]
     forces = np.array([e.force for e in es], dtype=float)
     return Point(
-        [float(v) for v in applied_force], forces.mean(axis=0).tolist(), forces.std(axis=0).tolist(),
-        np.mean([e.displacement for e in es], axis=0).tolist(), len(readings),
+        [float(v) for v in applied_force],
+        forces.mean(axis=0).tolist(),
+        forces.std(axis=0).tolist(),
+        np.mean([e.displacement for e in es], axis=0).tolist(),
+        len(readings),
         None if measured_displacement is None else [float(v) for v in measured_displacement],
         applied_torque=None if applied_torque is None else [float(v) for v in applied_torque],
         estimated_torque=_mean_or_none([e.torque for e in es]),
         sigma_force=_mean_or_none([e.sigma_force for e in es]),
-        sigma_torque=_mean_or_none([e.sigma_torque for e in es]))
+        sigma_torque=_mean_or_none([e.sigma_torque for e in es]),
+    )
 
 
 def _vec(v) -> str:
@@ -111,9 +119,11 @@ def implausible(point: Point, max_relative: float = MAX_RELATIVE, floor_n: float
         allowed = max(allowed, SIGMAS * float(np.linalg.norm(point.sigma_force)))
     if off <= allowed:
         return None
-    return (f"the estimate {_vec(estimated)} N is {off:.3f} N from the applied force {_vec(applied)} N, more than "
-            f"the {allowed:.3f} N allowed: hang the load, or add the point anyway (\"force\": true, or "
-            "daq-service calibrate point --implausible-ok)")
+    return (
+        f"the estimate {_vec(estimated)} N is {off:.3f} N from the applied force {_vec(applied)} N, more than "
+        f'the {allowed:.3f} N allowed: hang the load, or add the point anyway ("force": true, or '
+        "daq-service calibrate point --implausible-ok)"
+    )
 
 
 def _condition(E: np.ndarray, axes: list[int]) -> tuple[float, np.ndarray, np.ndarray]:
@@ -155,8 +165,10 @@ def _weak(E: np.ndarray, axes: list[int], max_condition: float, q: _Quantity) ->
     cond, s, directions = _condition(E, axes)
     weak = [_direction(directions[i]) for i in range(len(axes)) if s[0] == 0 or s[i] * max_condition < s[0]]
     along = weak[0] if len(weak) == 1 else ", ".join(weak[:-1]) + " and " + weak[-1]
-    return (f"the points' {q.varies} barely vary along {along}: condition {cond:.3g} > {max_condition:g}; "
-            f"{q.remedy} along {'it' if len(weak) == 1 else 'them'} for a matrix fit, or fit a gain")
+    return (
+        f"the points' {q.varies} barely vary along {along}: condition {cond:.3g} > {max_condition:g}; "
+        f"{q.remedy} along {'it' if len(weak) == 1 else 'them'} for a matrix fit, or fit a gain"
+    )
 
 
 @dataclass(frozen=True)
@@ -204,8 +216,9 @@ def _loo(kind: str, E: np.ndarray, A: np.ndarray, axes: list[int]) -> np.ndarray
     return np.array(rows)
 
 
-def _fit_linear(E: np.ndarray, A: np.ndarray, axes: list[int], kind: str, max_condition: float,
-                q: _Quantity) -> _Linear:
+def _fit_linear(
+    E: np.ndarray, A: np.ndarray, axes: list[int], kind: str, max_condition: float, q: _Quantity
+) -> _Linear:
     """The matrix when ``kind`` asks for it and the points allow it, else (``auto``) the gain."""
     n, notes = len(E), []
     cond = _condition(E, axes)[0] if n >= 2 else math.inf
@@ -271,15 +284,25 @@ class Fit:
     torque_fit_residual_rms_nm: list[float] | None = None  # in-sample, N m
     torque_condition: float | None = None  # of the centred estimated torques
 
-    def correct(self, force: np.ndarray, torque: np.ndarray, displacement: np.ndarray,
-                sigma_force: np.ndarray | None, sigma_torque: np.ndarray | None) -> tuple:
+    def correct(
+        self,
+        force: np.ndarray,
+        torque: np.ndarray,
+        displacement: np.ndarray,
+        sigma_force: np.ndarray | None,
+        sigma_torque: np.ndarray | None,
+    ) -> tuple:
         """(force N, torque N m, displacement m, sigma_force N, sigma_torque N m), corrected; the
         1 sigmas through the same linear maps, axes independent: sqrt(diag(C diag(sigma^2) C^T))
         (a NaN sigma, an invalid estimate's, stays NaN; None stays None)."""
         C, b, C2, D, c, D2 = self._maps
-        return (C @ force + b, D @ torque + c, self.correct_displacement(displacement),
-                None if sigma_force is None else np.sqrt(C2 @ (sigma_force * sigma_force)),
-                None if sigma_torque is None else np.sqrt(D2 @ (sigma_torque * sigma_torque)))
+        return (
+            C @ force + b,
+            D @ torque + c,
+            self.correct_displacement(displacement),
+            None if sigma_force is None else np.sqrt(C2 @ (sigma_force * sigma_force)),
+            None if sigma_torque is None else np.sqrt(D2 @ (sigma_torque * sigma_torque)),
+        )
 
     @cached_property
     def _maps(self) -> tuple[np.ndarray, ...]:
@@ -299,9 +322,13 @@ class Fit:
         """A fit as saved; one saved before leave-one-out residuals has its in-sample ones moved to
         ``fit_residual_rms_n`` and no leave-one-out ones (None), with a note saying so."""
         if "fit_residual_rms_n" not in d:
-            d = {**d, "fit_residual_rms_n": d["residual_rms_n"], "residual_rms_n": [None] * 3,
-                 "residual_max_n": [None] * 3,
-                 "notes": [*d.get("notes", []), "fitted before leave-one-out residuals: in-sample residuals only"]}
+            d = {
+                **d,
+                "fit_residual_rms_n": d["residual_rms_n"],
+                "residual_rms_n": [None] * 3,
+                "residual_max_n": [None] * 3,
+                "notes": [*d.get("notes", []), "fitted before leave-one-out residuals: in-sample residuals only"],
+            }
         return cls(**d)
 
 
@@ -319,11 +346,23 @@ def fit_points(points: list[Point], dim: int, kind: str = "auto", max_condition:
         raise CalibrationError(f"kind must be one of {', '.join(KINDS)}, not {kind!r}")
     if not points:
         raise CalibrationError("no points: add at least one with a known load")
-    A, E = _rows([p.applied_force for p in points], "applied force"), _rows([p.estimated_force for p in points],
-                                                                             "estimated force")
+    A, E = (
+        _rows([p.applied_force for p in points], "applied force"),
+        _rows([p.estimated_force for p in points], "estimated force"),
+    )
     force = _fit_linear(E, A, list(range(dim)), kind, max_condition, FORCE)
-    fit = Fit(force.kind, force.matrix.tolist(), force.bias.tolist(), force.gain, None, _rms(force.loo),
-              _max(force.loo), _rms(force.in_sample), force.condition, list(force.notes))
+    fit = Fit(
+        force.kind,
+        force.matrix.tolist(),
+        force.bias.tolist(),
+        force.gain,
+        None,
+        _rms(force.loo),
+        _max(force.loo),
+        _rms(force.in_sample),
+        force.condition,
+        list(force.notes),
+    )
     _fit_torque(fit, points, dim, kind, max_condition)
     with_d = [p for p in points if p.measured_displacement is not None]
     if with_d:
@@ -344,8 +383,10 @@ def _fit_torque(fit: Fit, points: list[Point], dim: int, kind: str, max_conditio
         raise CalibrationError("a point carries an applied torque but no estimated torque")
     if len(with_t) < len(points):
         fit.notes.append(f"torque fitted on the {len(with_t)} of {len(points)} points that carry an applied torque")
-    A, E = _rows([p.applied_torque for p in with_t], "applied torque"), _rows([p.estimated_torque for p in with_t],
-                                                                               "estimated torque")
+    A, E = (
+        _rows([p.applied_torque for p in with_t], "applied torque"),
+        _rows([p.estimated_torque for p in with_t], "estimated torque"),
+    )
     try:
         torque = _fit_linear(E, A, [0, 1, 2] if dim == 3 else [2], kind, max_condition, TORQUE)
     except CalibrationError as exc:
@@ -375,8 +416,15 @@ class Calibration:
     @classmethod
     def from_dict(cls, d: dict) -> Calibration:
         fit = Fit.from_dict(d["fit"]) if d.get("fit") else None
-        return cls(d["id"], d["mechanism"], d["software_version"], d["created_at"],
-                   [Point(**p) for p in d.get("points", [])], fit, d.get("applied_at"))
+        return cls(
+            d["id"],
+            d["mechanism"],
+            d["software_version"],
+            d["created_at"],
+            [Point(**p) for p in d.get("points", [])],
+            fit,
+            d.get("applied_at"),
+        )
 
 
 def new_calibration(mechanism: str, version: str) -> Calibration:

@@ -62,8 +62,10 @@ def valid_only(readings: list[Reading]) -> list[Reading]:
     """The valid readings of an average, or TooManyInvalid naming how many were not and why."""
     bad = [r for r in readings if not r.valid]
     if len(bad) > MAX_INVALID_FRACTION * len(readings):
-        raise TooManyInvalid(f"{len(bad)} of {len(readings)} samples invalid (at most "
-                             f"{MAX_INVALID_FRACTION:.0%} may be): {bad[0].reason}")
+        raise TooManyInvalid(
+            f"{len(bad)} of {len(readings)} samples invalid (at most "
+            f"{MAX_INVALID_FRACTION:.0%} may be): {bad[0].reason}"
+        )
     return [r for r in readings if r.valid]
 
 
@@ -109,8 +111,14 @@ class Lease:
 
 
 class BenchController:
-    def __init__(self, data_dir: Path, device_id: str, pipeline: Pipeline, sim: SimControl | None = None,
-                 stiffness_uncertainty: float = 0.0) -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        device_id: str,
+        pipeline: Pipeline,
+        sim: SimControl | None = None,
+        stiffness_uncertainty: float = 0.0,
+    ) -> None:
         self.pipeline, self.sim = pipeline, sim
         mech = pipeline.estimator.mech
         self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
@@ -128,8 +136,10 @@ class BenchController:
         self._lockfile = self._lock_folder()
         legacy = Path(data_dir) / mech.name
         if (legacy / "tare.json").exists() or (legacy / "calibrations").exists():
-            self._warn(f"{legacy} holds a tare or calibrations from before per-device folders: not used; move "
-                       f"its files into {self.dir} to use them")
+            self._warn(
+                f"{legacy} holds a tare or calibrations from before per-device folders: not used; move "
+                f"its files into {self.dir} to use them"
+            )
         self._load()
         from daq_service.bench.experiments import Experiments
 
@@ -146,8 +156,10 @@ class BenchController:
             fh.seek(0)
             other = fh.read().strip() or "another process"
             fh.close()
-            raise DeviceInUse(f"{self.dir} is in use by {other} with device id '{self.device_id}': give this "
-                              "service its own --device-id, or stop the other") from None
+            raise DeviceInUse(
+                f"{self.dir} is in use by {other} with device id '{self.device_id}': give this "
+                "service its own --device-id, or stop the other"
+            ) from None
         fh.truncate(0)
         fh.write(f"pid {os.getpid()}")
         fh.flush()
@@ -169,8 +181,10 @@ class BenchController:
         """Take the bench for ``holder`` (released with ``release``, from any thread), or Conflict
         naming who holds it."""
         if not self._owner.acquire(blocking=False):
-            raise Conflict(f"the bench is busy: {self._holder} holds it; wait for it to finish"
-                           + (" or cancel it" if (self._holder or "").startswith("experiment") else ""))
+            raise Conflict(
+                f"the bench is busy: {self._holder} holds it; wait for it to finish"
+                + (" or cancel it" if (self._holder or "").startswith("experiment") else "")
+            )
         self._holder = holder
         return Lease(holder)
 
@@ -234,9 +248,12 @@ class BenchController:
         fit = cal.fit
         if fit is None:
             return ""
-        for name, value, shape in (("fit.matrix", fit.matrix, (3, 3)), ("fit.bias", fit.bias, (3,)),
-                                   ("fit.torque_matrix", fit.torque_matrix, (3, 3)),
-                                   ("fit.torque_bias", fit.torque_bias, (3,))):
+        for name, value, shape in (
+            ("fit.matrix", fit.matrix, (3, 3)),
+            ("fit.bias", fit.bias, (3,)),
+            ("fit.torque_matrix", fit.torque_matrix, (3, 3)),
+            ("fit.torque_bias", fit.torque_bias, (3,)),
+        ):
             try:
                 a = np.asarray(value, dtype=float)
             except ValueError:
@@ -267,8 +284,9 @@ class BenchController:
             self.sessions.pop(unapplied.pop(0))
 
     # averages
-    def collect(self, samples: int, lease: Lease | None = None,
-                progress: Callable[[int], None] | None = None) -> list[Reading]:
+    def collect(
+        self, samples: int, lease: Lease | None = None, progress: Callable[[int], None] | None = None
+    ) -> list[Reading]:
         """The next ``samples`` readings; refused while someone else holds the bench."""
         with self.hold(f"an average of {samples} samples", lease):
             try:
@@ -287,9 +305,14 @@ class BenchController:
         self.pipeline.offsets = np.array(tare.offsets_m)  # one reference swap: between two samples
         self.pipeline.estimator.reset()
 
-    def take_tare(self, samples: int = DEFAULT_SAMPLES, max_spread_m: float = MAX_SPREAD_M,
-                  allow_loaded: bool = False, lease: Lease | None = None,
-                  progress: Callable[[int], None] | None = None) -> Tare:
+    def take_tare(
+        self,
+        samples: int = DEFAULT_SAMPLES,
+        max_spread_m: float = MAX_SPREAD_M,
+        allow_loaded: bool = False,
+        lease: Lease | None = None,
+        progress: Callable[[int], None] | None = None,
+    ) -> Tare:
         """Average ``samples`` and make them the zero. Refused, unless ``allow_loaded``, when the
         bench is loaded: on the simulator, while it has a load hung; on hardware, when the readings
         under the zero in use (a measured one) show a force beyond their own sigma."""
@@ -311,9 +334,11 @@ class BenchController:
         if self.sim is not None and not allow_loaded:
             load = np.asarray(self.sim.hung_load(), float)
             if np.any(np.abs(load) > 1e-9):
-                raise Conflict(f"the simulator has {np.round(load, 3).tolist()} N hung at P: take it off first "
-                               "(daq-service sim-load 0 0 0, or POST /api/v1/sim/load {\"force\": [0, 0, 0]}), "
-                               "or ask with allow_loaded")
+                raise Conflict(
+                    f"the simulator has {np.round(load, 3).tolist()} N hung at P: take it off first "
+                    '(daq-service sim-load 0 0 0, or POST /api/v1/sim/load {"force": [0, 0, 0]}), '
+                    "or ask with allow_loaded"
+                )
 
     def _loaded(self, readings: list[Reading]) -> str:
         """Why these readings, under the zero in use, look loaded; empty when they do not or when
@@ -323,15 +348,19 @@ class BenchController:
         valid = [r for r in readings if r.valid]
         if len(valid) < len(readings) / 2:
             reason = next(r.reason for r in readings if not r.valid)
-            return (f"{len(readings) - len(valid)} of {len(readings)} readings are invalid under the zero in use "
-                    f"({reason}): the bench looks loaded")
+            return (
+                f"{len(readings) - len(valid)} of {len(readings)} readings are invalid under the zero in use "
+                f"({reason}): the bench looks loaded"
+            )
         force = np.mean([r.estimate.force for r in valid], axis=0)
         sigma = np.mean([r.estimate.sigma_force for r in valid], axis=0)
         allowed = TARE_MAX_SIGMAS * np.hypot(sigma, self.stiffness_uncertainty * np.abs(force))
         if np.any(np.abs(force) > allowed):
             axis = int(np.argmax(np.abs(force) / np.maximum(allowed, 1e-12)))
-            return (f"the bench reads {np.round(force, 3).tolist()} N under the zero in use, {'xyz'[axis]} beyond "
-                    f"{TARE_MAX_SIGMAS:g} sigma ({allowed[axis]:.3f} N): it looks loaded")
+            return (
+                f"the bench reads {np.round(force, 3).tolist()} N under the zero in use, {'xyz'[axis]} beyond "
+                f"{TARE_MAX_SIGMAS:g} sigma ({allowed[axis]:.3f} N): it looks loaded"
+            )
         return ""
 
     def _push_history(self) -> None:
@@ -344,8 +373,9 @@ class BenchController:
         with self.hold("a tare rollback"), self._lock:
             if self.tare.source != "measured" and not self.tare_history:
                 raise Conflict("no tare has been taken: the model's zero is in use, nothing to roll back")
-            previous = self.tare_history[-1] if self.tare_history else model_tare(self.pipeline.model_offsets,
-                                                                                  self.cables)
+            previous = (
+                self.tare_history[-1] if self.tare_history else model_tare(self.pipeline.model_offsets, self.cables)
+            )
             self.tare_history = self.tare_history[:-1]
             write_json(self.dir / "tare_history.json", records.dump(TareHistory(self.tare_history)))
             write_json(self.dir / "tare.json", previous.as_dict())
@@ -378,9 +408,17 @@ class BenchController:
             raise NotFound(f"no calibration session {cal_id!r}")
         return self.sessions[cal_id]
 
-    def add_point(self, cal_id: str, applied_force: list[float], measured_displacement: list[float] | None,
-                  samples: int, max_spread_n: float, applied_torque: list[float] | None = None,
-                  force: bool = False, progress: Callable[[int], None] | None = None) -> Point:
+    def add_point(
+        self,
+        cal_id: str,
+        applied_force: list[float],
+        measured_displacement: list[float] | None,
+        samples: int,
+        max_spread_n: float,
+        applied_torque: list[float] | None = None,
+        force: bool = False,
+        progress: Callable[[int], None] | None = None,
+    ) -> Point:
         """Average ``samples`` under a known load into a point of session ``cal_id``; refused while
         the reading moves, and (unless ``force``) when the estimate is implausibly far from the load."""
         from daq_service.bench.calibration import implausible, point_from_readings
@@ -395,8 +433,10 @@ class BenchController:
             point = point_from_readings(applied_force, readings, measured_displacement, applied_torque)
             spread = np.asarray(point.spread_force)
             if np.any(spread > max_spread_n):
-                raise Conflict(f"the reading moves: force spreads {spread.max():.4f} N (1 sigma), "
-                               f"more than {max_spread_n} N; wait for the load to settle")
+                raise Conflict(
+                    f"the reading moves: force spreads {spread.max():.4f} N (1 sigma), "
+                    f"more than {max_spread_n} N; wait for the load to settle"
+                )
             # The paper's model reads bench II about 60 % low before its VF: a wider tolerance for it.
             tolerance = PLAUSIBLE_RELATIVE[self.pipeline.estimator.model]
             if not force and (why := implausible(point, max_relative=tolerance)):
@@ -413,15 +453,18 @@ class BenchController:
         if cal.applied_at is not None:
             raise Conflict(f"calibration {cal_id} has been applied: start a new session to add points")
         if len(cal.points) >= MAX_POINTS:
-            raise Conflict(f"calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it, "
-                           "or start a new session")
+            raise Conflict(
+                f"calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it, "
+                "or start a new session"
+            )
         return cal
 
     def fit(self, cal_id: str, kind: str = "auto"):
         cal = self.session(cal_id)
         if cal.applied_at is not None:
-            raise Conflict(f"calibration {cal_id} has been applied: its fit is the one in use; start a new "
-                           "session to fit another")
+            raise Conflict(
+                f"calibration {cal_id} has been applied: its fit is the one in use; start a new session to fit another"
+            )
         try:
             fit = fit_points(cal.points, self.dim, kind)
         except CalibrationError as exc:
@@ -468,4 +511,13 @@ class DeviceInUse(Conflict):
     """Another service has this device's folder."""
 
 
-__all__ = ["BenchController", "Conflict", "DeviceInUse", "Lease", "NotFound", "NotSimulated", "SimControl", "TareRefused"]
+__all__ = [
+    "BenchController",
+    "Conflict",
+    "DeviceInUse",
+    "Lease",
+    "NotFound",
+    "NotSimulated",
+    "SimControl",
+    "TareRefused",
+]

@@ -127,9 +127,16 @@ def load_protocol(name_or_path: str | Path) -> ExperimentProtocol:
         timeout = float(doc.get("settle_timeout_s", SETTLE_TIMEOUT_S))
         if not timeout > 0:
             raise ExperimentError(f"{path}: key 'settle_timeout_s': must be above 0 s, got {timeout}")
-        return ExperimentProtocol(doc["name"], doc["mechanism"], doc.get("description", ""), tuple(steps),
-                                  float(doc.get("settle_spread_n", 0.02)), int(doc.get("window_samples", 500)),
-                                  bool(doc.get("tare_first", True)), timeout)
+        return ExperimentProtocol(
+            doc["name"],
+            doc["mechanism"],
+            doc.get("description", ""),
+            tuple(steps),
+            float(doc.get("settle_spread_n", 0.02)),
+            int(doc.get("window_samples", 500)),
+            bool(doc.get("tare_first", True)),
+            timeout,
+        )
     except KeyError as exc:
         raise ExperimentError(f"{path}: key {exc.args[0]!r}: missing") from exc
 
@@ -195,8 +202,10 @@ class TerminalOperator(Operator):
         self._pending = b""  # read from the descriptor, not yet a whole line
 
     def apply(self, step: Step, index: int) -> None:
-        prompt = (f"step {index + 1}: hang {step.label} at P ({list(step.force)} N), then Enter "
-                  "[or type the measured displacement of P in mm, x y z]: ")
+        prompt = (
+            f"step {index + 1}: hang {step.label} at P ({list(step.force)} N), then Enter "
+            "[or type the measured displacement of P in mm, x y z]: "
+        )
         while True:
             answer = self._ask(prompt).strip()
             try:
@@ -333,8 +342,20 @@ class RunRecord:
 
     @classmethod
     def of(cls, meta: Metadata, folder: Path, waiting_for_step: int | None = None) -> RunRecord:
-        return cls(meta.id, meta.protocol.name, meta.state, meta.error, meta.notes, meta.started_at, meta.finished_at,
-                   len(meta.rows), len(meta.protocol.steps), folder, list(meta.rows), waiting_for_step)
+        return cls(
+            meta.id,
+            meta.protocol.name,
+            meta.state,
+            meta.error,
+            meta.notes,
+            meta.started_at,
+            meta.finished_at,
+            len(meta.rows),
+            len(meta.protocol.steps),
+            folder,
+            list(meta.rows),
+            waiting_for_step,
+        )
 
 
 def configuration(settings: Settings) -> dict:
@@ -490,8 +511,10 @@ class ExperimentRun:
                     return valid_only(self.bench.collect(p.window_samples, self.lease, self._tick))
                 except TooManyInvalid as exc:
                     last = str(exc)
-        raise ExperimentError(f"the reading did not settle within {p.settle_timeout_s:g} s: last, {last}; "
-                              f"settled means under {p.settle_spread_n} N (the protocol's settle_spread_n)")
+        raise ExperimentError(
+            f"the reading did not settle within {p.settle_timeout_s:g} s: last, {last}; "
+            f"settled means under {p.settle_spread_n} N (the protocol's settle_spread_n)"
+        )
 
     def _row(self, i: int, step: Step, readings: list[Reading]) -> Row:
         cf = np.mean([r.force for r in readings], axis=0)
@@ -499,10 +522,20 @@ class ExperimentRun:
         cd = np.mean([r.displacement for r in readings], axis=0)
         mf = np.array(step.force)
         md = self.operator.measured_displacement()
-        return Row(i + 1, step.label, mf.tolist(), cf.tolist(), float(np.linalg.norm(mf)), float(np.linalg.norm(cf)),
-                   float(np.linalg.norm(cf - mf) / max(np.linalg.norm(mf), 1e-12) * 100), sigma.tolist(),
-                   None if md is None else md.tolist(), cd.tolist(),
-                   None if md is None else float(np.linalg.norm(cd - md)), len(readings))
+        return Row(
+            i + 1,
+            step.label,
+            mf.tolist(),
+            cf.tolist(),
+            float(np.linalg.norm(mf)),
+            float(np.linalg.norm(cf)),
+            float(np.linalg.norm(cf - mf) / max(np.linalg.norm(mf), 1e-12) * 100),
+            sigma.tolist(),
+            None if md is None else md.tolist(),
+            cd.tolist(),
+            None if md is None else float(np.linalg.norm(cd - md)),
+            len(readings),
+        )
 
     def _write_table(self) -> None:
         import pyarrow as pa
@@ -511,15 +544,22 @@ class ExperimentRun:
 
         flat = []
         for r in self.rows:
-            flat.append({
-                "step": r.step, "label": r.label, "mf_n": r.mf_magnitude_n, "cf_n": r.cf_magnitude_n,
-                "force_error_pct": r.force_error_pct,
-                **{f"mf_{a}_n": v for a, v in zip("xyz", r.mf_n)}, **{f"cf_{a}_n": v for a, v in zip("xyz", r.cf_n)},
-                **{f"cf_sigma_{a}_n": v for a, v in zip("xyz", r.cf_sigma_n)},
-                "md_m": None if r.md_m is None else float(np.linalg.norm(r.md_m)),
-                "cd_m": float(np.linalg.norm(r.cd_m)), "displacement_error_m": r.displacement_error_m,
-                "samples": r.samples,
-            })
+            flat.append(
+                {
+                    "step": r.step,
+                    "label": r.label,
+                    "mf_n": r.mf_magnitude_n,
+                    "cf_n": r.cf_magnitude_n,
+                    "force_error_pct": r.force_error_pct,
+                    **{f"mf_{a}_n": v for a, v in zip("xyz", r.mf_n, strict=True)},
+                    **{f"cf_{a}_n": v for a, v in zip("xyz", r.cf_n, strict=True)},
+                    **{f"cf_sigma_{a}_n": v for a, v in zip("xyz", r.cf_sigma_n, strict=True)},
+                    "md_m": None if r.md_m is None else float(np.linalg.norm(r.md_m)),
+                    "cd_m": float(np.linalg.norm(r.cd_m)),
+                    "displacement_error_m": r.displacement_error_m,
+                    "samples": r.samples,
+                }
+            )
         table = pa.Table.from_pylist(flat)
         _replace(self.folder / "table.csv", lambda tmp: pacsv.write_csv(table, str(tmp)))
         _replace(self.folder / "table.parquet", lambda tmp: pq.write_table(table, str(tmp)))
@@ -600,21 +640,44 @@ class Experiments:
         """Where the runs' folders are: DATA_DIR/<device id>/<mechanism>/runs."""
         return self.bench.dir / "runs"
 
-    def begin(self, protocol: ExperimentProtocol, operator: Operator, notes: str = "",
-              progress: Callable[[int, int], None] | None = None, settings: Settings | None = None) -> ExperimentRun:
+    def begin(
+        self,
+        protocol: ExperimentProtocol,
+        operator: Operator,
+        notes: str = "",
+        progress: Callable[[int, int], None] | None = None,
+        settings: Settings | None = None,
+    ) -> ExperimentRun:
         """A ``ready`` run holding the bench, its folder and metadata.json written; ``execute`` runs
         it. Conflict when the protocol is for another mechanism or the bench is held (naming by what)."""
         if protocol.mechanism != self.bench.mechanism:
-            raise Conflict(f"protocol {protocol.name} is for {protocol.mechanism}; this bench is {self.bench.mechanism}")
+            raise Conflict(
+                f"protocol {protocol.name} is for {protocol.mechanism}; this bench is {self.bench.mechanism}"
+            )
         run_id = _new_id()
         lease = self.bench.acquire(f"experiment {run_id} ({protocol.name})")
         try:
             cal = self.bench.active()
-            meta = Metadata(run_id, protocol, self.bench.mechanism, self.bench.device_id,
-                            self.bench.pipeline.estimator.model, __version__, notes, operator.name,
-                            self.bench.describe_tare(), None if cal is None else records.dump(cal),
-                            configuration(settings) if settings is not None else {}, _now(), None, "ready", "",
-                            os.getpid(), [], process_identity(os.getpid()))
+            meta = Metadata(
+                run_id,
+                protocol,
+                self.bench.mechanism,
+                self.bench.device_id,
+                self.bench.pipeline.estimator.model,
+                __version__,
+                notes,
+                operator.name,
+                self.bench.describe_tare(),
+                None if cal is None else records.dump(cal),
+                configuration(settings) if settings is not None else {},
+                _now(),
+                None,
+                "ready",
+                "",
+                os.getpid(),
+                [],
+                process_identity(os.getpid()),
+            )
             folder = self.folder / f"{run_id}_{protocol.name}"
             folder.mkdir(parents=True, exist_ok=False)
             run = ExperimentRun(protocol, self.bench, operator, lease, meta, folder, progress)
@@ -633,8 +696,14 @@ class Experiments:
                 self._runs.pop(finished.pop(0))
         return run
 
-    def start(self, protocol: ExperimentProtocol, operator: Operator, notes: str = "",
-              progress: Callable[[int, int], None] | None = None, settings: Settings | None = None) -> ExperimentRun:
+    def start(
+        self,
+        protocol: ExperimentProtocol,
+        operator: Operator,
+        notes: str = "",
+        progress: Callable[[int, int], None] | None = None,
+        settings: Settings | None = None,
+    ) -> ExperimentRun:
         """``begin`` a run, then execute it in a daemon thread."""
         run = self.begin(protocol, operator, notes, progress, settings)
         threading.Thread(target=run.execute, daemon=True, name=f"experiment-{run.id}").start()
@@ -704,6 +773,8 @@ class Experiments:
         rec = RunRecord.of(meta, folder)
         if rec.state in LIVE and not _alive(meta.pid, meta.process):
             rec.state = "interrupted"
-            rec.error = (f"its process (pid {meta.pid}) ended before the run did (killed, or the machine stopped); "
-                         f"metadata.json holds the {rec.steps_done} steps done")
+            rec.error = (
+                f"its process (pid {meta.pid}) ended before the run did (killed, or the machine stopped); "
+                f"metadata.json holds the {rec.steps_done} steps done"
+            )
         return rec

@@ -41,8 +41,9 @@ class Jobs:
         self._lock = threading.Lock()
         self._counter = itertools.count(1)
 
-    def submit(self, kind: str, total: int, work: Callable[[Job], Any],
-               refusal: Callable[[Exception], int | None]) -> Job:
+    def submit(
+        self, kind: str, total: int, work: Callable[[Job], Any], refusal: Callable[[Exception], int | None]
+    ) -> Job:
         """Run ``work(job)`` in a thread; an exception that ``refusal`` maps to a status ends the
         job ``failed`` with that status and the exception's message; any other is a 500."""
         job = Job(f"{next(self._counter)}-{uuid.uuid4().hex[:8]}", kind, total)

@@ -27,8 +27,9 @@ def _fault(exc: ValidationError) -> str:
     return f"key '{key}': {e['msg'].lower()}{more}"
 
 
-def load(path: Path, schema: type[T], check: Callable[[T], str] | None = None,
-         build: Callable[[dict], T] | None = None) -> tuple[T | None, list[str]]:
+def load(
+    path: Path, schema: type[T], check: Callable[[T], str] | None = None, build: Callable[[dict], T] | None = None
+) -> tuple[T | None, list[str]]:
     """(the record, warnings): the current version if it is good, else the previous one with a
     warning naming what was wrong with the current, else (None, warnings). Good is: it fits the
     schema, and ``check`` (what the schema cannot say: shapes, this mechanism's cables) finds no
@@ -50,12 +51,21 @@ def load(path: Path, schema: type[T], check: Callable[[T], str] | None = None,
             if not (fault := check(record) if check is not None else ""):
                 return record, warnings
         except ValidationError as exc:
-            fault = ("not valid JSON: " + exc.errors()[0]["msg"]) if exc.errors()[0]["type"] == "json_invalid" \
+            fault = (
+                ("not valid JSON: " + exc.errors()[0]["msg"])
+                if exc.errors()[0]["type"] == "json_invalid"
                 else _fault(exc)
+            )
         except OSError as exc:
             fault = f"unreadable: {exc}"
-        warnings.append(f"{candidate}: {fault}; " + ("trying the last good version" if candidate == path
-                                                     and previous.exists() else "ignored: no good version left"))
+        warnings.append(
+            f"{candidate}: {fault}; "
+            + (
+                "trying the last good version"
+                if candidate == path and previous.exists()
+                else "ignored: no good version left"
+            )
+        )
         log.error(warnings[-1])
     return None, warnings
 

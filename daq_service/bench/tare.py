@@ -53,7 +53,10 @@ def tare_from(readings: list[Reading], cables: tuple[str, ...], max_spread_m: fl
     spread = values.std(axis=0)
     if np.any(spread > max_spread_m):
         worst = int(np.argmax(spread))
-        raise TareRefused(f"the reading moves: cable {cables[worst]} spreads {spread[worst] * 1e6:.1f} um "
-                          f"(1 sigma) over {len(readings)} samples, more than {max_spread_m * 1e6:.1f} um")
-    return Tare(values.mean(axis=0).tolist(), list(cables), datetime.now(UTC).isoformat(), len(readings),
-                spread.tolist())
+        raise TareRefused(
+            f"the reading moves: cable {cables[worst]} spreads {spread[worst] * 1e6:.1f} um "
+            f"(1 sigma) over {len(readings)} samples, more than {max_spread_m * 1e6:.1f} um"
+        )
+    return Tare(
+        values.mean(axis=0).tolist(), list(cables), datetime.now(UTC).isoformat(), len(readings), spread.tolist()
+    )

@@ -71,9 +71,13 @@ def open_recording(target: str, application_id: str = "miri-daq") -> tuple[rr.Re
 
 def _rotation(q: np.ndarray) -> np.ndarray:
     x, y, z, w = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 class RerunSink:
@@ -92,8 +96,11 @@ class RerunSink:
         self._trail: deque = deque(maxlen=TRAIL)
         self.samples = 0
         self.geometry_points = 0
-        rec.log("bench/B", rr.Points3D(self.fixed, radii=0.0006, labels=list(self.cables), colors=[120, 120, 120]),
-                static=True)
+        rec.log(
+            "bench/B",
+            rr.Points3D(self.fixed, radii=0.0006, labels=list(self.cables), colors=[120, 120, 120]),
+            static=True,
+        )
 
     def handle(self, reading: Reading) -> None:
         t = reading.sample.t_device
@@ -131,8 +138,11 @@ class RerunSink:
             rec.send_columns(f"elongation/{name}", indexes=index, columns=rr.Scalars.columns(scalars=elong[:, j]))
         if self.applied_load is not None and (load := self.applied_load()) is not None:
             for i, axis in enumerate("xyz"):
-                rec.send_columns(f"force/applied/{axis}", indexes=index,
-                                 columns=rr.Scalars.columns(scalars=np.full(len(rows), load[i])))
+                rec.send_columns(
+                    f"force/applied/{axis}",
+                    indexes=index,
+                    columns=rr.Scalars.columns(scalars=np.full(len(rows), load[i])),
+                )
         self.samples += len(rows)
 
     def _geometry(self, r: Reading) -> None:
@@ -146,8 +156,15 @@ class RerunSink:
         heat = np.clip(r.estimate.tensions / (2 * self.preload), 0, 1)
         colors = np.stack([255 * heat, 60 * np.ones_like(heat), 255 * (1 - heat)], -1).astype(np.uint8)
         rec.log("bench/A", rr.Points3D(anchors, radii=0.0006, colors=[40, 160, 40]))
-        rec.log("bench/cables", rr.LineStrips3D(np.stack([anchors, self.fixed], 1), colors=colors, radii=0.0002,
-                                                labels=[f"{t:.2f} N" for t in r.estimate.tensions]))
+        rec.log(
+            "bench/cables",
+            rr.LineStrips3D(
+                np.stack([anchors, self.fixed], 1),
+                colors=colors,
+                radii=0.0002,
+                labels=[f"{t:.2f} N" for t in r.estimate.tensions],
+            ),
+        )
         rec.log("bench/force", rr.Arrows3D(origins=[tip], vectors=[r.force * ARROW_M_PER_N], colors=[230, 120, 0]))
         self._trail.append(tip)
         if len(self._trail) > 1:

@@ -44,8 +44,16 @@ if TYPE_CHECKING:
 
 KEY_PREFIX = "miri"
 STATE_PERIOD_S = 1.0
-TX_QUEUE = {"control": 2, "real_time": 16, "interactive_high": 2, "interactive_low": 2, "data_high": 16, "data": 16,
-            "data_low": 16, "background": 4}
+TX_QUEUE = {
+    "control": 2,
+    "real_time": 16,
+    "interactive_high": 2,
+    "interactive_low": 2,
+    "data_high": 16,
+    "data": 16,
+    "data_low": 16,
+    "background": 4,
+}
 
 # Binary layouts, little-endian; flags (the last byte of each): bit 0 valid, bit 1 a limit
 # exceeded, bit 2 stale (set only in a get's answer: the state is not ENABLED or no sample came
@@ -63,8 +71,9 @@ def key(device_id: str, topic: str = "") -> str:
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 
 
-def zenoh_config(listen: Sequence[str] | None, connect: Sequence[str], config_file: Path | None = None,
-                 mode: str = "peer") -> zenoh.Config:
+def zenoh_config(
+    listen: Sequence[str] | None, connect: Sequence[str], config_file: Path | None = None, mode: str = "peer"
+) -> zenoh.Config:
     """A zenoh configuration: the file's (if any), with scouting by multicast off and our endpoints.
     With ``listen`` None, the file's listen endpoints stand, or ``DEFAULT_LISTEN`` without a file."""
     conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
@@ -113,15 +122,30 @@ def pack_js(r: Reading) -> bytes:
 
 def unpack_cf(payload: bytes) -> dict:
     seq, t, fx, fy, fz, mx, my, mz, flags = CF.unpack(payload)
-    return {"seq": seq, "t": t, "force": [fx, fy, fz], "torque": [mx, my, mz], "valid": bool(flags & FLAG_VALID),
-            "limit": bool(flags & FLAG_LIMIT), "stale": bool(flags & FLAG_STALE)}
+    return {
+        "seq": seq,
+        "t": t,
+        "force": [fx, fy, fz],
+        "torque": [mx, my, mz],
+        "valid": bool(flags & FLAG_VALID),
+        "limit": bool(flags & FLAG_LIMIT),
+        "stale": bool(flags & FLAG_STALE),
+    }
 
 
 class ZenohSink:
     name = "zenoh"
 
-    def __init__(self, session: zenoh.Session, device_id: str, cable_names: Sequence[str], encoding: str = "json",
-                 lowpass: LowPass | None = None, state=None, snapshot: Callable[[], Snapshot] | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        device_id: str,
+        cable_names: Sequence[str],
+        encoding: str = "json",
+        lowpass: LowPass | None = None,
+        state=None,
+        snapshot: Callable[[], Snapshot] | None = None,
+    ) -> None:
         """``snapshot`` (``Pipeline.snapshot``) gives a get's answer the state and the staleness;
         without it, a value is stale when it is older than ``STALL_S`` and no state is named."""
         self.session, self.device_id, self.cables = session, device_id, tuple(cable_names)
@@ -132,18 +156,27 @@ class ZenohSink:
         # sink drops (and counts) what cannot be sent. A subscriber that cannot keep up subscribes
         # with a ring channel (as `daq-service console` does): it loses its own oldest samples,
         # seen as gaps in seq, and holds up no one.
-        common = {"congestion_control": zenoh.CongestionControl.BLOCK, "reliability": zenoh.Reliability.RELIABLE,
-                  "express": True}
+        common = {
+            "congestion_control": zenoh.CongestionControl.BLOCK,
+            "reliability": zenoh.Reliability.RELIABLE,
+            "express": True,
+        }
         topics = ["measured_cf", "measured_cp", "measured_js"] + (["measured_cf_filtered"] if lowpass else [])
         self._enc = {t: self._encoding(t) for t in [*topics, "operating_state", "events"]}
-        self._pub = {t: session.declare_publisher(key(device_id, t), encoding=self._enc[t],
-                                                  priority=zenoh.Priority.REAL_TIME if t == "measured_cf" else
-                                                  zenoh.Priority.DATA, **common)
-                     for t in [*topics, "operating_state", "events"]}
+        self._pub = {
+            t: session.declare_publisher(
+                key(device_id, t),
+                encoding=self._enc[t],
+                priority=zenoh.Priority.REAL_TIME if t == "measured_cf" else zenoh.Priority.DATA,
+                **common,
+            )
+            for t in [*topics, "operating_state", "events"]
+        }
         # topic -> (payload as published, its reading, its JSON message); swapped whole
         self._latest: dict[str, tuple[bytes, Reading | None, dict | None]] = {}
-        self._queryables = [session.declare_queryable(key(device_id, t), self._answer(t))
-                            for t in [*topics, "operating_state"]]
+        self._queryables = [
+            session.declare_queryable(key(device_id, t), self._answer(t)) for t in [*topics, "operating_state"]
+        ]
         self._token = session.liveliness().declare_token(key(device_id))
         self._exceeded: tuple[str, ...] = ()
         self._stop = threading.Event()
@@ -204,22 +237,35 @@ class ZenohSink:
             self._put_json("measured_js", reading.measured_js(self.cables), reading)
         if self.lowpass is not None:
             s = reading.sample
-            w, valid = self.lowpass.update(np.concatenate([reading.force, reading.torque]), reading.valid,
-                                           s.t_device, s.t_mono)
+            w, valid = self.lowpass.update(
+                np.concatenate([reading.force, reading.torque]), reading.valid, s.t_device, s.t_mono
+            )
             if self.binary:
                 self._put("measured_cf_filtered", pack_cf(reading, w[:3], w[3:], valid), reading)
             else:
-                self._put_json("measured_cf_filtered",
-                               {**reading.measured_cf(), "force": w[:3].tolist(), "torque": w[3:].tolist(),
-                                "valid": valid, "cutoff_hz": self.lowpass.cutoff_hz, "delay_s": self.lowpass.delay_s},
-                               reading)
+                self._put_json(
+                    "measured_cf_filtered",
+                    {
+                        **reading.measured_cf(),
+                        "force": w[:3].tolist(),
+                        "torque": w[3:].tolist(),
+                        "valid": valid,
+                        "cutoff_hz": self.lowpass.cutoff_hz,
+                        "delay_s": self.lowpass.delay_s,
+                    },
+                    reading,
+                )
         # Events on valid readings only (the pipeline computes limits for those alone; this holds
         # whatever a reading says). An invalid reading does not move the edge detector.
         if reading.valid:
             if reading.exceeded and not set(reading.exceeded) <= set(self._exceeded):
-                event = {"type": "limit", "t": reading.sample.t_wall, "seq": reading.seq,
-                         "axes": [a for a in reading.exceeded if a not in self._exceeded],
-                         "sample": reading.measured_cf()}
+                event = {
+                    "type": "limit",
+                    "t": reading.sample.t_wall,
+                    "seq": reading.seq,
+                    "axes": [a for a in reading.exceeded if a not in self._exceeded],
+                    "sample": reading.measured_cf(),
+                }
                 self._pub["events"].put(json.dumps(event).encode())
             self._exceeded = reading.exceeded
 

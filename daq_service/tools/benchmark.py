@@ -38,8 +38,10 @@ def bench_inputs(n_rows: int, seed: int = 0) -> tuple[np.ndarray, Estimator]:
     mech = load_mechanism("mm2_bench_ii")
     physics = BenchPhysics(mech)
     sched = bench_ii_schedule(planar=False)
-    stretch = {i: physics.balance(step.force).spring_stretch - physics.unloaded.spring_stretch
-               for i, step in enumerate(sched.steps)}
+    stretch = {
+        i: physics.balance(step.force).spring_stretch - physics.unloaded.spring_stretch
+        for i, step in enumerate(sched.steps)
+    }
     idx = [sched.index_at(t) for t in np.arange(n_rows) / 1000.0]
     rows = np.array([stretch[i] for i in idx])
     rows += np.random.default_rng(seed).normal(0.0, 1e-6, rows.shape)
@@ -80,14 +82,20 @@ def estimator_rates(n_batch: int = 300_000, n_stream: int = 50_000, n_naive: int
     naive_forces = [naive_estimate(est, r)[:3] for r in rows[:n_naive]]
     naive = n_naive / (time.perf_counter() - t)
     agree = float(np.max(np.abs(np.array(naive_forces) - b.force[:n_naive])))
-    return {"batch_per_s": batch, "stream_per_s": stream, "naive_per_s": naive,
-            "max_force_difference_vs_naive_n": agree, "valid_fraction": float(b.valid.mean())}
+    return {
+        "batch_per_s": batch,
+        "stream_per_s": stream,
+        "naive_per_s": naive,
+        "max_force_difference_vs_naive_n": agree,
+        "valid_fraction": float(b.valid.mean()),
+    }
 
 
 def _probe(endpoint: str, key: str, count: int, timeout: float) -> None:
     """In the second process: print the latencies (now - message t) of ``count`` messages."""
     session = zenoh.open(zenoh_config([], [endpoint]))
     lat: list[float] = []
+
     def on(s):
         raw = s.payload.to_bytes()
         binary = str(s.encoding).startswith("application/octet-stream")
@@ -104,8 +112,11 @@ def _probe(endpoint: str, key: str, count: int, timeout: float) -> None:
 
 
 def _start_probe(endpoint: str, key: str, count: int) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "daq_service.tools.benchmark", endpoint, key, str(count)],
-                         stdout=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "daq_service.tools.benchmark", endpoint, key, str(count)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert p.stdout.readline().strip() == "ready"
     time.sleep(0.5)  # let the subscription reach the publisher
     return p
@@ -113,8 +124,12 @@ def _start_probe(endpoint: str, key: str, count: int) -> subprocess.Popen:
 
 def _percentiles(lat: list[float]) -> dict:
     a = np.array(lat) * 1e3
-    return {"n": len(a), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max())}
+    return {
+        "n": len(a),
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+    }
 
 
 def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -> dict:
@@ -139,8 +154,12 @@ def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -
         raw = json.loads(probe.communicate(timeout=30)[0].splitlines()[-1])
 
         mech = load_mechanism("mm2_bench_ii")
-        device = subprocess.Popen([sys.executable, "-m", "daq_service.cli", "sim", "--serial-link", "--rate", str(rate_hz)],
-                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        device = subprocess.Popen(
+            [sys.executable, "-m", "daq_service.cli", "sim", "--serial-link", "--rate", str(rate_hz)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+        )
         try:
             path = device.stdout.readline().split(": ", 1)[1].strip()
             probe = _start_probe(ep, "miri/bench/measured_cf", count)
@@ -155,9 +174,14 @@ def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -
             device.wait(5)
     finally:
         session.close()
-    return {"rate_hz": rate_hz, "encoding": encoding, "raw_zenoh": _percentiles(raw),
-            "frame_to_console": _percentiles(service), "samples_processed": pipe.counters.samples,
-            "dropped_by_sink": sink_dropped(pipe)}
+    return {
+        "rate_hz": rate_hz,
+        "encoding": encoding,
+        "raw_zenoh": _percentiles(raw),
+        "frame_to_console": _percentiles(service),
+        "samples_processed": pipe.counters.samples,
+        "dropped_by_sink": sink_dropped(pipe),
+    }
 
 
 def sink_dropped(pipe) -> int:
@@ -176,8 +200,10 @@ def can_rates(channels: int = 8, bitrate: float = 1e6) -> dict:
     out = {}
     for kind, dlc in (("spring", 6), ("encoder", 8)):
         data, sync = can_frame_bits(dlc), can_frame_bits(8)
-        out[kind] = {"frames_per_sample": channels + 1,
-                     "max_sample_rate_hz": [bitrate / (channels * data[i] + sync[i]) for i in (0, 1)]}
+        out[kind] = {
+            "frames_per_sample": channels + 1,
+            "max_sample_rate_hz": [bitrate / (channels * data[i] + sync[i]) for i in (0, 1)],
+        }
     return out
 
 
@@ -193,8 +219,9 @@ def can_driver_throughput(cycles: int = 20_000) -> dict:
     from simulated_hw.schedule import make_schedule
 
     mech = load_mechanism("mm2_bench_ii")
-    source = CanFrameSource(SimulatedBench(mech, make_schedule("none", False), 1000.0),
-                            default_channels(mech.cable_names))
+    source = CanFrameSource(
+        SimulatedBench(mech, make_schedule("none", False), 1000.0), default_channels(mech.cable_names)
+    )
     messages = [m for _ in range(cycles) for m in source.cycle()]
     driver = CanDriver({"interface": "virtual", "channel": "bench-saturated"}, mech.cable_names, stuck_after=0)
     driver.open()
@@ -208,8 +235,13 @@ def can_driver_throughput(cycles: int = 20_000) -> dict:
     seconds = time.perf_counter() - t
     driver.close()
     sender.shutdown()
-    return {"frames_per_s": len(messages) / seconds, "samples": samples, "cycles": cycles,
-            "lost": cycles - samples, "missing_frames": driver.counters.missing_frames}
+    return {
+        "frames_per_s": len(messages) / seconds,
+        "samples": samples,
+        "cycles": cycles,
+        "lost": cycles - samples,
+        "missing_frames": driver.counters.missing_frames,
+    }
 
 
 def run_bench(seconds: float) -> dict:
@@ -223,20 +255,28 @@ def run_bench(seconds: float) -> dict:
     rates = can_rates()
     for kind, v in rates.items():
         lo, hi = v["max_sample_rate_hz"][1], v["max_sample_rate_hz"][0]
-        print(f"  {kind} frames: {v['frames_per_sample']} frames a sample, at most {lo:,.0f}-{hi:,.0f} samples/s "
-              "(worst-case stuffing - none)")
+        print(
+            f"  {kind} frames: {v['frames_per_sample']} frames a sample, at most {lo:,.0f}-{hi:,.0f} samples/s "
+            "(worst-case stuffing - none)"
+        )
     c = can_driver_throughput()
-    print(f"  driver on a queue of {c['cycles']:,} cycles: {c['frames_per_s']:,.0f} frames/s decoded "
-          f"(a saturated 1 Mbit/s bus carries about 8,000), {c['lost']} cycles lost, {c['missing_frames']} frames missing")
+    print(
+        f"  driver on a queue of {c['cycles']:,} cycles: {c['frames_per_s']:,.0f} frames/s decoded "
+        f"(a saturated 1 Mbit/s bus carries about 8,000), {c['lost']} cycles lost, {c['missing_frames']} frames missing"
+    )
     runs = []
     for rate, encoding in ((1000.0, "json"), (5000.0, "json"), (5000.0, "binary")):
         print(f"latency at {rate / 1000:g} kHz, {encoding}, {seconds:.0f} s each ...", flush=True)
         lat = latencies(seconds, rate, encoding)
-        for name, label in (("raw_zenoh", "raw zenoh publish -> subscribe"),
-                            ("frame_to_console", "frame received -> console")):
+        for name, label in (
+            ("raw_zenoh", "raw zenoh publish -> subscribe"),
+            ("frame_to_console", "frame received -> console"),
+        ):
             v = lat[name]
-            print(f"  {label:34s} p50 {v['p50_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  max {v['max_ms']:7.3f} ms"
-                  f"  (n={v['n']})")
+            print(
+                f"  {label:34s} p50 {v['p50_ms']:7.3f} ms  p99 {v['p99_ms']:7.3f} ms  max {v['max_ms']:7.3f} ms"
+                f"  (n={v['n']})"
+            )
         print(f"  dropped by the zenoh sink's queue: {lat['dropped_by_sink']}")
         runs.append(lat)
     return {"estimator": r, "can": {"rates": rates, "driver": c}, "latency": runs}

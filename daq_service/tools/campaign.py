@@ -83,10 +83,17 @@ def faults(samples: int) -> tuple[list[Fault], tuple[int, int]]:
         Fault("garbage on the line for 1.5 s", silent_s=1.5, garbage=True),
         Fault("device killed for 1.5 s", dies_s=1.5),
         Fault("exception in the loop (a 7-offset tare)", bad_tare=True),
-        Fault("springs 10 % stiffer than the file (model error, tared)", stiffness_scale=1.1, detectable=False,
-              note="a model error, not a sensor fault: calibration's job; seen only where it bends the lengths"),
-        Fault("springs 10 % stiffer, declared (stiffness_uncertainty 0.1)", stiffness_scale=1.1,
-              declared_stiffness_uncertainty=0.1),
+        Fault(
+            "springs 10 % stiffer than the file (model error, tared)",
+            stiffness_scale=1.1,
+            detectable=False,
+            note="a model error, not a sensor fault: calibration's job; seen only where it bends the lengths",
+        ),
+        Fault(
+            "springs 10 % stiffer, declared (stiffness_uncertainty 0.1)",
+            stiffness_scale=1.1,
+            declared_stiffness_uncertainty=0.1,
+        ),
     ]
     return base, (a, b)
 
@@ -96,8 +103,14 @@ class FaultyBench(DriverBase):
 
     def __init__(self, mech: Mechanism, fault: Fault, samples: int, window: tuple[int, int], seed: int = 0) -> None:
         super().__init__(mech.cable_names)
-        self.bench = SimulatedBench(mech, make_schedule("bench_ii", mech.planar, 0.0), RATE_HZ, 1e-6, seed=seed,
-                                    stiffness_scale=fault.stiffness_scale)
+        self.bench = SimulatedBench(
+            mech,
+            make_schedule("bench_ii", mech.planar, 0.0),
+            RATE_HZ,
+            1e-6,
+            seed=seed,
+            stiffness_scale=fault.stiffness_scale,
+        )
         self.fault, self.samples, (self.a, self.b) = fault, samples, window
         self.channel = fault.channel % mech.n_cables
         self.truth: dict[float, np.ndarray] = {}  # t_mono of a sample -> the load hung then (N)
@@ -224,18 +237,38 @@ def _reason_kind(reason: str) -> str:
     return reason.split(":")[0] if reason else ""
 
 
-def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, int], seed: int = 0,
-              record: Path | None = None, estimator_factory: Callable[[], Estimator] | None = None) -> Outcome:
-    estimator = estimator_factory() if estimator_factory else Estimator(
-        mech, stiffness_uncertainty=fault.declared_stiffness_uncertainty)
+def run_fault(
+    mech: Mechanism,
+    fault: Fault,
+    samples: int,
+    window: tuple[int, int],
+    seed: int = 0,
+    record: Path | None = None,
+    estimator_factory: Callable[[], Estimator] | None = None,
+) -> Outcome:
+    estimator = (
+        estimator_factory()
+        if estimator_factory
+        else Estimator(mech, stiffness_uncertainty=fault.declared_stiffness_uncertainty)
+    )
     driver = FaultyBench(mech, fault, samples, window, seed)
     collect = _Collect()
     pipeline = Pipeline(driver, estimator, [SinkRunner(collect, capacity=samples + 1000)])
-    out = Outcome(fault.name, detectable=fault.detectable, note=fault.note,
-                  declared_stiffness_uncertainty=fault.declared_stiffness_uncertainty)
+    out = Outcome(
+        fault.name,
+        detectable=fault.detectable,
+        note=fault.note,
+        declared_stiffness_uncertainty=fault.declared_stiffness_uncertainty,
+    )
     # The bench's own zero: averaged over the first samples, as a tare at the start of a run.
-    tare_bench = SimulatedBench(mech, make_schedule("none", mech.planar, 0.0), RATE_HZ, 1e-6, seed=seed + 7,
-                                stiffness_scale=fault.stiffness_scale)
+    tare_bench = SimulatedBench(
+        mech,
+        make_schedule("none", mech.planar, 0.0),
+        RATE_HZ,
+        1e-6,
+        seed=seed + 7,
+        stiffness_scale=fault.stiffness_scale,
+    )
     pipeline.offsets = np.mean([tare_bench.measure()[2] for _ in range(500)], axis=0)
     pipeline.start()
     stop = threading.Event()
@@ -262,6 +295,7 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
     poller.start()
     good_offsets = pipeline.offsets
     if fault.bad_tare:
+
         def swap(i: int) -> None:
             if i == window[0]:
                 pipeline.offsets = good_offsets[:-1]
@@ -269,6 +303,7 @@ def run_fault(mech: Mechanism, fault: Fault, samples: int, window: tuple[int, in
             elif i == window[1]:
                 bad_tare_since.clear()
                 pipeline.offsets = good_offsets
+
         driver.before_sample = swap
     deadline = time.monotonic() + 120.0
     while pipeline.state is not OperatingState.DISABLED and time.monotonic() < deadline:
@@ -311,8 +346,13 @@ def _write_rows(path: Path, mech: Mechanism, driver: FaultyBench) -> None:
     pacsv.write_csv(pa.table(cols), path)
 
 
-def run_campaign(mechanism: str = "mm2_bench_ii", samples: int = 6000, out_dir: Path | None = None,
-                 only: list[str] | None = None, progress: Callable[[str], None] | None = None) -> list[Outcome]:
+def run_campaign(
+    mechanism: str = "mm2_bench_ii",
+    samples: int = 6000,
+    out_dir: Path | None = None,
+    only: list[str] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[Outcome]:
     mech = load_mechanism(mechanism)
     fault_list, window = faults(samples)
     outcomes = []
@@ -329,11 +369,18 @@ def run_campaign(mechanism: str = "mm2_bench_ii", samples: int = 6000, out_dir: 
 
 
 def table(outcomes: list[Outcome]) -> str:
-    lines = [("| fault | published | valid | valid and off by > 5 sigma | worst valid (sigma) | stale served valid "
-              "| FAULT seen | main reasons |"), "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        (
+            "| fault | published | valid | valid and off by > 5 sigma | worst valid (sigma) | stale served valid "
+            "| FAULT seen | main reasons |"
+        ),
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for o in outcomes:
         reasons = ", ".join(f"{k} ({v})" for k, v in sorted(o.reasons.items(), key=lambda kv: -kv[1])[:2])
         wrong = f"{o.wrong_valid}" + ("" if o.detectable else f" ({o.note})")
-        lines.append(f"| {o.fault} | {o.published} | {o.valid} | {wrong} | {o.worst_valid_sigmas:.1f} | "
-                     f"{o.stale_served_valid} | {'yes' if o.fault_seen else 'no'} | {reasons} |")
+        lines.append(
+            f"| {o.fault} | {o.published} | {o.valid} | {wrong} | {o.worst_valid_sigmas:.1f} | "
+            f"{o.stale_served_valid} | {'yes' if o.fault_seen else 'no'} | {reasons} |"
+        )
     return "\n".join(lines)

@@ -129,8 +129,12 @@ class CycleAssembler:
                 if slot.sync is not None and slot.sync.counter == frame.counter:
                     self.counters.duplicate_frames += 1
                     return out
-                again = slot.sync is not None or slot.after is not None and \
-                    CYCLE_MODULO - self.window <= (frame.counter - slot.after) % COUNTER_MODULO < COUNTER_MODULO // 2
+                again = slot.sync is not None or (
+                    slot.after is not None
+                    and CYCLE_MODULO - self.window
+                    <= (frame.counter - slot.after) % COUNTER_MODULO
+                    < COUNTER_MODULO // 2
+                )
             elif slot.seen[i]:  # the channel's frame again: a repeat (a slot never stays open 256 cycles)
                 self.counters.duplicate_frames += 1
                 return out
@@ -215,5 +219,12 @@ class CycleAssembler:
         if missing:
             self.counters.incomplete_cycles += 1
             self.counters.missing_frames += len(missing)
-        return Cycle(sync.counter, sync.device_time_us, np.array(slot.counts, dtype=np.int64),
-                     np.array(slot.status, dtype=np.int64), missing, slot.t_mono, slot.t_wall)
+        return Cycle(
+            sync.counter,
+            sync.device_time_us,
+            np.array(slot.counts, dtype=np.int64),
+            np.array(slot.status, dtype=np.int64),
+            missing,
+            slot.t_mono,
+            slot.t_wall,
+        )

@@ -34,9 +34,14 @@ class ChannelConfig(BaseModel):
     gear_ratio: float = Field(1.0, gt=0, description="motor turns per pulley turn")
     pulley_radius_mm: float = Field(3.4577, gt=0, description="encoder: the pulley's radius, mm")
     range_m: tuple[float, float] = Field((-0.05, 0.05), description="readings outside are saturated")
-    stuck_after: int | None = Field(None, ge=0, description=(
-        "identical counts in a row that make this channel stuck; 0: never; unset: the driver's stuck_after "
-        "for a spring, never for an encoder (a motor at rest repeats its count)"))
+    stuck_after: int | None = Field(
+        None,
+        ge=0,
+        description=(
+            "identical counts in a row that make this channel stuck; 0: never; unset: the driver's stuck_after "
+            "for a spring, never for an encoder (a motor at rest repeats its count)"
+        ),
+    )
 
     @model_validator(mode="after")
     def _range_ordered(self) -> ChannelConfig:

@@ -27,6 +27,7 @@ timestamps count on the adapter's own clock or epoch) the host's receive time is
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from collections import deque
@@ -46,8 +47,9 @@ logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR
 
 SILENCE_S = 1.0  # no frame at all for this long: the adapter or the gateway is gone
 STATUS_SATURATED, STATUS_FAULT = 0x1, 0x2
-RECEIVE_TIMESTAMP_INTERFACES = frozenset({"socketcan", "socketcand", "virtual", "pcan", "kvaser", "vector", "neovi",
-                                          "nican", "nixnet"})
+RECEIVE_TIMESTAMP_INTERFACES = frozenset(
+    {"socketcan", "socketcand", "virtual", "pcan", "kvaser", "vector", "neovi", "nican", "nixnet"}
+)
 # A bus timestamp older than this when read is not believed: half the pipeline's stall time, so that
 # an adapter's clock drifting behind ours (or a backlog) never makes a fresh reading look stale.
 TIMESTAMP_MAX_AGE_S = 0.25
@@ -58,9 +60,14 @@ class CanDriver(DriverBase):
     seq_modulo = COUNTER_MODULO
     device_time_wrap_s = DEVICE_TIME_WRAP_S
 
-    def __init__(self, bus: dict[str, Any], channel_names: Sequence[str],
-                 channels: Sequence[ChannelConfig] | None = None, stuck_after: int = 200,
-                 receive_timestamps: bool | None = None) -> None:
+    def __init__(
+        self,
+        bus: dict[str, Any],
+        channel_names: Sequence[str],
+        channels: Sequence[ChannelConfig] | None = None,
+        stuck_after: int = 200,
+        receive_timestamps: bool | None = None,
+    ) -> None:
         """``stuck_after``: the default of spring channels that set none (0: off); ``receive_timestamps``:
         use the bus's ``Message.timestamp`` (None: where the interface gives a receive time, above)."""
         super().__init__(channel_names)
@@ -104,17 +111,18 @@ class CanDriver(DriverBase):
 
     def close(self) -> None:
         if self._bus is not None:
-            try:
+            with contextlib.suppress(can.CanError, OSError):
                 self._bus.shutdown()
-            except (can.CanError, OSError):
-                pass
             self._bus = None
 
     def transport_counters(self) -> dict[str, int]:
         from dataclasses import asdict
 
-        return {**asdict(self.assembler.counters), "host_timestamps": self.host_timestamps,
-                "receive_timestamps": int(self.receive_timestamps)}
+        return {
+            **asdict(self.assembler.counters),
+            "host_timestamps": self.host_timestamps,
+            "receive_timestamps": int(self.receive_timestamps),
+        }
 
     def _read_once(self, timeout: float) -> Sample | None:
         """A raw sample (the Sync's Counter and DeviceTime), or None when none completed within ``timeout``."""

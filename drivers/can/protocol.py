@@ -112,13 +112,24 @@ def message_name(kind: str, node: int) -> str:
 
 
 COUNT_LIMIT = (1 << 27) - 1  # Adc and Position are int28
-_SPRING = [("Adc", 0, 28, "-", "-134217728|134217727", "counts"), ("Status", 28, 4, "+", "0|15", ""),
-           ("Cycle", 32, 8, "+", "0|255", ""), ("Crc", 40, 8, "+", "0|255", "")]
-_ENCODER = [("Position", 0, 28, "-", "-134217728|134217727", "counts"), ("Status", 28, 4, "+", "0|15", ""),
-            ("Velocity", 32, 16, "-", "-32768|32767", "counts/cycle"), ("Cycle", 48, 8, "+", "0|255", ""),
-            ("Crc", 56, 8, "+", "0|255", "")]
-_SYNC = [("Counter", 0, 24, "+", "0|16777215", ""), ("DeviceTime", 24, 32, "+", "0|4294967295", "us"),
-         ("Crc", 56, 8, "+", "0|255", "")]
+_SPRING = [
+    ("Adc", 0, 28, "-", "-134217728|134217727", "counts"),
+    ("Status", 28, 4, "+", "0|15", ""),
+    ("Cycle", 32, 8, "+", "0|255", ""),
+    ("Crc", 40, 8, "+", "0|255", ""),
+]
+_ENCODER = [
+    ("Position", 0, 28, "-", "-134217728|134217727", "counts"),
+    ("Status", 28, 4, "+", "0|15", ""),
+    ("Velocity", 32, 16, "-", "-32768|32767", "counts/cycle"),
+    ("Cycle", 48, 8, "+", "0|255", ""),
+    ("Crc", 56, 8, "+", "0|255", ""),
+]
+_SYNC = [
+    ("Counter", 0, 24, "+", "0|16777215", ""),
+    ("DeviceTime", 24, 32, "+", "0|4294967295", "us"),
+    ("Crc", 56, 8, "+", "0|255", ""),
+]
 _CRC_TEXT = "CRC-8/AUTOSAR (poly 0x2F, init 0xFF, xorout 0xFF, check 0xDF) of the identifier (2 bytes LE) then bytes 0-"
 
 
@@ -130,17 +141,26 @@ def dbc_text() -> str:
         msgs += [(message_name(kind, n), identifier(kind, n), dlc, layout) for n in range(1, MAX_NODE + 1)]
     for name, can_id, dlc, layout in msgs:
         out.append(f"BO_ {can_id} {name}: {dlc} BENCH")
-        out += [f' SG_ {sig} : {start}|{size}@1{sign} (1,0) [{rng}] "{unit}" DAQ'
-                for sig, start, size, sign, rng, unit in layout]
+        out += [
+            f' SG_ {sig} : {start}|{size}@1{sign} (1,0) [{rng}] "{unit}" DAQ'
+            for sig, start, size, sign, rng, unit in layout
+        ]
         out.append("")
-    out.append('CM_ "MIRI bench: a frame per channel per cycle and a Sync, in 0x680-0x6DF (the block CANopen '
-               'leaves free); any order on the bus.";')
-    out.append(f'CM_ BO_ {SYNC_ID} "The cycle\'s sequence number and device time; its data frames carry Cycle = '
-               'Counter mod 256.";')
+    out.append(
+        'CM_ "MIRI bench: a frame per channel per cycle and a Sync, in 0x680-0x6DF (the block CANopen '
+        'leaves free); any order on the bus.";'
+    )
+    out.append(
+        f"CM_ BO_ {SYNC_ID} \"The cycle's sequence number and device time; its data frames carry Cycle = "
+        'Counter mod 256.";'
+    )
     for name, can_id, dlc, _ in msgs:
         if name != "Sync":
-            what = "spring displacement sensor, ADC counts" if name.startswith("Spring") else \
-                "motor encoder, shaft position and velocity"
+            what = (
+                "spring displacement sensor, ADC counts"
+                if name.startswith("Spring")
+                else "motor encoder, shaft position and velocity"
+            )
             out.append(f'CM_ BO_ {can_id} "Node {int(name[-2:])}: {what}.";')
         out.append(f'CM_ SG_ {can_id} Crc "{_CRC_TEXT}{dlc - 2}";')
         if name != "Sync":
@@ -175,13 +195,15 @@ def spring_frame(node: int, adc: int, status: int, cycle: int) -> tuple[int, byt
 
 def encoder_frame(node: int, position: int, velocity: int, status: int, cycle: int) -> tuple[int, bytes]:
     can_id = identifier("encoder", node)
-    return can_id, _encode(can_id, {"Position": position, "Velocity": velocity, "Status": status,
-                                    "Cycle": cycle % CYCLE_MODULO})
+    return can_id, _encode(
+        can_id, {"Position": position, "Velocity": velocity, "Status": status, "Cycle": cycle % CYCLE_MODULO}
+    )
 
 
 def sync_frame(counter: int, device_time_us: int) -> tuple[int, bytes]:
-    return SYNC_ID, _encode(SYNC_ID, {"Counter": counter % COUNTER_MODULO,
-                                      "DeviceTime": device_time_us % DEVICE_TIME_MODULO_US})
+    return SYNC_ID, _encode(
+        SYNC_ID, {"Counter": counter % COUNTER_MODULO, "DeviceTime": device_time_us % DEVICE_TIME_MODULO_US}
+    )
 
 
 def decode(can_id: int, data: bytes) -> ChannelFrame | SyncFrame | None:
@@ -199,5 +221,6 @@ def decode(can_id: int, data: bytes) -> ChannelFrame | SyncFrame | None:
         return SyncFrame(fields["Counter"], fields["DeviceTime"])
     if can_id < ENCODER_BASE:
         return ChannelFrame("spring", can_id - SPRING_BASE, fields["Adc"], 0, fields["Status"], fields["Cycle"])
-    return ChannelFrame("encoder", can_id - ENCODER_BASE, fields["Position"], fields["Velocity"], fields["Status"],
-                        fields["Cycle"])
+    return ChannelFrame(
+        "encoder", can_id - ENCODER_BASE, fields["Position"], fields["Velocity"], fields["Status"], fields["Cycle"]
+    )

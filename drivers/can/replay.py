@@ -41,8 +41,12 @@ def _decoded(reader, decoder: CanDriver) -> Iterator[Sample]:
     yield from decoder.flush()
 
 
-def log_samples(path: Path, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None,
-                decoder: CanDriver | None = None) -> Iterator[Sample]:
+def log_samples(
+    path: Path,
+    channel_names: Sequence[str],
+    channels: Sequence[ChannelConfig] | None = None,
+    decoder: CanDriver | None = None,
+) -> Iterator[Sample]:
     """Every sample a log holds, in order, decoded, assembled and clocked as the driver does live."""
     decoder = decoder or CanDriver({}, channel_names, channels)
     for raw in raw_log_samples(path, decoder):
@@ -56,7 +60,9 @@ class ReplayDriver(DriverBase):
     seq_modulo = COUNTER_MODULO
     device_time_wrap_s = DEVICE_TIME_WRAP_S
 
-    def __init__(self, path: str, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None) -> None:
+    def __init__(
+        self, path: str, channel_names: Sequence[str], channels: Sequence[ChannelConfig] | None = None
+    ) -> None:
         super().__init__(channel_names)
         self.path = Path(path)
         self._decoder = CanDriver({}, channel_names, channels)

@@ -40,7 +40,10 @@ class Frame:
 
 def encode(frame: Frame) -> bytes:
     counts = np.asarray(frame.counts, dtype="<i4")
-    body = HEADER.pack(VERSION, TYPE_SAMPLE, frame.seq % SEQ_MODULO, frame.t_device_us, len(counts), frame.status) + counts.tobytes()
+    body = (
+        HEADER.pack(VERSION, TYPE_SAMPLE, frame.seq % SEQ_MODULO, frame.t_device_us, len(counts), frame.status)
+        + counts.tobytes()
+    )
     return cobs.encode(body + CRC.pack(zlib.crc32(body))) + b"\x00"
 
 

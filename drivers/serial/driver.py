@@ -16,8 +16,13 @@ from drivers.serial.codec import SEQ_MODULO, Frame, StreamDecoder
 class SerialDriver(DriverBase):
     seq_modulo = SEQ_MODULO  # the frame's device time is u64 us: it does not wrap
 
-    def __init__(self, port: str, channel_names: Sequence[str], scales: Sequence[ChannelScale] | None = None,
-                 baudrate: int = 921600) -> None:
+    def __init__(
+        self,
+        port: str,
+        channel_names: Sequence[str],
+        scales: Sequence[ChannelScale] | None = None,
+        baudrate: int = 921600,
+    ) -> None:
         super().__init__(channel_names)
         self.port, self.baudrate = port, baudrate
         scales = list(scales) if scales else [ChannelScale()] * len(self.channel_names)

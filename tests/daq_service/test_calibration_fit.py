@@ -44,8 +44,7 @@ class Rig:
     are invalid). ``readings`` are the loop's readings under a load, uncalibrated."""
 
     def __init__(self) -> None:
-        self.bench = SimulatedBench(MECH, make_schedule("none", False, 0.0), 1000.0, 1e-6, seed=7,
-                                    stiffness_scale=1.1)
+        self.bench = SimulatedBench(MECH, make_schedule("none", False, 0.0), 1000.0, 1e-6, seed=7, stiffness_scale=1.1)
         self.est = Estimator(MECH, stiffness_uncertainty=0.1)
         self.tare = np.mean([self.bench.measure()[2] for _ in range(500)], axis=0)
 
@@ -92,7 +91,9 @@ def test_leave_one_out_residuals_of_a_simulated_fit_are_above_zero_and_above_the
 def test_a_point_from_readings_averages_the_uncalibrated_estimate_with_its_sigma(rig, simulated_points):
     p = simulated_points[0]
     assert p.samples > 285 and p.applied_force == [1.3735, 0.0, -2.9455]
-    assert 0.03 < np.linalg.norm(np.subtract(p.estimated_force, p.applied_force)) / np.linalg.norm(p.applied_force) < 0.1
+    assert (
+        0.03 < np.linalg.norm(np.subtract(p.estimated_force, p.applied_force)) / np.linalg.norm(p.applied_force) < 0.1
+    )
     assert all(0 < s < 0.05 for s in p.spread_force)  # the noise over the window
     assert p.sigma_force is not None and all(s > 0.05 for s in p.sigma_force)  # widened by the declared uncertainty
     assert p.estimated_torque is not None and p.sigma_torque is not None and p.applied_torque is None
@@ -171,14 +172,23 @@ def test_torque_is_corrected_with_a_known_answer_when_points_carry_an_applied_to
     t = np.array(points[0].estimated_torque)
     np.testing.assert_allclose(fit.correct(np.zeros(3), t, np.zeros(3), None, None)[1], D @ t + c, atol=1e-12)
     # Planar: only z is a torque axis, the rest stays as it is.
-    planar = [point([*p.applied_force[:2], 0], [*p.estimated_force[:2], 0], applied_torque=[0, 0, 1.2 * tz],
-                    estimated_torque=[0, 0, tz]) for p, tz in zip(points, rng.normal(0, 0.05, 6))]
+    planar = [
+        point(
+            [*p.applied_force[:2], 0],
+            [*p.estimated_force[:2], 0],
+            applied_torque=[0, 0, 1.2 * tz],
+            estimated_torque=[0, 0, tz],
+        )
+        for p, tz in zip(points, rng.normal(0, 0.05, 6), strict=True)
+    ]
     fit = fit_points(planar, 2)
     np.testing.assert_allclose(fit.torque_matrix, np.diag([1.0, 1.0, 1.2]), atol=1e-12)
     # Only some points carry a torque: fitted on those, and said.
     points[5].applied_torque = None
     fit = fit_points(points, 3)
-    assert fit.torque_kind == "matrix" and "torque fitted on the 5 of 6 points that carry an applied torque" in fit.notes
+    assert (
+        fit.torque_kind == "matrix" and "torque fitted on the 5 of 6 points that carry an applied torque" in fit.notes
+    )
     np.testing.assert_allclose(fit.torque_matrix, D, atol=1e-12)
 
 
@@ -189,10 +199,19 @@ def test_without_an_applied_torque_the_torque_is_not_corrected_and_the_fit_says_
 
 
 def test_sigma_goes_through_the_correction():
-    fit = Fit("matrix", np.diag([2.0, 1.0, 1.0]).tolist(), [0.0] * 3, None, None, [0.0] * 3, [0.0] * 3,
-              torque_matrix=[[1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.5]])
-    _, _, _, sf, st = fit.correct(np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.1, 0.2, 0.3]),
-                                  np.array([0.03, 0.04, 0.02]))
+    fit = Fit(
+        "matrix",
+        np.diag([2.0, 1.0, 1.0]).tolist(),
+        [0.0] * 3,
+        None,
+        None,
+        [0.0] * 3,
+        [0.0] * 3,
+        torque_matrix=[[1.0, 1.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.5]],
+    )
+    _, _, _, sf, st = fit.correct(
+        np.zeros(3), np.zeros(3), np.zeros(3), np.array([0.1, 0.2, 0.3]), np.array([0.03, 0.04, 0.02])
+    )
     np.testing.assert_allclose(sf, [0.2, 0.2, 0.3], rtol=1e-12)  # C = diag(2, 1, 1) doubles sigma_x
     np.testing.assert_allclose(st, [0.05, 0.04, 0.01], rtol=1e-12)  # sqrt(0.03^2 + 0.04^2) for a sum
     _, _, _, sf, st = fit.correct(np.zeros(3), np.zeros(3), np.zeros(3), np.full(3, np.nan), None)
@@ -201,8 +220,17 @@ def test_sigma_goes_through_the_correction():
 
 def test_the_pipeline_reads_out_the_corrected_force_torque_and_sigma():
     pipe = Pipeline(None, Estimator(MECH))
-    pipe.correction = Fit("gain", (2.0 * np.eye(3)).tolist(), [0.0] * 3, 2.0, 0.5, [0.0] * 3, [0.0] * 3,
-                          torque_kind="gain", torque_matrix=(3.0 * np.eye(3)).tolist())
+    pipe.correction = Fit(
+        "gain",
+        (2.0 * np.eye(3)).tolist(),
+        [0.0] * 3,
+        2.0,
+        0.5,
+        [0.0] * 3,
+        [0.0] * 3,
+        torque_kind="gain",
+        torque_matrix=(3.0 * np.eye(3)).tolist(),
+    )
     stretch = BenchPhysics(MECH).balance(np.array([1.0, 0.0, -3.0])).spring_stretch
     r = pipe.process(Sample(0, 0.0, 0.0, 0.0, stretch, Status(0)))
     e = r.estimate
@@ -229,13 +257,31 @@ def test_a_calibration_written_before_these_fields_still_loads(tmp_path):
     from estimators import Estimator, load_mechanism
 
     old = {
-        "id": "0123456789ab", "mechanism": "mm2_bench_ii", "software_version": "0.1.0",
-        "created_at": "2026-01-01T00:00:00+00:00", "applied_at": "2026-01-01T00:10:00+00:00",
-        "points": [{"applied_force": [0.0, 0.0, -5.0], "estimated_force": [0.0, 0.0, -4.8],
-                    "spread_force": [0.003, 0.008, 0.003], "estimated_displacement": [0.0, 0.0, -0.001],
-                    "samples": 300, "measured_displacement": None, "taken_at": "2026-01-01T00:05:00+00:00"}],
-        "fit": {"kind": "gain", "matrix": (1.0417 * np.eye(3)).tolist(), "bias": [0.0, 0.0, 0.0], "vf": 1.0417,
-                "vd": None, "residual_rms_n": [0.0, 0.0, 0.0], "residual_max_n": [0.0, 0.0, 0.0]},
+        "id": "0123456789ab",
+        "mechanism": "mm2_bench_ii",
+        "software_version": "0.1.0",
+        "created_at": "2026-01-01T00:00:00+00:00",
+        "applied_at": "2026-01-01T00:10:00+00:00",
+        "points": [
+            {
+                "applied_force": [0.0, 0.0, -5.0],
+                "estimated_force": [0.0, 0.0, -4.8],
+                "spread_force": [0.003, 0.008, 0.003],
+                "estimated_displacement": [0.0, 0.0, -0.001],
+                "samples": 300,
+                "measured_displacement": None,
+                "taken_at": "2026-01-01T00:05:00+00:00",
+            }
+        ],
+        "fit": {
+            "kind": "gain",
+            "matrix": (1.0417 * np.eye(3)).tolist(),
+            "bias": [0.0, 0.0, 0.0],
+            "vf": 1.0417,
+            "vd": None,
+            "residual_rms_n": [0.0, 0.0, 0.0],
+            "residual_max_n": [0.0, 0.0, 0.0],
+        },
     }
     folder = tmp_path / "bench" / "mm2_bench_ii" / "calibrations"
     folder.mkdir(parents=True)
@@ -263,7 +309,9 @@ def test_the_issue_point_is_implausible_and_a_ten_percent_error_is_not(rig):
     why = implausible(point(ISSUE_APPLIED, ISSUE_ESTIMATED))
     assert why is not None
     assert "(-0.470, +1.740, -3.860) N" in why and "(+0.000, +0.000, -2.000) N" in why
-    assert why.endswith("hang the load, or add the point anyway (\"force\": true, or daq-service calibrate point --implausible-ok)")
+    assert why.endswith(
+        'hang the load, or add the point anyway ("force": true, or daq-service calibrate point --implausible-ok)'
+    )
     # With the estimator's own sigma there (springs 10 % off, declared): still refused.
     sigma = point_from_readings(ISSUE_APPLIED, rig.readings(ISSUE_ESTIMATED)).sigma_force
     assert implausible(point(ISSUE_APPLIED, ISSUE_ESTIMATED, sigma_force=sigma)) is not None

@@ -37,8 +37,12 @@ def test_each_fault_is_seen_for_what_it_is(outcomes):
     clean = by_name["clean bench (1 um noise)"]
     assert clean.published - clean.valid <= 0.01 * clean.published  # false alarms at most 1 %
     third = SAMPLES // 3
-    for name in ("noise 5 um (5x declared)", "noise 20 um (20x declared)", "noise 200 um (a burst)",
-                 "one channel off by 50 um"):
+    for name in (
+        "noise 5 um (5x declared)",
+        "noise 20 um (20x declared)",
+        "noise 200 um (a burst)",
+        "one channel off by 50 um",
+    ):
         assert by_name[name].published - by_name[name].valid >= 0.98 * third, by_name[name]
     for name in ("garbage on the line for 1.5 s", "device killed for 1.5 s", "exception in the loop (a 7-offset tare)"):
         assert by_name[name].fault_seen, by_name[name]
@@ -56,8 +60,7 @@ def test_the_check_itself_can_fail():
         est.consistency.enabled = False
         return est
 
-    o = run_fault(mech, Fault("noise 20 um, tests off", noise_m=20e-6), SAMPLES, (1000, 2000),
-                  estimator_factory=blind)
+    o = run_fault(mech, Fault("noise 20 um, tests off", noise_m=20e-6), SAMPLES, (1000, 2000), estimator_factory=blind)
     assert o.wrong_valid > 100
 
 

@@ -23,16 +23,24 @@ c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5(sys.argv[2] + "/endpoints", json.dumps([sys.argv[3]]))
 s = zenoh.open(c)
 """
-ROUTER = SESSION + """
+ROUTER = (
+    SESSION
+    + """
 print("router up", flush=True)
 time.sleep(float(sys.argv[4]))
 """
-WATCHER = SESSION + """
-s.declare_subscriber("miri/*/measured_cf", lambda x: print(json.dumps([time.monotonic(), json.loads(x.payload.to_bytes())["seq"]]), flush=True))
+)
+WATCHER = (
+    SESSION
+    + """
+def on(x):
+    print(json.dumps([time.monotonic(), json.loads(x.payload.to_bytes())["seq"]]), flush=True)
+s.declare_subscriber("miri/*/measured_cf", on)
 time.sleep(float(sys.argv[4]))
 sys.stdout.flush()
 os._exit(0)  # no orderly zenoh shutdown to wait for: the test has what it needs
 """
+)
 
 
 def sh(*args, check=True):
@@ -64,16 +72,45 @@ def two_hosts():
 def test_cut_and_restored_link(two_hosts, procs):
     a, b, vb = two_hosts
     ep = "tcp/10.213.7.1:7550"
-    inside = lambda ns, *cmd: ["ip", "netns", "exec", ns, *cmd]
-    router = subprocess.Popen(inside(a, sys.executable, "-c", ROUTER, "router", "listen", ep, "60"), stdout=subprocess.PIPE, text=True)
+
+    def inside(ns, *cmd):
+        return ["ip", "netns", "exec", ns, *cmd]
+
+    router = subprocess.Popen(
+        inside(a, sys.executable, "-c", ROUTER, "router", "listen", ep, "60"), stdout=subprocess.PIPE, text=True
+    )
     procs.procs.append(router)
     assert router.stdout.readline().strip() == "router up"
-    service = subprocess.Popen(inside(a, *daq_command("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "30", "--no-api", "--quiet",
-                                                      "--zenoh-mode", "client", "--zenoh-connect", ep)),
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    service = subprocess.Popen(
+        inside(
+            a,
+            *daq_command(
+                "run",
+                "--schedule",
+                "bench_ii",
+                "--rate",
+                "500",
+                "--duration",
+                "30",
+                "--no-api",
+                "--quiet",
+                "--zenoh-mode",
+                "client",
+                "--zenoh-connect",
+                ep,
+            ),
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     procs.procs.append(service)
-    watcher = subprocess.Popen(inside(b, "timeout", "45", sys.executable, "-c", WATCHER, "client", "connect", ep, "25"),
-                               stdout=subprocess.PIPE, text=True)
+    watcher = subprocess.Popen(
+        inside(b, "timeout", "45", sys.executable, "-c", WATCHER, "client", "connect", ep, "25"),
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     procs.procs.append(watcher)
     lines = [watcher.stdout.readline() for _ in range(500)]
     assert all(lines), "the console heard nothing before the cut"

@@ -17,8 +17,13 @@ pytestmark = pytest.mark.hil
 
 
 def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
-    p = subprocess.run(daq_command("experiment", "--protocol", "bench_i", "--sim", "--data-dir", str(tmp_path),
-                                   "--notes", "CI run"), capture_output=True, text=True, timeout=300, check=False)
+    p = subprocess.run(
+        daq_command("experiment", "--protocol", "bench_i", "--sim", "--data-dir", str(tmp_path), "--notes", "CI run"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert p.returncode == 0, p.stderr
     assert "[#####] step 5/5" in p.stderr
     folder = next((tmp_path / "bench" / "mm2_bench_i" / "runs").iterdir())  # DATA_DIR/<device>/<mechanism>/runs
@@ -36,8 +41,13 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
 
 
 def test_an_unknown_protocol_is_a_clear_error(tmp_path):
-    p = subprocess.run(daq_command("experiment", "--protocol", "bench_iii", "--sim", "--data-dir", str(tmp_path)),
-                       capture_output=True, text=True, timeout=60, check=False)
+    p = subprocess.run(
+        daq_command("experiment", "--protocol", "bench_iii", "--sim", "--data-dir", str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert p.returncode == 2 and "no packaged protocol 'bench_iii'; known: bench_i, bench_ii" in p.stderr
 
 
@@ -47,6 +57,7 @@ def _runs(data_dir: Path) -> Path:
 
 def _wait_for_steps(data_dir: Path, proc: subprocess.Popen, steps: int) -> Path:
     """The run's folder once its metadata.json holds ``steps`` steps."""
+
     def found():
         assert proc.poll() is None, proc.stderr.read()
         for meta in _runs(data_dir).glob("*/metadata.json") if _runs(data_dir).exists() else ():
@@ -62,8 +73,12 @@ def test_a_kill_in_the_middle_of_an_experiment_keeps_the_steps_measured(tmp_path
     from daq_service.service import Service
     from daq_service.settings import load_settings
 
-    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         folder = _wait_for_steps(tmp_path, p, 3)
         os.kill(p.pid, signal.SIGKILL)
@@ -83,8 +98,12 @@ def test_a_kill_in_the_middle_of_an_experiment_keeps_the_steps_measured(tmp_path
 
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_ctrl_c_or_sigterm_ends_the_run_interrupted_with_its_steps_saved(tmp_path, sig, code):
-    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        daq_command("experiment", "--protocol", "bench_ii", "--sim", "--data-dir", str(tmp_path)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         folder = _wait_for_steps(tmp_path, p, 1)
         p.send_signal(sig)
@@ -110,9 +129,13 @@ def test_a_run_waiting_for_the_operator_at_the_terminal_ends_at_ctrl_c(procs, tm
     answers typed at once are two answers, and a Ctrl-C while it waits for the third ends the run."""
     dev = procs.start("sim", "--serial-link", "--schedule", "none")
     path = dev.stdout.readline().split(": ", 1)[1].strip()
-    p = subprocess.Popen(daq_command("experiment", "--protocol", "bench_ii", "--serial", path, "--data-dir",
-                                     str(tmp_path)), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        daq_command("experiment", "--protocol", "bench_ii", "--serial", path, "--data-dir", str(tmp_path)),
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         p.stdin.write("\n1.5 0 -1\n")  # the weights are off; step 1 hung, with its MD in mm
         p.stdin.flush()
@@ -131,10 +154,17 @@ def test_a_run_waiting_for_the_operator_at_the_terminal_ends_at_ctrl_c(procs, tm
 
 def test_a_run_that_does_not_settle_fails_and_says_why(tmp_path):
     protocol = tmp_path / "never_still.toml"
-    protocol.write_text('name = "never_still"\nmechanism = "mm2_bench_ii"\nsettle_spread_n = 1e-9\n'
-                        'settle_timeout_s = 1.0\n[[step]]\nforce = [0.0, 0.0, -3.0]\n')
-    p = subprocess.run(daq_command("experiment", "--protocol", str(protocol), "--sim", "--data-dir", str(tmp_path)),
-                       capture_output=True, text=True, timeout=300, check=False)
+    protocol.write_text(
+        'name = "never_still"\nmechanism = "mm2_bench_ii"\nsettle_spread_n = 1e-9\n'
+        "settle_timeout_s = 1.0\n[[step]]\nforce = [0.0, 0.0, -3.0]\n"
+    )
+    p = subprocess.run(
+        daq_command("experiment", "--protocol", str(protocol), "--sim", "--data-dir", str(tmp_path)),
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert p.returncode == 1, p.stderr
     assert "failed after 0 of 1 steps: step 1 (3.00 N): the reading did not settle within 1 s" in p.stderr
     folder = next(_runs(tmp_path).iterdir())

@@ -14,8 +14,9 @@ pytestmark = pytest.mark.slow
 
 def test_reproduce_writes_the_report_and_its_findings(tmp_path):
     out = tmp_path / "report"
-    p = subprocess.run(daq_command("reproduce", "--out", str(out)), capture_output=True, text=True, timeout=600,
-                       check=False)
+    p = subprocess.run(
+        daq_command("reproduce", "--out", str(out)), capture_output=True, text=True, timeout=600, check=False
+    )
     assert p.returncode == 0, p.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["seconds"] < 180
@@ -28,8 +29,11 @@ def test_reproduce_writes_the_report_and_its_findings(tmp_path):
     assert all(r["error_pct"] < 1.0 and r["valid"] for r in bench_i)
     stab = {s["mechanism"]: s for s in summary["stability"]}
     assert stab["mm2_reduced"]["stable"] and stab["mm2_bench_i"]["stable"] and not stab["mm1_reduced"]["stable"]
-    c_sweep = {(r["mechanism"], r["c_n_mm_s_per_deg"]): r for r in rows
-               if r["sweep"] == "c" and r["model"] == "exact" and r["figure"] in ("fig17", "fig18")}
+    c_sweep = {
+        (r["mechanism"], r["c_n_mm_s_per_deg"]): r
+        for r in rows
+        if r["sweep"] == "c" and r["model"] == "exact" and r["figure"] in ("fig17", "fig18")
+    }
     assert c_sweep[("mm1_reduced", 0.2)]["diverged_after_s"] is not None  # MM1 needs damping...
     assert c_sweep[("mm1_reduced", 3.0)]["diverged_after_s"] is None  # ...to hold on in the window
     assert all(c_sweep[("mm2_reduced", c)]["diverged_after_s"] is None for c in (0.2, 0.5, 1.0, 2.0, 3.0))

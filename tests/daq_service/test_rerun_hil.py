@@ -17,16 +17,41 @@ pytestmark = pytest.mark.hil
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # written so on purpose: see the sink
 def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
     rrd = tmp_path / "bench.rrd"
-    p = subprocess.run(daq_command("run", "--schedule", "bench_ii", "--rate", "1000", "--duration", "4", "--no-api", "--no-zenoh", "--quiet",
-                                   "--rerun", f"save:{rrd}"), capture_output=True, text=True, timeout=120, check=False)
+    p = subprocess.run(
+        daq_command(
+            "run",
+            "--schedule",
+            "bench_ii",
+            "--rate",
+            "1000",
+            "--duration",
+            "4",
+            "--no-api",
+            "--no-zenoh",
+            "--quiet",
+            "--rerun",
+            f"save:{rrd}",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert p.returncode == 0, p.stderr
     samples = int(re.search(r"stopped: (\d+) samples", p.stderr).group(1))
     assert samples > 3900 and f"rerun: {rrd}" in p.stderr
     rows = Counter()
     for chunk in rc.RrdReader(rrd).stream():
         rows[chunk.entity_path] += chunk.num_rows
-    for path in ("/force/x", "/force/y", "/force/z", "/tip/z", "/tension/upper_000", "/elongation/lower_315",
-                 "/force/applied/z"):
+    for path in (
+        "/force/x",
+        "/force/y",
+        "/force/z",
+        "/tip/z",
+        "/tension/upper_000",
+        "/elongation/lower_315",
+        "/force/applied/z",
+    ):
         assert rows[path] == samples, path  # every sample of the 1 kHz series
     for path in ("/bench/A", "/bench/cables", "/bench/force", "/bench/trail"):
         assert 3 * 25 < rows[path] < 4 * 40, path  # geometry at about 30 Hz
@@ -35,6 +60,11 @@ def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
 
 
 def test_a_bad_rerun_target_is_a_clear_error():
-    p = subprocess.run(daq_command("run", "--no-api", "--no-zenoh", "--duration", "1", "--rerun", "tape:deck"),
-                       capture_output=True, text=True, timeout=60, check=False)
+    p = subprocess.run(
+        daq_command("run", "--no-api", "--no-zenoh", "--duration", "1", "--rerun", "tape:deck"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert p.returncode == 2 and "--rerun takes save:FILE, spawn, connect:URL or serve" in p.stderr

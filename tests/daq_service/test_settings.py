@@ -8,7 +8,10 @@ from daq_service.settings import SettingsError, load_settings
 
 def test_flags_over_environment_over_file_over_defaults(tmp_path, monkeypatch):
     cfg = tmp_path / "daq.toml"
-    cfg.write_text('rate_hz = 500\ndevice_id = "from_file"\n[api]\nport = 8100\nhost = "127.0.0.2"\n[zenoh]\nlisten = ["tcp/127.0.0.1:7500"]\n')
+    cfg.write_text(
+        'rate_hz = 500\ndevice_id = "from_file"\n[api]\nport = 8100\nhost = "127.0.0.2"\n'
+        '[zenoh]\nlisten = ["tcp/127.0.0.1:7500"]\n'
+    )
     monkeypatch.setenv("DAQ_API__PORT", "8200")
     monkeypatch.setenv("DAQ_DEVICE_ID", "from_env")
     s = load_settings(cfg, device_id="from_flag")
@@ -42,8 +45,9 @@ def test_stuck_detection_follows_the_declared_noise():
     mech = load_mechanism("mm2_bench_ii")
     noisy = load_settings(None, driver={"type": "can", "sensor_noise_m": 1e-6})
     assert all(c.stuck_limit(200) == 200 for c in can_channels(noisy, mech))
-    coarse = [ChannelConfig(cable=n, node=i + 1, gain_m_per_count=1e-5).model_dump()
-              for i, n in enumerate(mech.cable_names)]
+    coarse = [
+        ChannelConfig(cable=n, node=i + 1, gain_m_per_count=1e-5).model_dump() for i, n in enumerate(mech.cable_names)
+    ]
     coarse[0]["stuck_after"] = 50  # asked for on one channel: kept
     quiet = load_settings(None, driver={"type": "can", "sensor_noise_m": 1e-6}, channel=coarse)
     assert [c.stuck_limit(200) for c in can_channels(quiet, mech)] == [50] + [0] * 7

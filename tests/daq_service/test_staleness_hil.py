@@ -26,11 +26,26 @@ def start_bench(procs, *flags):
     line = dev.stdout.readline()
     assert line.startswith("serial device: "), line + dev.stderr.read()
     port, ep = free_port(), f"tcp/127.0.0.1:{free_port()}"
-    svc = procs.start("run", "--serial", line.split(": ", 1)[1].strip(), "--api-port", str(port), "--zenoh-listen", ep,
-                      "--quiet", "--duration", "90", "--lowpass", "5", *flags)
+    svc = procs.start(
+        "run",
+        "--serial",
+        line.split(": ", 1)[1].strip(),
+        "--api-port",
+        str(port),
+        "--zenoh-listen",
+        ep,
+        "--quiet",
+        "--duration",
+        "90",
+        "--lowpass",
+        "5",
+        *flags,
+    )
     base = f"http://127.0.0.1:{port}/api/v1"
-    wait_until(lambda: _json(f"{base}/readings/latest") is not None and _json(f"{base}/readings/latest").get("valid"),
-               timeout=40)
+    wait_until(
+        lambda: _json(f"{base}/readings/latest") is not None and _json(f"{base}/readings/latest").get("valid"),
+        timeout=40,
+    )
     return dev, svc, base, ep
 
 
@@ -97,10 +112,12 @@ def test_a_dead_device_is_fault_and_stale_everywhere(procs):
         health = _json(f"{base}/health")
         after = {t: json.loads(_get(session, f"miri/bench/{t}")) for t in TOPICS}
         n_fault = sum(e["health"]["operating_state"] == "FAULT" for e in sse.events)
-        wait_until(lambda: sum(e["health"]["operating_state"] == "FAULT" for e in sse.events) >= n_fault + 10,
-                   timeout=15)  # events go on while nothing arrives
-        line = wait_until(lambda: next((ln for ln in console.lines() if "FAULT" in ln and "STALE" in ln), None),
-                          timeout=15)
+        wait_until(
+            lambda: sum(e["health"]["operating_state"] == "FAULT" for e in sse.events) >= n_fault + 10, timeout=15
+        )  # events go on while nothing arrives
+        line = wait_until(
+            lambda: next((ln for ln in console.lines() if "FAULT" in ln and "STALE" in ln), None), timeout=15
+        )
         events = list(sse.events)
     finally:
         sse.close()

@@ -22,8 +22,27 @@ session_to = zenoh_session_to
 
 def test_every_key_get_liveliness_filter_and_limit_events(procs):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "40", "--zenoh-listen", ep, "--no-api", "--quiet",
-                      "--device-id", "arm1", "--lowpass", "5", "--force-limit", "4", "4", "4")
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "500",
+        "--duration",
+        "40",
+        "--zenoh-listen",
+        ep,
+        "--no-api",
+        "--quiet",
+        "--device-id",
+        "arm1",
+        "--lowpass",
+        "5",
+        "--force-limit",
+        "4",
+        "4",
+        "4",
+    )
     s = session_to(ep, svc)
     got, alive = {}, []
     lock = threading.Lock()
@@ -47,7 +66,7 @@ def test_every_key_get_liveliness_filter_and_limit_events(procs):
         s.close()
     js = json.loads(snapshot["miri/arm1/measured_js"][-1][0])
     assert len(js["name"]) == len(js["length"]) == len(js["elongation"]) == len(js["tension"]) == 8
-    assert 0.005 < min(js["length"]) and all(t > 3 for t in js["tension"])
+    assert min(js["length"]) > 0.005 and all(t > 3 for t in js["tension"])
     state = json.loads(snapshot["miri/arm1/operating_state"][-1][0])
     assert state["state"] == "ENABLED"
     event = json.loads(snapshot["miri/arm1/events"][0][0])
@@ -66,16 +85,47 @@ def test_every_key_get_liveliness_filter_and_limit_events(procs):
 
 def test_binary_encoding_and_devices_coming_and_going(procs):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    a = procs.start("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "40", "--zenoh-listen", ep, "--no-api", "--quiet",
-                    "--device-id", "left", "--zenoh-encoding", "binary")
+    a = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "500",
+        "--duration",
+        "40",
+        "--zenoh-listen",
+        ep,
+        "--no-api",
+        "--quiet",
+        "--device-id",
+        "left",
+        "--zenoh-encoding",
+        "binary",
+    )
     s = session_to(ep, a)
     got, alive = [], []
     try:
-        s.declare_subscriber("miri/*/measured_cf", lambda x: got.append((str(x.key_expr), x.payload.to_bytes(),
-                                                                         str(x.encoding))))
+        s.declare_subscriber(
+            "miri/*/measured_cf", lambda x: got.append((str(x.key_expr), x.payload.to_bytes(), str(x.encoding)))
+        )
         s.liveliness().declare_subscriber("miri/*", lambda x: alive.append((str(x.key_expr), x.kind)), history=True)
-        b = procs.start("run", "--schedule", "bench_ii", "--rate", "200", "--duration", "40", "--zenoh-connect", ep, "--no-api", "--quiet",
-                        "--device-id", "right", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}")
+        b = procs.start(
+            "run",
+            "--schedule",
+            "bench_ii",
+            "--rate",
+            "200",
+            "--duration",
+            "40",
+            "--zenoh-connect",
+            ep,
+            "--no-api",
+            "--quiet",
+            "--device-id",
+            "right",
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        )
         wait_until(lambda: any(k == "miri/right/measured_cf" for k, _, _ in got), timeout=30)
         b.terminate()
         b.wait(10)
@@ -104,12 +154,26 @@ def test_a_slow_consumer_loses_its_own_samples_never_the_service(procs):
     """A consumer that reads 100 samples a second from a ring channel, beside one that keeps up."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     api = free_port()
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "1000", "--duration", "40", "--zenoh-listen", ep, "--api-port", str(api),
-                      "--quiet")
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "1000",
+        "--duration",
+        "40",
+        "--zenoh-listen",
+        ep,
+        "--api-port",
+        str(api),
+        "--quiet",
+    )
     fast, slow = session_to(ep, svc), session_to(ep, svc)
     got_fast, got_slow = [], []
     try:
-        fast.declare_subscriber("miri/bench/measured_cf", lambda x: got_fast.append(json.loads(x.payload.to_bytes())["seq"]))
+        fast.declare_subscriber(
+            "miri/bench/measured_cf", lambda x: got_fast.append(json.loads(x.payload.to_bytes())["seq"])
+        )
         ring = slow.declare_subscriber("miri/bench/measured_cf", zenoh.handlers.RingChannel(10))
         end = time.monotonic() + 5
         while time.monotonic() < end:
@@ -134,11 +198,31 @@ def test_the_console_shows_each_device(procs):
     from ..conftest import daq_command
 
     ep = f"tcp/127.0.0.1:{free_port()}"
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "40", "--zenoh-listen", ep, "--no-api", "--quiet",
-                      "--device-id", "arm9", "--zenoh-encoding", "binary")
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "500",
+        "--duration",
+        "40",
+        "--zenoh-listen",
+        ep,
+        "--no-api",
+        "--quiet",
+        "--device-id",
+        "arm9",
+        "--zenoh-encoding",
+        "binary",
+    )
     session_to(ep, svc).close()
-    p = subprocess.run(daq_command("console", "--connect", ep, "--duration", "4"), capture_output=True, text=True,
-                       timeout=60, check=False)
+    p = subprocess.run(
+        daq_command("console", "--connect", ep, "--duration", "4"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert p.returncode == 0, p.stderr
     last = [ln for ln in p.stdout.splitlines() if ln.startswith("arm9")][-1]
     assert "alive" in last and "ENABLED" in last and "valid" in last and "gaps 0" in last
@@ -150,7 +234,18 @@ def test_zenoh_config_from_the_environment(procs, tmp_path):
     port = free_port()
     cfg = tmp_path / "zenoh.json5"
     cfg.write_text(f'{{ listen: {{ endpoints: ["tcp/127.0.0.1:{port}"] }} }}')
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "200", "--duration", "30", "--no-api", "--quiet", env={"ZENOH_CONFIG": str(cfg)})
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "200",
+        "--duration",
+        "30",
+        "--no-api",
+        "--quiet",
+        env={"ZENOH_CONFIG": str(cfg)},
+    )
     s = session_to(f"tcp/127.0.0.1:{port}", svc)
     try:
         got = wait_until(lambda: [r.ok for r in s.get("miri/bench/measured_cf", timeout=2) if r.ok], timeout=20)

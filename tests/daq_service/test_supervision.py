@@ -200,8 +200,14 @@ def test_a_tare_file_with_the_wrong_number_of_offsets_is_refused_at_start(tmp_pa
     from daq_service.bench.controller import BenchController
 
     (tmp_path / "bench" / MECH.name).mkdir(parents=True)
-    doc = {"offsets_m": [0.001] * 7, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
-           "samples": 100, "spread_m": [0.0] * 7, "source": "measured"}
+    doc = {
+        "offsets_m": [0.001] * 7,
+        "cables": list(MECH.cable_names),
+        "taken_at": "2026-01-01T00:00:00+00:00",
+        "samples": 100,
+        "spread_m": [0.0] * 7,
+        "source": "measured",
+    }
     (tmp_path / "bench" / MECH.name / "tare.json").write_text(json.dumps(doc))
     pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))
     bench = BenchController(tmp_path, "bench", pipe)
@@ -276,7 +282,7 @@ def test_a_reading_goes_stale_by_age_alone():
     t = pipe.latest.reading.sample.t_mono
     assert not pipe.snapshot(now=t + 0.4).stale
     late = pipe.snapshot(now=t + 0.6)
-    assert late.stale and not late.valid and "stale: ENABLED, no sample for 0.60 s" == late.reason
+    assert late.stale and not late.valid and late.reason == "stale: ENABLED, no sample for 0.60 s"
 
 
 def test_a_gap_resets_the_warm_start():

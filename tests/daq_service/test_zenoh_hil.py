@@ -17,8 +17,21 @@ pytestmark = pytest.mark.hil
 def test_every_sample_of_5_s_at_1khz_arrives_in_order(procs):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "1000", "--duration", "30", "--zenoh-listen", ep, "--no-api", "--quiet",
-                      "--device-id", "bench7")
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "1000",
+        "--duration",
+        "30",
+        "--zenoh-listen",
+        ep,
+        "--no-api",
+        "--quiet",
+        "--device-id",
+        "bench7",
+    )
     cf, cp = [], []
     lock = threading.Lock()
 

@@ -21,12 +21,40 @@ def make_pki(d):
     def ssl(*args):
         subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=d)
 
-    ssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-        "-subj", "/CN=miri-test-ca")
+    ssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=miri-test-ca",
+    )
     ssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "server.key", "-out", "server.csr", "-subj", "/CN=localhost")
     (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    ssl("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
-        "server.pem", "-days", "2", "-extfile", "ext.cnf")
+    ssl(
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.pem",
+        "-days",
+        "2",
+        "-extfile",
+        "ext.cnf",
+    )
 
 
 def start_from_the_example(procs, d, access_control=True):
@@ -38,11 +66,28 @@ def start_from_the_example(procs, d, access_control=True):
     if not access_control:
         text = text.replace("enabled: true", "enabled: false")
     (d / "zenoh.json5").write_text(text)
-    svc = procs.start("run", "--schedule", "bench_ii", "--rate", "500", "--duration", "40", "--no-api", "--quiet", "--zenoh-config",
-                      str(d / "zenoh.json5"))
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--rate",
+        "500",
+        "--duration",
+        "40",
+        "--no-api",
+        "--quiet",
+        "--zenoh-config",
+        str(d / "zenoh.json5"),
+    )
     client_cfg = d / "client.json5"
-    client_cfg.write_text(json.dumps({"connect": {"endpoints": [f"tls/localhost:{port}"]},
-                                      "transport": {"link": {"tls": {"root_ca_certificate": str(d / "ca.pem")}}}}))
+    client_cfg.write_text(
+        json.dumps(
+            {
+                "connect": {"endpoints": [f"tls/localhost:{port}"]},
+                "transport": {"link": {"tls": {"root_ca_certificate": str(d / "ca.pem")}}},
+            }
+        )
+    )
     return svc, port, client_cfg
 
 

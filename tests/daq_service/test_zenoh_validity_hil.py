@@ -37,6 +37,7 @@ def sessions():
     service = zenoh.open(zenoh_config([ep], []))
     client = None
     try:
+
         def connect():
             s = zenoh.open(zenoh_config([], [ep]))
             if list(s.info.peers_zid()):
@@ -53,8 +54,9 @@ def sessions():
 
 
 def reading(estimate, seq, valid=True, exceeded=(), force=None, t_mono=None):
-    sample = Sample(seq, time.monotonic() if t_mono is None else t_mono, time.time(), seq / RATE,
-                    np.zeros(MECH.n_cables), Status(0))
+    sample = Sample(
+        seq, time.monotonic() if t_mono is None else t_mono, time.time(), seq / RATE, np.zeros(MECH.n_cables), Status(0)
+    )
     return Reading(sample, estimate, valid, "" if valid else "cable lengths disagree", force, None, tuple(exceeded))
 
 
@@ -148,7 +150,7 @@ def test_the_filtered_stream_is_valid_only_on_settled_valid_input(sessions, esti
     valid = [m["valid"] for m in msgs]
     assert valid[:settle] == [False] * settle and all(valid[settle:n_first])  # settling from the start
     assert valid[n_first] is False  # the invalid one
-    after = msgs[n_first + 1:]
+    after = msgs[n_first + 1 :]
     assert [m["valid"] for m in after] == [False] * settle + [True] * (len(after) - settle)
     assert max(abs(m["force"][0]) for m in after) < 1.0  # nothing of the 1e6 leaked into the filter
     assert all(m["cutoff_hz"] == 10.0 for m in msgs)

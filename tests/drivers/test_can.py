@@ -59,14 +59,24 @@ def test_crc8_is_the_catalogued_crc8_autosar():
 
 def test_identifiers_stay_out_of_canopen():
     """CiA 301's predefined connection set and restricted identifiers, which drives on the same bus use."""
-    canopen = [(0x000, 0x000), (0x001, 0x07F), (0x080, 0x0FF), (0x100, 0x180), (0x181, 0x57F), (0x581, 0x5FF),
-               (0x601, 0x67F), (0x6E0, 0x6FF), (0x701, 0x77F), (0x780, 0x7FF)]
+    canopen = [
+        (0x000, 0x000),
+        (0x001, 0x07F),
+        (0x080, 0x0FF),
+        (0x100, 0x180),
+        (0x181, 0x57F),
+        (0x581, 0x5FF),
+        (0x601, 0x67F),
+        (0x6E0, 0x6FF),
+        (0x701, 0x77F),
+        (0x780, 0x7FF),
+    ]
     ours = [SYNC_ID] + [identifier(k, n) for k in ("spring", "encoder") for n in range(1, MAX_NODE + 1)]
     assert len(set(ours)) == len(ours) == 2 * MAX_NODE + 1
     for can_id in ours:
         assert 0x680 <= can_id <= 0x6DF
         assert not any(lo <= can_id <= hi for lo, hi in canopen), hex(can_id)
-    assert SYNC_ID == max(ours)  # a controller sending by priority sends it last
+    assert max(ours) == SYNC_ID  # a controller sending by priority sends it last
     with pytest.raises(ValueError, match="outside"):
         identifier("spring", MAX_NODE + 1)
     with pytest.raises(ValueError):
@@ -86,8 +96,12 @@ def test_the_dbc_decodes_every_identifier_the_simulator_sends():
         can_id, data = encoder_frame(node, COUNT_LIMIT - node, -300, 1, node + 3)
         assert can_id == 0x6A0 + node
         fields = db.decode_message(can_id, data)
-        assert (fields["Position"], fields["Velocity"], fields["Status"], fields["Cycle"]) == \
-            (COUNT_LIMIT - node, -300, 1, node + 3)
+        assert (fields["Position"], fields["Velocity"], fields["Status"], fields["Cycle"]) == (
+            COUNT_LIMIT - node,
+            -300,
+            1,
+            node + 3,
+        )
     can_id, data = sync_frame(COUNTER_MODULO + 9, DEVICE_TIME_MODULO_US + 123_000)
     fields = db.decode_message(can_id, data)
     assert (can_id, fields["Counter"], fields["DeviceTime"]) == (0x6C0, 9, 123_000)
@@ -120,7 +134,7 @@ N = 3  # channels: springs on nodes 1..3
 def _cycle(counter: int, period_s: float = 1e-3) -> list:
     """Cycle ``counter``'s frames: channel i reads 1000 counter + i, so a frame of another cycle shows."""
     frames = [ChannelFrame("spring", i + 1, 1000 * counter + i, 0, 0, counter % CYCLE_MODULO) for i in range(N)]
-    return frames + [SyncFrame(counter % COUNTER_MODULO, round(counter * period_s * 1e6))]
+    return [*frames, SyncFrame(counter % COUNTER_MODULO, round(counter * period_s * 1000000.0))]
 
 
 def _run(asm: CycleAssembler, stream) -> list:
@@ -148,8 +162,11 @@ def test_cycles_assemble_whatever_the_order_of_their_frames(orders):
     assert set(vars(asm.counters).values()) == {0}  # nothing foreign, late, duplicated, missing or lost
 
 
-@given(st.lists(st.lists(st.integers(0, 14), min_size=N + 1, max_size=N + 1), min_size=2, max_size=8),
-       st.integers(0, 7), st.integers(-1, N))
+@given(
+    st.lists(st.lists(st.integers(0, 14), min_size=N + 1, max_size=N + 1), min_size=2, max_size=8),
+    st.integers(0, 7),
+    st.integers(-1, N),
+)
 @example([[0, 10, 10, 10], [0, 0, 0, 0]], 0, 0)  # cycle 1's first frame before any of cycle 0's: 0 still first
 @example([[0, 14, 14, 14], [0, 0, 0, 0], [0, 0, 0, 0]], 1, N)
 def test_next_cycles_frames_may_come_first_and_a_lost_frame_costs_only_its_cycle(delays, lost_cycle, lost_frame):
@@ -176,7 +193,10 @@ def test_next_cycles_frames_may_come_first_and_a_lost_frame_costs_only_its_cycle
 
 def test_a_lost_sync_and_a_lost_data_frame_in_sync_first_order():
     asm = CycleAssembler([("spring", i + 1) for i in range(N)])
-    sync_first = lambda k: [_cycle(k)[N], *_cycle(k)[:N]]
+
+    def sync_first(k):
+        return [_cycle(k)[N], *_cycle(k)[:N]]
+
     stream = sync_first(0) + sync_first(1)[1:] + sync_first(2)[:2] + sync_first(2)[3:] + sync_first(3)
     cycles = _run(asm, stream)  # cycle 1 lost its Sync, cycle 2 its frame of channel 1
     assert [c.counter for c in cycles] == [0, 2, 3]
@@ -190,7 +210,10 @@ def test_cycles_256_apart_are_never_joined_across_an_outage():
     """The Cycle field repeats every 256 cycles: half of cycle 5, an outage of 256 cycles, then the
     second half of cycle 261 must not make one complete cycle."""
     asm = CycleAssembler([("spring", i + 1) for i in range(N)])
-    t = lambda k, j: k * 1e-3 + j * 1e-5
+
+    def t(k, j):
+        return k * 1e-3 + j * 1e-5
+
     stream = [(f, t(k, j)) for k in range(5) for j, f in enumerate(_cycle(k))]
     stream += [(f, t(5, j)) for j, f in enumerate(_cycle(5)[:2])]
     stream += [(f, t(261, j)) for j, f in enumerate(_cycle(261)) if j >= 2]
@@ -224,14 +247,16 @@ def test_duplicates_late_frames_and_foreign_nodes():
 
 # -- the driver ------------------------------------------------------------------------------------
 
+
 def _messages(counter: int, counts, device_time_us: int, kinds=("spring",) * N) -> list[can.Message]:
     out = []
-    for i, (kind, c) in enumerate(zip(kinds, counts)):
-        can_id, data = spring_frame(i + 1, int(c), 0, counter) if kind == "spring" else \
-            encoder_frame(i + 1, int(c), 0, 0, counter)
+    for i, (kind, c) in enumerate(zip(kinds, counts, strict=True)):
+        can_id, data = (
+            spring_frame(i + 1, int(c), 0, counter) if kind == "spring" else encoder_frame(i + 1, int(c), 0, 0, counter)
+        )
         out.append(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
     can_id, data = sync_frame(counter, device_time_us)
-    return out + [can.Message(arbitration_id=can_id, data=data, is_extended_id=False)]
+    return [*out, can.Message(arbitration_id=can_id, data=data, is_extended_id=False)]
 
 
 def _feed(drv: CanDriver, counter: int, counts, device_time_us: int = 0, kinds=("spring",) * N):
@@ -250,7 +275,10 @@ def test_encoder_channels_are_cable_displacement_r_theta():
 
 
 def test_the_driver_flags_saturation_and_scales_channels():
-    chans = [ChannelConfig(cable="a", node=1, range_m=(-0.001, 0.001)), ChannelConfig(cable="b", kind="encoder", node=2)]
+    chans = [
+        ChannelConfig(cable="a", node=1, range_m=(-0.001, 0.001)),
+        ChannelConfig(cable="b", kind="encoder", node=2),
+    ]
     drv = CanDriver({}, ("a", "b"), chans)
     kinds = ("spring", "encoder")
     s = _feed(drv, 0, [5000, 4096], 0, kinds)
@@ -262,8 +290,11 @@ def test_the_driver_flags_saturation_and_scales_channels():
 
 def test_an_encoder_at_rest_is_never_stuck_and_a_frozen_spring_is():
     names = ("spring", "motor", "quiet")
-    chans = [ChannelConfig(cable="spring", node=1), ChannelConfig(cable="motor", kind="encoder", node=2),
-             ChannelConfig(cable="quiet", node=3, stuck_after=0)]  # a spring quieter than a count: never
+    chans = [
+        ChannelConfig(cable="spring", node=1),
+        ChannelConfig(cable="motor", kind="encoder", node=2),
+        ChannelConfig(cable="quiet", node=3, stuck_after=0),
+    ]  # a spring quieter than a count: never
     drv = CanDriver({}, names, chans, stuck_after=50)
     assert list(drv.stuck_limits) == [50, 0, 0]
     rng = np.random.default_rng(0)
@@ -321,7 +352,7 @@ def test_device_time_and_counter_wraps_come_out_continuous():
 
 
 def test_a_device_restart_is_a_restart_not_16_million_gaps():
-    ks = list(range(500, 510)) + [512, 513] + list(range(10))  # two cycles lost, then a reset
+    ks = [*range(500, 510), 512, 513, *range(10)]  # two cycles lost, then a reset
     drv, samples = _over_the_bus([(k, [k, k, k], 1000 * k) for k in ks], 20)
     # The reset's first Sync is behind the stream with no data of its own open (its cycle's number,
     # 0, is 512's, just closed): taken as a late Sync until the next one counts on from it. So the
@@ -411,8 +442,9 @@ def test_receive_timestamps_are_the_bus_s_where_it_has_them():
     assert not slcan.receive_timestamps  # python-can's slcan stamps time.time() on parsing: nothing better
     gateway = CanDriver({"interface": "socketcand"}, ("a", "b", "c"))
     now_mono, now = time.monotonic(), time.time()
-    assert gateway.receive_times(can.Message(timestamp=now - 0.02), now_mono, now) == \
-        pytest.approx((now_mono - 0.02, now - 0.02))
+    assert gateway.receive_times(can.Message(timestamp=now - 0.02), now_mono, now) == pytest.approx(
+        (now_mono - 0.02, now - 0.02)
+    )
     assert gateway.receive_times(can.Message(timestamp=12.5), now_mono, now) == (now_mono, now)  # not a unix time
     assert gateway.receive_times(can.Message(timestamp=now - 1.0), now_mono, now) == (now_mono, now)  # a clock behind
     assert gateway.receive_times(can.Message(timestamp=now + 0.1), now_mono, now) == (now_mono, now)  # a little ahead

@@ -68,8 +68,9 @@ def test_virtual_bus_in_process():
 def test_slcan_adapter_over_a_pseudo_terminal(procs):
     _, line = start_device(procs, "slcan", "--rate", "500")
     path = line.split(": ", 1)[1]
-    driver = CanDriver({"interface": "slcan", "channel": path, "bitrate": 1_000_000, "sleep_after_open": 0.05},
-                       MECH.cable_names)
+    driver = CanDriver(
+        {"interface": "slcan", "channel": path, "bitrate": 1_000_000, "sleep_after_open": 0.05}, MECH.cable_names
+    )
     check_stream(open_and_read(driver, 1.5, 600), 600)
 
 
@@ -146,8 +147,10 @@ def test_faults_and_the_reactions_to_them(procs):
         n = len(seen)
         command(p, fault="burst", seconds=0.5, sigma_m=2e-4)
         # The estimator's own verdict (the device flagged nothing): reason-free, whatever the test's wording.
-        wait_until(lambda: len([r for r in seen[n:] if not r.valid and not r.sample.status.unusable]) > 150
-                   and past(b), timeout=30)
+        wait_until(
+            lambda: len([r for r in seen[n:] if not r.valid and not r.sample.status.unusable]) > 150 and past(b),
+            timeout=30,
+        )
 
         reconnects = c.reconnects
         command(p, fault="disconnect", seconds=2.0)
@@ -171,8 +174,10 @@ def test_faults_and_the_reactions_to_them(procs):
     sigma = np.array([r.estimate.sigma_force for r in valid])
     z = np.abs(f_est - f_true) / sigma
     wrong = np.flatnonzero(np.any(z > 5.0, axis=1))
-    print(f"{len(seen)} readings, {len(valid)} valid, checked against the applied load: {len(wrong)} beyond "
-          f"5 sigma (largest {z.max():.2f} sigma); {len({tuple(f) for f in f_true})} loads")
+    print(
+        f"{len(seen)} readings, {len(valid)} valid, checked against the applied load: {len(wrong)} beyond "
+        f"5 sigma (largest {z.max():.2f} sigma); {len({tuple(f) for f in f_true})} loads"
+    )
     assert len(valid) > 2000 and len({tuple(f) for f in f_true}) >= 6
     assert len(wrong) == 0, [(valid[i].seq, valid[i].sample.t_device, z[i].round(1).tolist()) for i in wrong[:10]]
 
@@ -181,16 +186,46 @@ def test_can_logger_captures_the_simulator_and_replay_reads_it_back(procs, tmp_p
     _, line = start_device(procs, "socketcand", "--rate", "500")
     bus = socketcand_bus(line)
     log = tmp_path / "capture.asc"
-    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "can0", "--bus-kwargs",
-                               "host=127.0.0.1", f"port={bus['port']}", "-f", str(log)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    logger = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can.logger",
+            "-i",
+            "socketcand",
+            "-c",
+            "can0",
+            "--bus-kwargs",
+            "host=127.0.0.1",
+            f"port={bus['port']}",
+            "-f",
+            str(log),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     procs.procs.append(logger)
     wait_until(lambda: log.exists() and log.stat().st_size > 100_000, timeout=30)
     logger.send_signal(2)
     logger.wait(10)
     out = tmp_path / "replayed.csv"
-    r = subprocess.run([sys.executable, "-m", "daq_service.cli", "replay", str(log), "--mechanism", "mm2_bench_ii",
-                        "--output", str(out)], capture_output=True, text=True, timeout=120, check=False)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "daq_service.cli",
+            "replay",
+            str(log),
+            "--mechanism",
+            "mm2_bench_ii",
+            "--output",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert r.returncode == 0, r.stderr
     import pyarrow.csv as pacsv
 

@@ -22,7 +22,9 @@ def stamp_all(clock: DeviceClock, samples) -> tuple[list[Sample], DriverCounters
 
 
 def test_a_restart_is_one_restart_not_four_billion_gaps():
-    frames = [raw(i, i * 1e-3, i * 1e-3) for i in range(100, 200)] + [raw(i, i * 1e-3, 0.2 + i * 1e-3) for i in range(50)]
+    frames = [raw(i, i * 1e-3, i * 1e-3) for i in range(100, 200)] + [
+        raw(i, i * 1e-3, 0.2 + i * 1e-3) for i in range(50)
+    ]
     out, c = stamp_all(DeviceClock(), frames)
     assert c.restarts == 1 and c.gaps == 0
     seqs = [s.seq for s in out]
@@ -63,8 +65,10 @@ def test_host_mapping_recovers_offset_and_drift_under_transport_delay():
     delay = 2e-4 + rng.exponential(1e-3, t_dev.size)  # receipt is always late
     t_host = t_dev * (1 + drift) + offset + delay
     clock, c = DeviceClock(), DriverCounters()
-    mapped = [clock.stamp(Sample(i, 0.0, th, td, np.zeros(1), Status(0)), c).t_device_host
-              for i, (td, th) in enumerate(zip(t_dev, t_host, strict=True))]
+    mapped = [
+        clock.stamp(Sample(i, 0.0, th, td, np.zeros(1), Status(0)), c).t_device_host
+        for i, (td, th) in enumerate(zip(t_dev, t_host, strict=True))
+    ]
     assert abs(clock.host.drift - drift) < 5e-6
     truth = t_dev[-5000:] * (1 + drift) + offset + 2e-4  # the least-delayed receipt
     assert np.max(np.abs(np.array(mapped[-5000:]) - truth)) < 5e-4
@@ -84,8 +88,9 @@ def test_a_restart_after_hours_is_told_from_a_wrap_by_the_hosts_clock():
 
 
 def test_device_time_going_back_is_a_restart_even_with_the_sequence_continuing():
-    frames = [raw(i, 100.0 + i * 1e-3, i * 1e-3) for i in range(10)] + [raw(10 + i, i * 1e-3, 0.01 + i * 1e-3)
-                                                                          for i in range(10)]
+    frames = [raw(i, 100.0 + i * 1e-3, i * 1e-3) for i in range(10)] + [
+        raw(10 + i, i * 1e-3, 0.01 + i * 1e-3) for i in range(10)
+    ]
     out, c = stamp_all(DeviceClock(), frames)
     assert c.restarts == 1 and out[10].status & Status.DEVICE_RESTART
 
@@ -96,7 +101,11 @@ def test_the_host_mapping_starts_again_when_the_device_clock_pauses():
     clock, c = DeviceClock(), DriverCounters()
     t_dev = np.arange(0, 40.0, 1e-3)
     t_host = 1.7e9 + t_dev + 2e-4 + np.where(t_dev >= 20.0, 3.0, 0.0)
-    mapped = np.array([clock.stamp(Sample(i, 0.0, th, td, np.zeros(1), Status(0)), c).t_device_host
-                       for i, (td, th) in enumerate(zip(t_dev, t_host, strict=True))])
+    mapped = np.array(
+        [
+            clock.stamp(Sample(i, 0.0, th, td, np.zeros(1), Status(0)), c).t_device_host
+            for i, (td, th) in enumerate(zip(t_dev, t_host, strict=True))
+        ]
+    )
     after = t_dev >= 22.0
     assert np.max(np.abs(mapped[after] - t_host[after])) < 1e-3

@@ -31,11 +31,14 @@ def test_sequence_wraps_at_32_bits():
     assert decode(encode(frame(seq=2**32 + 5))[:-1]).seq == 5
 
 
-@pytest.mark.parametrize("mutate,why", [
-    (lambda raw: raw[:-1] + bytes([raw[-1] ^ 1]), "CRC mismatch"),
-    (lambda raw: b"\x02" + raw[1:-4] + struct.pack("<I", zlib.crc32(b"\x02" + raw[1:-4])), "unsupported version 2"),
-    (lambda raw: raw[:10], "short frame"),
-])
+@pytest.mark.parametrize(
+    "mutate,why",
+    [
+        (lambda raw: raw[:-1] + bytes([raw[-1] ^ 1]), "CRC mismatch"),
+        (lambda raw: b"\x02" + raw[1:-4] + struct.pack("<I", zlib.crc32(b"\x02" + raw[1:-4])), "unsupported version 2"),
+        (lambda raw: raw[:10], "short frame"),
+    ],
+)
 def test_bad_frames_say_why(mutate, why):
     raw = cobs.decode(encode(frame())[:-1])
     with pytest.raises(FrameError, match=why):

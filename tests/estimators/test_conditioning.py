@@ -20,7 +20,7 @@ def mm3_rows(tips_m, moment_nm, sigma_moment_nm=1e-4):
     """Kernel rows as MM3 sees them: the tip S p_P and a wrench whose moment about O is given (the
     kernel's force at P with zero torque about P, so M_O = (p x F)_z); the sigma of U's moment row."""
     rows = np.zeros((len(tips_m), K.ROW))
-    for row, tip in zip(rows, tips_m):
+    for row, tip in zip(rows, tips_m, strict=True):
         row[K.POSITION] = [tip[0], tip[1], 0.0]
         with np.errstate(invalid="ignore", divide="ignore"):  # P at O: no force gives that moment
             row[K.FORCE] = np.array([-tip[1], tip[0], 0.0]) * moment_nm / (tip[0] ** 2 + tip[1] ** 2)
@@ -56,7 +56,8 @@ def test_mm3_p_one_micrometre_from_o_is_refused_not_50_kn(direction):
     assert np.all(np.isfinite(rows[0, K.FORCE]))
     what = "P" if direction is None else "the load's line"
     assert mm3_reason(rows[1], direction, mech.min_arm_m) == (
-        f"MM3: lever arm of {what} about O is 1.0e-06 m, below the 2.1e-04 m the moment balance needs")
+        f"MM3: lever arm of {what} about O is 1.0e-06 m, below the 2.1e-04 m the moment balance needs"
+    )
 
 
 def test_mm3_load_along_op_is_refused_at_run_time():
@@ -91,8 +92,11 @@ def test_mm3_direction_parallel_to_op_is_refused_by_the_loader():
 
 
 def test_mm3_p_at_o_is_refused_by_the_loader():
-    with pytest.raises(MechanismError, match=r"m.toml: key 'point_p_mm': P is 0.001 mm from the joint O .* put P "
-                       "farther from O"):
+    with pytest.raises(
+        MechanismError,
+        match=r"m.toml: key 'point_p_mm': P is 0.001 mm from the joint O .* put P "
+        "farther from O",
+    ):
         parse_mechanism(mm3_doc(point_p_mm=[0.0, -0.001]), source="m.toml")
 
 
@@ -103,7 +107,7 @@ def test_mm3_direction_parallel_to_op_at_the_tare_is_refused_by_validate_tare():
     _, S = solve_unloaded_balance(Model(parse_mechanism(doc)))
     along = S[:2, :2] @ np.array([0.0, -1.0])
     mech = parse_mechanism({**doc, "load_direction": along.tolist()}, source="m.toml")
-    with pytest.raises(MechanismError, match="key 'load_direction': .* is parallel to OP at the unloaded balance"):
+    with pytest.raises(MechanismError, match=r"key 'load_direction': .* is parallel to OP at the unloaded balance"):
         validate_tare(mech)
 
 
@@ -117,10 +121,25 @@ def radial_doc(model="MM2", through_o=True):
     cables = []
     for i, a in enumerate(np.radians([30.0, 150.0, 210.0, 330.0][: 4 if model == "MM2" else 2])):
         u = np.array([np.cos(a), np.sin(a)]) if model == "MM2" else np.array([np.cos(a), 0.0]) / abs(np.cos(a))
-        cables.append({"name": f"c{i}", "fixed_mm": (20 * u).tolist(), "mobile_mm": (8 * u).tolist(),
-                       "k_spring_n_per_mm": 0.6786, "preload_n": 3.0})
-    doc = {"name": "radial", "model": model, "planar": True, "mass_kg": 0.01, "com_mm": [0.0, 0.0],
-           "point_p_mm": [0.0, -10.0], "gravity": [0.0, -9.81], "cable": cables}
+        cables.append(
+            {
+                "name": f"c{i}",
+                "fixed_mm": (20 * u).tolist(),
+                "mobile_mm": (8 * u).tolist(),
+                "k_spring_n_per_mm": 0.6786,
+                "preload_n": 3.0,
+            }
+        )
+    doc = {
+        "name": "radial",
+        "model": model,
+        "planar": True,
+        "mass_kg": 0.01,
+        "com_mm": [0.0, 0.0],
+        "point_p_mm": [0.0, -10.0],
+        "gravity": [0.0, -9.81],
+        "cable": cables,
+    }
     return doc
 
 
@@ -135,7 +154,7 @@ def test_a_rank_deficient_structure_matrix_is_refused(model):
 
 def test_the_same_cables_turned_off_the_centre_load():
     doc = radial_doc("MM2")
-    for c, s in zip(doc["cable"], (0.3, -0.3, 0.3, -0.3)):
+    for c, s in zip(doc["cable"], (0.3, -0.3, 0.3, -0.3), strict=True):
         x, y = c["mobile_mm"]
         c["mobile_mm"] = [x * np.cos(s) - y * np.sin(s), x * np.sin(s) + y * np.cos(s)]
     assert parse_mechanism(doc).dof == 3
@@ -164,6 +183,8 @@ def test_mm1_ill_conditioned_rows_are_refused(k_cable):
     assert ok.tolist() == [True, False, False]
     assert np.isfinite(force[0]).all() and np.isnan(force[1:]).all()
     np.testing.assert_allclose(closed.tangent_lengths(elong[1])[0, 2], closed.R / 2)
-    assert closed.reason(elong[1]) == ("MM1 closed form: the tangent length of cable a (a21, eq. 7-10) is 1 mm, under "
-                                       "the pulley radius 2 mm that eq. 11-16 need")
+    assert closed.reason(elong[1]) == (
+        "MM1 closed form: the tangent length of cable a (a21, eq. 7-10) is 1 mm, under "
+        "the pulley radius 2 mm that eq. 11-16 need"
+    )
     assert closed.reason(elong[2]).startswith("MM1 closed form: the tangent length of cable a (a21, eq. 7-10) is nan")

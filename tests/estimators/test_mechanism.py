@@ -91,9 +91,11 @@ def test_extra_keys_are_kept(tmp_path):
 
 def test_mm1_pulley_larger_than_a_cable_is_refused(tmp_path):
     path = tmp_path / "mm1.toml"
-    path.write_text(packaged_mechanisms()["mm1_reduced"].read_text().replace("pulley_radius_mm = 2.0",
-                                                                            "pulley_radius_mm = 18.5"))
-    with pytest.raises(MechanismError, match="key 'pulley_radius_mm': 18.5 mm is not less than the 18 mm of cable 'a'"):
+    path.write_text(
+        packaged_mechanisms()["mm1_reduced"].read_text().replace("pulley_radius_mm = 2.0", "pulley_radius_mm = 18.5")
+    )
+    expected = r"key 'pulley_radius_mm': 18\.5 mm is not less than the 18 mm of cable 'a'"
+    with pytest.raises(MechanismError, match=expected):
         load_mechanism(path)
 
 

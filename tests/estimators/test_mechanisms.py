@@ -29,8 +29,8 @@ def test_no_slack_and_exact_recovery_across_the_papers_loads(name):
     mech = load_mechanism(name)
     physics, est = BenchPhysics(mech), Estimator(mech)
     loads, directions = CASES[name]
-    for d in directions:
-        d = np.array(d, float) / np.linalg.norm(d)
+    for given in directions:
+        d = np.array(given, float) / np.linalg.norm(given)
         for magnitude in loads:
             bal = physics.balance(magnitude * d)
             assert bal.tensions.min() > 1.0, f"{name}: a cable nearly slack under {magnitude} N along {d}"

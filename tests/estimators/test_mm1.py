@@ -81,14 +81,14 @@ def test_sigma_is_the_pulley_centre_line_and_eq17_18_hold_by_symmetry(mm1):
 def test_a_file_without_the_papers_cable_order_is_refused():
     mech = load_mechanism("mm1_reduced")
     bad = dataclasses.replace(mech, extra={k: v for k, v in mech.extra.items() if k != "mm1"})
-    with pytest.raises(MechanismError, match="key 'mm1.cables'"):
+    with pytest.raises(MechanismError, match=r"key 'mm1\.cables'"):
         Estimator(bad, "paper")
 
 
 def test_a_pulley_larger_than_its_cable_is_refused():
     mech = load_mechanism("mm1_reduced")
     big = dataclasses.replace(mech, extra={**mech.extra, "pulley_radius_mm": 20.0})
-    with pytest.raises(MechanismError, match="key 'pulley_radius_mm': 20 mm is more than the 18.* mm tangent length"):
+    with pytest.raises(MechanismError, match=r"key 'pulley_radius_mm': 20 mm is more than the 18.* mm tangent length"):
         MM1ClosedForm(big, mech.l_nominal)
 
 

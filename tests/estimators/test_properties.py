@@ -18,17 +18,35 @@ def spatial_doc(radius_b, radius_a, height_b, height_a, skew_deg, twist_deg, pre
     """Eight cables in two rings (a bench II family), each point moved by up to ``jitter`` mm."""
     rng = np.random.default_rng(int(jitter * 1e6))
     cables = []
-    for ring, (zb, za, phase, sign0) in enumerate([(height_b, height_a, 0.0, 1), (-height_b, -height_a, twist_deg, -1)]):
+    for ring, (zb, za, phase, sign0) in enumerate(
+        [(height_b, height_a, 0.0, 1), (-height_b, -height_a, twist_deg, -1)]
+    ):
         for i in range(4):
             phi = np.radians(phase + 90 * i)
             s = sign0 * (1 if i % 2 == 0 else -1)
             a = phi + s * np.radians(skew_deg)
             fixed = np.array([radius_b * np.cos(phi), radius_b * np.sin(phi), zb]) + rng.uniform(-jitter, jitter, 3)
             mobile = np.array([radius_a * np.cos(a), radius_a * np.sin(a), za]) + rng.uniform(-jitter, jitter, 3)
-            cables.append({"name": f"c{ring}{i}", "fixed_mm": fixed.tolist(), "mobile_mm": mobile.tolist(),
-                           "k_spring_n_per_mm": 0.6786, "k_cable_n_per_mm": k_cable, "preload_n": preload})
-    return {"name": "random", "model": "MM2", "planar": False, "mass_kg": 0.02, "com_mm": [0.0, 0.0, 1.0],
-            "point_p_mm": [0.0, 0.0, 15.0], "gravity": [0.0, 0.0, -9.81], "cable": cables}
+            cables.append(
+                {
+                    "name": f"c{ring}{i}",
+                    "fixed_mm": fixed.tolist(),
+                    "mobile_mm": mobile.tolist(),
+                    "k_spring_n_per_mm": 0.6786,
+                    "k_cable_n_per_mm": k_cable,
+                    "preload_n": preload,
+                }
+            )
+    return {
+        "name": "random",
+        "model": "MM2",
+        "planar": False,
+        "mass_kg": 0.02,
+        "com_mm": [0.0, 0.0, 1.0],
+        "point_p_mm": [0.0, 0.0, 15.0],
+        "gravity": [0.0, 0.0, -9.81],
+        "cable": cables,
+    }
 
 
 def planar_doc(half_span, out, up, preload, jitter):
@@ -37,18 +55,46 @@ def planar_doc(half_span, out, up, preload, jitter):
     for name, sx, sy in (("eu", -1, 1), ("el", -1, -1), ("fu", 1, 1), ("fl", 1, -1)):
         fixed = np.array([sx * (half_span + out), sy * up]) + rng.uniform(-jitter, jitter, 2)
         mobile = np.array([sx * half_span, 0.0]) + rng.uniform(-jitter, jitter, 2)
-        cables.append({"name": name, "fixed_mm": fixed.tolist(), "mobile_mm": mobile.tolist(),
-                       "k_spring_n_per_mm": 0.6786, "preload_n": preload})
-    return {"name": "random_planar", "model": "MM2", "planar": True, "mass_kg": 0.01, "com_mm": [0.0, 0.0],
-            "point_p_mm": [0.0, -8.0], "gravity": [0.0, -9.81], "cable": cables}
+        cables.append(
+            {
+                "name": name,
+                "fixed_mm": fixed.tolist(),
+                "mobile_mm": mobile.tolist(),
+                "k_spring_n_per_mm": 0.6786,
+                "preload_n": preload,
+            }
+        )
+    return {
+        "name": "random_planar",
+        "model": "MM2",
+        "planar": True,
+        "mass_kg": 0.01,
+        "com_mm": [0.0, 0.0],
+        "point_p_mm": [0.0, -8.0],
+        "gravity": [0.0, -9.81],
+        "cable": cables,
+    }
 
 
 unit3 = st.tuples(*[st.floats(-1, 1)] * 3).filter(lambda v: np.linalg.norm(v) > 0.1)
-spatial = st.builds(spatial_doc, st.floats(4, 8), st.floats(12, 20), st.floats(2, 6), st.floats(8, 16),
-                    st.floats(15, 35), st.floats(30, 60), st.floats(4, 8), st.floats(2, 10), st.floats(0, 1.5))
+spatial = st.builds(
+    spatial_doc,
+    st.floats(4, 8),
+    st.floats(12, 20),
+    st.floats(2, 6),
+    st.floats(8, 16),
+    st.floats(15, 35),
+    st.floats(30, 60),
+    st.floats(4, 8),
+    st.floats(2, 10),
+    st.floats(0, 1.5),
+)
 planar = st.builds(planar_doc, st.floats(5, 15), st.floats(5, 15), st.floats(6, 15), st.floats(4, 8), st.floats(0, 1.5))
-SETTINGS = settings(max_examples=int(os.environ.get("PROPERTY_EXAMPLES", "25")), deadline=None,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+SETTINGS = settings(
+    max_examples=int(os.environ.get("PROPERTY_EXAMPLES", "25")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 
 
 def well_conditioned(mech):

@@ -60,7 +60,9 @@ def test_paper_form_is_eq5_at_the_tare_and_departs_under_preload(bench_ii):
 def test_batch_matches_streaming(bench_ii):
     _, physics, exact, _ = bench_ii
     tare = physics.unloaded.spring_stretch
-    rows = np.array([physics.balance(m * d).spring_stretch - tare for d in directions((10, 30), 4) for m in (1.0, 9.57)])
+    rows = np.array(
+        [physics.balance(m * d).spring_stretch - tare for d in directions((10, 30), 4) for m in (1.0, 9.57)]
+    )
     batch = exact.estimate_batch(rows)
     exact.reset()
     stream = np.array([exact.update(r).force for r in rows])

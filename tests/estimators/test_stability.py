@@ -39,8 +39,9 @@ def test_geometric_term_grows_with_preload():
     mech = load_mechanism("mm2_reduced")
     st = analyze(mech)
     assert np.abs(st.geometric).max() > 0.1 * np.abs(st.elastic).max()
-    assert st.condition_q == pytest.approx(np.linalg.cond(
-        np.diag([1, 1, 1 / st.length_scale_m]) @ Estimator(mech).Q0[[0, 1, 5]]), rel=1e-3)
+    assert st.condition_q == pytest.approx(
+        np.linalg.cond(np.diag([1, 1, 1 / st.length_scale_m]) @ Estimator(mech).Q0[[0, 1, 5]]), rel=1e-3
+    )
 
 
 @pytest.mark.parametrize("name", ["mm2_bench_ii", "mm2_bench_i", "mm1_reduced"])

@@ -77,7 +77,10 @@ def test_false_alarms_on_chi_square_draws_are_what_the_readme_states():
     t = ConsistencyTest(2, tuple("abcdefgh"), ValidityConfig(alpha=1e-3, windows=(8, 256)))
     chi2 = np.random.default_rng(17).chisquare(2, 400_000)
     reasons = t.check_rows(chi2, np.zeros((len(chi2), 8)))
-    share = lambda text: sum(text in r for r in reasons) / len(reasons)
+
+    def share(text):
+        return sum(text in r for r in reasons) / len(reasons)
+
     assert share("cable lengths disagree") == pytest.approx(1e-3, rel=0.15)
     assert 3e-4 < share("over the last 8 samples") < 1.2e-3
     assert share("over the last 256 samples") < 1e-4

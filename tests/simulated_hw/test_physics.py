@@ -17,6 +17,6 @@ def test_extreme_and_impossible_loads_leave_the_bench_as_a_fresh_one(name):
         worn.balance(np.array([1e300, 0.0, 0.0]))
     for extreme in ([100.0, 100.0, 0.0], [-100.0, 0.0, 0.0], [0.0, -99.0, 0.0]):
         worn.balance(np.array(extreme))
-    for load in ([0.0, -5.0, 0.0], [3.0, 2.0, 0.0], [0.0, 0.0, 0.0]):  # the paper's range: one balance
-        load = np.array(load)
+    for given in ([0.0, -5.0, 0.0], [3.0, 2.0, 0.0], [0.0, 0.0, 0.0]):  # the paper's range: one balance
+        load = np.array(given)
         assert worn.balance(load).tip == pytest.approx(BenchPhysics(mech).balance(load).tip, abs=1e-9)

@@ -39,17 +39,38 @@ statuses: Counter = Counter()
 def server():
     procs, port = Processes(), free_port()
     try:
-        proc = procs.start("run", "--sim", "--rate", "5000", "--no-zenoh", "--api-port", str(port), "--token", TOKEN,
-                           "--schedule", "none", "--quiet")
+        proc = procs.start(
+            "run",
+            "--sim",
+            "--rate",
+            "5000",
+            "--no-zenoh",
+            "--api-port",
+            str(port),
+            "--token",
+            TOKEN,
+            "--schedule",
+            "none",
+            "--quiet",
+        )
         base = f"http://127.0.0.1:{port}"
-        wait_until(lambda: proc.poll() is None and (get_json(f"{base}/api/v1/health") or {}).get(
-            "operating_state") == "ENABLED", timeout=60)
+        wait_until(
+            lambda: (
+                proc.poll() is None and (get_json(f"{base}/api/v1/health") or {}).get("operating_state") == "ENABLED"
+            ),
+            timeout=60,
+        )
         assert httpx.get(f"{base}/openapi.json").json() == SPEC  # the fuzzer reads what the service serves
         auth = {"Authorization": f"Bearer {TOKEN}"}
         session = httpx.post(f"{base}/api/v1/calibration/sessions", headers=auth).json()["id"]
         warm_up(base, auth, session)
-        yield {"base": base, "proc": proc, "session": session, "ids": itertools.cycle([True, False]),
-               "rss_start": rss_mib(proc.pid)}
+        yield {
+            "base": base,
+            "proc": proc,
+            "session": session,
+            "ids": itertools.cycle([True, False]),
+            "rss_start": rss_mib(proc.pid),
+        }
     finally:
         procs.close()
 
@@ -58,11 +79,22 @@ def warm_up(base: str, auth: dict, session: str) -> None:
     """Each kind of request once, so that what the first of each builds (schemas, threads, their
     allocator arenas) is counted in the start, and what a fuzz adds is what the stores keep."""
     api = base + "/api/v1"
-    for path in ("/openapi.json", "/api/v1/health", "/api/v1/readings/latest", "/api/v1/tare", "/api/v1/experiments",
-                 "/api/v1/sim/load", "/api/v1/nope"):
+    for path in (
+        "/openapi.json",
+        "/api/v1/health",
+        "/api/v1/readings/latest",
+        "/api/v1/tare",
+        "/api/v1/experiments",
+        "/api/v1/sim/load",
+        "/api/v1/nope",
+    ):
         httpx.get(base + path, timeout=10)
-    httpx.post(f"{api}/calibration/sessions/{session}/points", json={"applied_force": [0, 0, 0], "samples": 10},
-               headers=auth, timeout=30)
+    httpx.post(
+        f"{api}/calibration/sessions/{session}/points",
+        json={"applied_force": [0, 0, 0], "samples": 10},
+        headers=auth,
+        timeout=30,
+    )
     httpx.post(f"{api}/calibration/sessions/{session}/fit", headers=auth, timeout=30)
     httpx.post(f"{api}/tare", json={"samples": 10}, headers=auth, timeout=30)
     job = httpx.post(f"{api}/tare", json={"samples": 10_000}, headers=auth, timeout=30).json()
@@ -103,8 +135,7 @@ def test_fuzz_without_token(case, server):
 @fuzz_settings
 def test_fuzz_with_token(case, server):
     _with_real_ids(case, server)
-    response = case.call_and_validate(base_url=server["base"], timeout=30,
-                                      headers={"Authorization": f"Bearer {TOKEN}"})
+    response = case.call_and_validate(base_url=server["base"], timeout=30, headers={"Authorization": f"Bearer {TOKEN}"})
     statuses["token", case.method, response.status_code] += 1
 
 
@@ -120,9 +151,14 @@ def test_every_post_declares_and_answers_413_to_an_oversized_body(server):
         if "post" in ops:
             assert "413" in ops["post"]["responses"], path
             url = server["base"] + path.replace("{session_id}", server["session"]).replace("{run_id}", "r").replace(
-                "{index}", "0")
-            r = httpx.post(url, content=big, headers={"Authorization": f"Bearer {TOKEN}",
-                                                      "Content-Type": "application/json"}, timeout=10)
+                "{index}", "0"
+            )
+            r = httpx.post(
+                url,
+                content=big,
+                headers={"Authorization": f"Bearer {TOKEN}", "Content-Type": "application/json"},
+                timeout=10,
+            )
             assert r.status_code == 413 and "larger than" in r.json()["detail"], (path, r.status_code)
 
 
@@ -130,15 +166,21 @@ def test_acquisition_went_on_through_the_fuzz(server):
     """After every fuzzed request: the process is up, ENABLED, still sampling, and no server error."""
     assert server["proc"].poll() is None
     first = get_json(f"{server['base']}/api/v1/health")
-    wait_until(lambda: get_json(f"{server['base']}/api/v1/health")["counters"]["samples"]
-               > first["counters"]["samples"] + 2500, timeout=10)
+    wait_until(
+        lambda: (
+            get_json(f"{server['base']}/api/v1/health")["counters"]["samples"] > first["counters"]["samples"] + 2500
+        ),
+        timeout=10,
+    )
     health = get_json(f"{server['base']}/api/v1/health")
     assert health["operating_state"] == "ENABLED" and health["counters"]["bad_frames"] == 0
     print("fuzzed requests by (token, method, status):", dict(sorted(statuses.items())))
     # Every store a client can fill (sessions, points, jobs, runs, streams) is bounded.
     rss = rss_mib(server["proc"].pid)
-    print(f"service resident memory: {server['rss_start']:.0f} MiB at start, {rss:.0f} MiB after the fuzz "
-          f"({(rss / server['rss_start'] - 1) * 100:+.1f} %)")
+    print(
+        f"service resident memory: {server['rss_start']:.0f} MiB at start, {rss:.0f} MiB after the fuzz "
+        f"({(rss / server['rss_start'] - 1) * 100:+.1f} %)"
+    )
     assert rss < 1.10 * server["rss_start"]
     assert sum(statuses.values()) > 200 and not any(status >= 500 for _, _, status in statuses)
     # Both sides were exercised: requests with the token got through (2xx), and none without it did.

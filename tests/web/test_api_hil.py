@@ -22,13 +22,32 @@ def get(url):
 def test_health_latest_and_docs(procs):
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    svc = procs.start("run", "--schedule", "bench_ii", "--sim", "--rate", "500", "--duration", "30", "--api-port", str(port), "--no-zenoh",
-                      "--schedule", "none", "--quiet")
+    svc = procs.start(
+        "run",
+        "--schedule",
+        "bench_ii",
+        "--sim",
+        "--rate",
+        "500",
+        "--duration",
+        "30",
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--schedule",
+        "none",
+        "--quiet",
+    )
     wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
     h1 = httpx.get(f"{base}/api/v1/health").json()
     # A count, not a rate: the rate is the benchmarks' business on a shared machine.
-    h = wait_until(lambda: (x := httpx.get(f"{base}/api/v1/health").json())["counters"]["samples"]
-                   > h1["counters"]["samples"] + 500 and x, timeout=60)
+    h = wait_until(
+        lambda: (
+            (x := httpx.get(f"{base}/api/v1/health").json())["counters"]["samples"] > h1["counters"]["samples"] + 500
+            and x
+        ),
+        timeout=60,
+    )
     assert h["operating_state"] == "ENABLED" and h["mechanism"] == "mm2_bench_ii" and h["device_id"] == "bench"
     # What is invalid on a clean bench is the validity tests' false alarms (about 0.2 %).
     assert h["counters"]["bad_frames"] == 0 and h["counters"]["invalid_estimates"] <= 0.01 * h["counters"]["samples"]
@@ -59,8 +78,14 @@ def test_service_over_the_serial_link_of_a_simulator_process(procs):
     wait_until(lambda: get(f"{base}/api/v1/readings/latest"), timeout=30)
     wait_until(lambda: httpx.get(f"{base}/api/v1/health").json()["counters"]["bad_frames"] > 0, timeout=10)
     # The schedule's first load (3.25 N) arrives 2 s after the device started.
-    reading = wait_until(lambda: (r := httpx.get(f"{base}/api/v1/readings/latest").json())["valid"]
-                         and np.linalg.norm(r["force"]) > 3.0 and r, timeout=15)
+    reading = wait_until(
+        lambda: (
+            (r := httpx.get(f"{base}/api/v1/readings/latest").json())["valid"]
+            and np.linalg.norm(r["force"]) > 3.0
+            and r
+        ),
+        timeout=15,
+    )
     assert np.linalg.norm(reading["force"]) == pytest.approx(3.25, rel=0.01)
     h = httpx.get(f"{base}/api/v1/health").json()
     assert h["operating_state"] == "ENABLED" and h["counters"]["gaps"] > 0

@@ -20,8 +20,23 @@ class Bench:
     def __init__(self, procs, data_dir, *flags):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}/api/v1"
-        self.proc = procs.start("run", "--sim", "--schedule", "none", "--api-port", str(self.port), "--no-zenoh",
-                                "--quiet", "--duration", "120", "--data-dir", str(data_dir), "--token", TOKEN, *flags)
+        self.proc = procs.start(
+            "run",
+            "--sim",
+            "--schedule",
+            "none",
+            "--api-port",
+            str(self.port),
+            "--no-zenoh",
+            "--quiet",
+            "--duration",
+            "120",
+            "--data-dir",
+            str(data_dir),
+            "--token",
+            TOKEN,
+            *flags,
+        )
         wait_until(self._ready, timeout=40)
 
     def _ready(self):
@@ -125,8 +140,11 @@ def test_an_experiment_over_rest_on_the_simulator(procs, tmp_path):
     b.post("/experiments", {"protocol": "bench_i"}, status=409)  # for another mechanism
     b.post("/experiments", {"protocol": "../../etc/passwd"}, status=422)
     run = b.post("/experiments", {"protocol": "bench_ii", "notes": "CI"})
-    done = wait_until(lambda: (r := b.get(f"/experiments/{run['id']}"))["state"] not in ("ready", "running") and r,
-                      timeout=120, interval=0.5)
+    done = wait_until(
+        lambda: (r := b.get(f"/experiments/{run['id']}"))["state"] not in ("ready", "running") and r,
+        timeout=120,
+        interval=0.5,
+    )
     assert done["state"] == "completed", done["error"]
     assert len(done["rows"]) == 7 and all(r["force_error_pct"] < 1.0 for r in done["rows"])
     assert all(r["displacement_error_m"] < 1e-5 for r in done["rows"])
@@ -141,20 +159,33 @@ def test_tare_and_calibration_from_the_cli(procs, tmp_path):
     b = Bench(procs, tmp_path)
 
     def cli(*args):
-        p = subprocess.run(daq_command(*args, "--url", f"http://127.0.0.1:{b.port}", "--token", TOKEN),
-                           capture_output=True, text=True, timeout=120, check=False)
+        p = subprocess.run(
+            daq_command(*args, "--url", f"http://127.0.0.1:{b.port}", "--token", TOKEN),
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
         assert p.returncode == 0, p.stderr
         return json.loads(p.stdout)
 
     assert cli("tare", "--samples", "100")["source"] == "measured"
     sid = cli("calibrate", "new")["id"]
     b.load([0.0, 0.0, -5.0])
-    assert cli("calibrate", "point", "--session", sid, "--force", "0", "0", "-5", "--samples", "100")["samples"] >= 98  # a false alarm or two left out
+    assert (
+        cli("calibrate", "point", "--session", sid, "--force", "0", "0", "-5", "--samples", "100")["samples"] >= 98
+    )  # a false alarm or two left out
     assert cli("calibrate", "fit", "--session", sid)["kind"] == "gain"  # one point: the paper's VF
     assert cli("calibrate", "apply", "--session", sid)["id"] == sid
     assert cli("calibrate", "show")["active"]["fit"]["vf"] == pytest.approx(1.0, abs=0.01)
-    p = subprocess.run(daq_command("tare", "--url", f"http://127.0.0.1:{b.port}"), capture_output=True, text=True,
-                       timeout=60, check=False, env={k: v for k, v in os.environ.items() if k != "DAQ_TOKEN"})
+    p = subprocess.run(
+        daq_command("tare", "--url", f"http://127.0.0.1:{b.port}"),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env={k: v for k, v in os.environ.items() if k != "DAQ_TOKEN"},
+    )
     assert p.returncode == 2 and "401" in p.stderr
 
 
@@ -165,8 +196,21 @@ def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
     path = dev.stdout.readline().split(": ", 1)[1].strip()
     port = free_port()
     base = f"http://127.0.0.1:{port}/api/v1"
-    procs.start("run", "--serial", path, "--api-port", str(port), "--no-zenoh", "--quiet", "--duration", "120",
-                "--data-dir", str(tmp_path), "--token", TOKEN)
+    procs.start(
+        "run",
+        "--serial",
+        path,
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "120",
+        "--data-dir",
+        str(tmp_path),
+        "--token",
+        TOKEN,
+    )
     wait_until(lambda: _up(base), timeout=40)
     run = httpx.post(f"{base}/experiments", json={"protocol": "bench_ii"}, headers=AUTH, timeout=10).json()
     url = f"{base}/experiments/{run['id']}"
@@ -174,8 +218,9 @@ def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
         wait_until(lambda s=step: httpx.get(url, timeout=5).json()["waiting_for_step"] == s, timeout=30)
         wrong = httpx.post(f"{url}/steps/{step + 1}/confirm", json={}, headers=AUTH, timeout=10)
         assert wrong.status_code == 409
-        ok = httpx.post(f"{url}/steps/{step}/confirm", json={"measured_displacement": [0, 0, -0.001]},
-                        headers=AUTH, timeout=10)
+        ok = httpx.post(
+            f"{url}/steps/{step}/confirm", json={"measured_displacement": [0, 0, -0.001]}, headers=AUTH, timeout=10
+        )
         assert ok.status_code == 200
     done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "completed" and r, timeout=60)
     assert len(done["rows"]) == 7 and done["rows"][0]["md_m"] == [0.0, 0.0, -0.001]

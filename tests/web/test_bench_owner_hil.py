@@ -26,8 +26,19 @@ def test_the_default_service_holds_the_bench_unloaded_and_says_so(procs, tmp_pat
     from ..conftest import free_port
 
     port = free_port()
-    proc = procs.start("run", "--api-port", str(port), "--no-zenoh", "--quiet", "--duration", "60",
-                       "--data-dir", str(tmp_path), "--token", TOKEN)
+    proc = procs.start(
+        "run",
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "60",
+        "--data-dir",
+        str(tmp_path),
+        "--token",
+        TOKEN,
+    )
     base = f"http://127.0.0.1:{port}/api/v1"
     wait_until(lambda: _answers(base, proc), timeout=40)
     load = httpx.get(base + "/sim/load", timeout=5).json()
@@ -54,8 +65,9 @@ def test_sim_load_from_the_command_line_and_a_tare_history_rolled_back(procs, tm
     url = f"http://127.0.0.1:{bench.port}"
 
     def cli(*args):
-        return subprocess.run(daq_command(*args, "--url", url, "--token", TOKEN), capture_output=True, text=True, check=False,
-                              timeout=60)
+        return subprocess.run(
+            daq_command(*args, "--url", url, "--token", TOKEN), capture_output=True, text=True, check=False, timeout=60
+        )
 
     first = json.loads(cli("tare", "--samples", "200").stdout)
     assert first["source"] == "measured"
@@ -110,8 +122,9 @@ def test_a_long_average_is_a_job_with_progress_and_a_conflict_meanwhile(procs, t
     bench.load([0, 0, 0])
     moving = httpx.post(bench.base + "/tare", json={"samples": 4000, "max_spread_m": 1e-9}, headers=AUTH, timeout=5)
     assert moving.status_code == 202, moving.text
-    failed = wait_until(lambda: (j := httpx.get(base + moving.json()["url"], timeout=5).json())["state"] != "running"
-                        and j, timeout=60)
+    failed = wait_until(
+        lambda: (j := httpx.get(base + moving.json()["url"], timeout=5).json())["state"] != "running" and j, timeout=60
+    )
     assert failed["state"] == "failed" and failed["status"] == 409 and "the reading moves" in failed["error"]
     assert bench.get("/tare")["taken_at"] == j["result"]["taken_at"]
     bench.stop()
@@ -122,8 +135,18 @@ def test_two_devices_of_one_design_keep_their_own_zero_on_one_data_directory(pro
     b = Bench(procs, tmp_path, "--device-id", "right")
     ta = a.post("/tare", {"samples": 200})
     # The same device id twice on one folder would overwrite each other's zero: the second is refused.
-    twin = procs.start("run", "--no-api", "--no-zenoh", "--quiet", "--duration", "30", "--data-dir", str(tmp_path),
-                       "--device-id", "left")
+    twin = procs.start(
+        "run",
+        "--no-api",
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "30",
+        "--data-dir",
+        str(tmp_path),
+        "--device-id",
+        "left",
+    )
     assert twin.wait(60) == 2
     assert f"is in use by pid {a.proc.pid} with device id 'left'" in twin.stderr.read()
     a.stop()
@@ -177,8 +200,14 @@ def test_a_file_that_breaks_its_schema_is_named_and_the_last_good_version_used(t
     (folder / "calibrations" / f"{cal.id}.json").write_text(json.dumps(broken))
     (folder / "calibrations" / "active.json").write_text('{"applied": "not a list"}')
     # Strict: a count written as a string is refused, not read as the number it spells.
-    tare = {"offsets_m": [0.001] * 8, "cables": list(MECH.cable_names), "taken_at": "2026-01-01T00:00:00+00:00",
-            "samples": "500", "spread_m": [0.0] * 8, "source": "measured"}
+    tare = {
+        "offsets_m": [0.001] * 8,
+        "cables": list(MECH.cable_names),
+        "taken_at": "2026-01-01T00:00:00+00:00",
+        "samples": "500",
+        "spread_m": [0.0] * 8,
+        "source": "measured",
+    }
     (folder / "tare.json").write_text(json.dumps(tare))
     bench.close()
     again = BenchController(tmp_path, "bench", Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH)))
@@ -194,10 +223,25 @@ def test_a_file_that_breaks_its_schema_is_named_and_the_last_good_version_used(t
 def test_a_calibration_of_the_wrong_shape_is_refused_at_start_not_a_fault_per_sample(tmp_path):
     folder = tmp_path / "bench" / MECH.name / "calibrations"
     folder.mkdir(parents=True)
-    fit = {"kind": "matrix", "matrix": [[1.0, 0.0], [0.0, 1.0]], "bias": [0.0, 0.0, 0.0], "vf": None, "vd": None,
-           "residual_rms_n": [0.0] * 3, "residual_max_n": [0.0] * 3, "fit_residual_rms_n": [0.0] * 3}
-    cal = {"id": "c0ffee", "mechanism": MECH.name, "software_version": "x", "created_at": "", "points": [],
-           "fit": fit, "applied_at": "2026-01-01T00:00:00+00:00"}
+    fit = {
+        "kind": "matrix",
+        "matrix": [[1.0, 0.0], [0.0, 1.0]],
+        "bias": [0.0, 0.0, 0.0],
+        "vf": None,
+        "vd": None,
+        "residual_rms_n": [0.0] * 3,
+        "residual_max_n": [0.0] * 3,
+        "fit_residual_rms_n": [0.0] * 3,
+    }
+    cal = {
+        "id": "c0ffee",
+        "mechanism": MECH.name,
+        "software_version": "x",
+        "created_at": "",
+        "points": [],
+        "fit": fit,
+        "applied_at": "2026-01-01T00:00:00+00:00",
+    }
     (folder / "c0ffee.json").write_text(json.dumps(cal))
     (folder / "active.json").write_text(json.dumps({"applied": ["c0ffee"]}))
     pipe = Pipeline(SimDriver(MECH, 1000.0, "none"), Estimator(MECH))

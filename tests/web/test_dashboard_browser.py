@@ -14,17 +14,41 @@ from ..conftest import ROOT, free_port, wait_until
 
 pytestmark = pytest.mark.hil
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync"]
+FLAGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 TOKEN = "browser-token"
 
 
 @pytest.fixture
 def service(procs, tmp_path):
     port = free_port()
-    procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
-                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN, "--sim-stiffness-scale", "1.1",
-                "--stiffness-uncertainty", "0.1")
+    procs.start(
+        "run",
+        "--sim",
+        "--schedule",
+        "none",
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "150",
+        "--data-dir",
+        str(tmp_path),
+        "--token",
+        TOKEN,
+        "--sim-stiffness-scale",
+        "1.1",
+        "--stiffness-uncertainty",
+        "0.1",
+    )
     base = f"http://127.0.0.1:{port}"
     wait_until(lambda: _up(base), timeout=40)
     return base
@@ -75,8 +99,12 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
         assert abs(number(page, "force-x")) < 0.02 and abs(number(page, "force-z")) < 0.02
 
         # The values update: a load hung on the simulator shows up on the page, and lives.
-        httpx.post(f"{service}/api/v1/sim/load", json={"force": [0, 0, -5]},
-                   headers={"Authorization": f"Bearer {TOKEN}"}, timeout=10)
+        httpx.post(
+            f"{service}/api/v1/sim/load",
+            json={"force": [0, 0, -5]},
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=10,
+        )
         wait_until(lambda: number(page, "force-z") < -4.5, timeout=10)
         first = text(page, "force-x")
         wait_until(lambda: text(page, "force-x") != first, timeout=5)
@@ -85,7 +113,7 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
         page.get_by_test_id("cal-new").click()
         wait_until(lambda: "session" in text(page, "cal-status"), timeout=10)
         for f in ([0, 0, -3], [0, 0, -6], [2, 0, -5], [0, 2, -5], [-2, -2, -7]):  # dim + 2: a matrix
-            for axis, v in zip("xyz", f):
+            for axis, v in zip("xyz", f, strict=True):
                 page.get_by_test_id(f"cal-f{axis}").fill(str(v))
             n = page.get_by_test_id("cal-points").locator("tr").count()
             page.get_by_test_id("cal-point").click()
@@ -117,8 +145,22 @@ def test_the_page_needs_nothing_from_outside():
 
 def test_the_experiment_runner_on_the_page(procs, tmp_path):
     port = free_port()
-    procs.start("run", "--sim", "--schedule", "none", "--api-port", str(port), "--no-zenoh", "--quiet",
-                "--duration", "150", "--data-dir", str(tmp_path), "--token", TOKEN)
+    procs.start(
+        "run",
+        "--sim",
+        "--schedule",
+        "none",
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "150",
+        "--data-dir",
+        str(tmp_path),
+        "--token",
+        TOKEN,
+    )
     base = f"http://127.0.0.1:{port}"
     wait_until(lambda: _up(base), timeout=40)
     with dashboard(base) as (page, errors):
@@ -145,8 +187,21 @@ def test_a_dead_device_turns_the_page_to_fault_and_its_values_stale(procs, tmp_p
     line = dev.stdout.readline()
     assert line.startswith("serial device: "), line + dev.stderr.read()
     port = free_port()
-    svc = procs.start("run", "--serial", line.split(": ", 1)[1].strip(), "--api-port", str(port), "--no-zenoh",
-                      "--quiet", "--duration", "120", "--data-dir", str(tmp_path), "--token", TOKEN)
+    svc = procs.start(
+        "run",
+        "--serial",
+        line.split(": ", 1)[1].strip(),
+        "--api-port",
+        str(port),
+        "--no-zenoh",
+        "--quiet",
+        "--duration",
+        "120",
+        "--data-dir",
+        str(tmp_path),
+        "--token",
+        TOKEN,
+    )
     base = f"http://127.0.0.1:{port}"
     wait_until(lambda: _up(base), timeout=40)
     with dashboard(base) as (page, errors):

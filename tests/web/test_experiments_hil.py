@@ -27,15 +27,29 @@ class SerialBench(Bench):
         path = dev.stdout.readline().split(": ", 1)[1].strip()
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}/api/v1"
-        self.proc = procs.start("run", "--serial", path, "--api-port", str(self.port), "--no-zenoh", "--quiet",
-                                "--duration", "120", "--data-dir", str(data_dir), "--token", TOKEN)
+        self.proc = procs.start(
+            "run",
+            "--serial",
+            path,
+            "--api-port",
+            str(self.port),
+            "--no-zenoh",
+            "--quiet",
+            "--duration",
+            "120",
+            "--data-dir",
+            str(data_dir),
+            "--token",
+            TOKEN,
+        )
         wait_until(self._ready, timeout=40)
 
 
 def ended(b, run_id, timeout=120):
     """The run once it has ended."""
-    return wait_until(lambda: (r := b.get(f"/experiments/{run_id}"))["state"] in ENDED and r, timeout=timeout,
-                      interval=0.2)
+    return wait_until(
+        lambda: (r := b.get(f"/experiments/{run_id}"))["state"] in ENDED and r, timeout=timeout, interval=0.2
+    )
 
 
 def metadata(run) -> dict:

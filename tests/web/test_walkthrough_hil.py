@@ -28,8 +28,12 @@ def test_the_readme_first_session_runs_as_written(procs, tmp_path):
     script = walkthrough()
     assert script.startswith("export DAQ_TOKEN=the-token-it-printed\n")
     port = free_port()
-    env = {"DAQ_API__PORT": str(port), "DAQ_DATA_DIR": str(tmp_path), "DAQ_STATUS_LINE": "false",
-           "DAQ_ZENOH__LISTEN": json.dumps([f"tcp/127.0.0.1:{free_port()}"])}
+    env = {
+        "DAQ_API__PORT": str(port),
+        "DAQ_DATA_DIR": str(tmp_path),
+        "DAQ_STATUS_LINE": "false",
+        "DAQ_ZENOH__LISTEN": json.dumps([f"tcp/127.0.0.1:{free_port()}"]),
+    }
     env.pop("DAQ_TOKEN", None)
     service = procs.start("run", env=env)  # the README's `daq-service run`, nothing added
     base = f"http://127.0.0.1:{port}"
@@ -46,9 +50,15 @@ def test_the_readme_first_session_runs_as_written(procs, tmp_path):
     while not (token := re.search(r"Bearer \.\.\.\): (\S+)", "".join(lines))):
         lines.append(service.stderr.readline())
     assert "simulator: nothing hung at P" in "".join(lines)
-    run = subprocess.run(["bash", "-c", script.replace("the-token-it-printed", token.group(1))],
-                         capture_output=True, text=True, timeout=400, cwd=tmp_path, check=False,
-                         env={**os.environ, "DAQ_URL": base, "PATH": os.environ["PATH"]})
+    run = subprocess.run(
+        ["bash", "-c", script.replace("the-token-it-printed", token.group(1))],
+        capture_output=True,
+        text=True,
+        timeout=400,
+        cwd=tmp_path,
+        check=False,
+        env={**os.environ, "DAQ_URL": base, "PATH": os.environ["PATH"]},
+    )
     out, err = run.stdout, run.stderr
     # Every step but the one the README says is refused went through.
     errors = [line for line in err.splitlines() if line.startswith("daq-service: error")]

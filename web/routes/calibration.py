@@ -22,19 +22,23 @@ NewtonMetres = Annotated[float, Field(ge=-100.0, le=100.0)]
 
 class PointRequest(StrictBody):
     applied_force: list[Newtons] = Field(min_length=2, max_length=3, description="the known load at P, N, B frame")
-    measured_displacement: list[Metres] | None = Field(None, min_length=2, max_length=3,
-                                                       description="the tip's measured displacement, m (for VD)")
+    measured_displacement: list[Metres] | None = Field(
+        None, min_length=2, max_length=3, description="the tip's measured displacement, m (for VD)"
+    )
     samples: Count = Field(500, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
     max_spread_n: float = Field(0.05, gt=0, le=1000.0, description="refuse while the force's 1 sigma exceeds this, N")
-    applied_torque: list[NewtonMetres] | None = Field(None, min_length=3, max_length=3,
-                                                      description="the known torque at P, N m, B frame (to correct torque)")
+    applied_torque: list[NewtonMetres] | None = Field(
+        None, min_length=3, max_length=3, description="the known torque at P, N m, B frame (to correct torque)"
+    )
     force: bool = Field(False, description="add the point even when its estimate is implausibly far from the load")
 
 
 class FitRequest(StrictBody):
     kind: Literal["auto", "matrix", "gain"] = Field(
-        "auto", description="'matrix' (refused, naming the missing directions, when the points do not span the "
-                            "force space well), 'gain' (the paper's VF), or 'auto': the matrix when it may be made")
+        "auto",
+        description="'matrix' (refused, naming the missing directions, when the points do not span the "
+        "force space well), 'gain' (the paper's VF), or 'auto': the matrix when it may be made",
+    )
 
 
 class SessionId(BaseModel):
@@ -54,45 +58,72 @@ def _call(fn, *args):
         raise HTTPException(409, str(exc)) from exc
 
 
-@router.post("/sessions", response_model=SessionId, dependencies=[Authorized], responses=errors(401, 413),
-             summary="Start a calibration session")
+@router.post(
+    "/sessions",
+    response_model=SessionId,
+    dependencies=[Authorized],
+    responses=errors(401, 413),
+    summary="Start a calibration session",
+)
 def new_session(service: ServiceDep) -> SessionId:
     return SessionId(id=service.bench.new_session().id)
 
 
-@router.get("/sessions/{session_id}", response_model=Calibration, responses=errors(404),
-            summary="A session: its points and fit")
+@router.get(
+    "/sessions/{session_id}", response_model=Calibration, responses=errors(404), summary="A session: its points and fit"
+)
 def get_session(session_id: str, service: ServiceDep) -> Calibration:
     return _call(service.bench.session, session_id)
 
 
-@router.post("/sessions/{session_id}/points", response_model=Point, dependencies=[Authorized],
-             responses={**accepted(), **errors(401, 404, 409, body=True)},
-             summary="Record an averaged sample under a known load, with its spread (409 while it moves or when its "
-                     "estimate is implausibly far from the load; 202 with a job when it takes more than about a second)")
+@router.post(
+    "/sessions/{session_id}/points",
+    response_model=Point,
+    dependencies=[Authorized],
+    responses={**accepted(), **errors(401, 404, 409, body=True)},
+    summary="Record an averaged sample under a known load, with its spread (409 while it moves or when its "
+    "estimate is implausibly far from the load; 202 with a job when it takes more than about a second)",
+)
 async def add_point(session_id: str, body: PointRequest, service: ServiceDep):
     def pad(v):
         return None if v is None else [*v, 0.0][:3]
 
-
     def work(progress):
-        return service.bench.add_point(session_id, pad(body.applied_force), pad(body.measured_displacement),
-                                       body.samples, body.max_spread_n, body.applied_torque, body.force, progress)
+        return service.bench.add_point(
+            session_id,
+            pad(body.applied_force),
+            pad(body.measured_displacement),
+            body.samples,
+            body.max_spread_n,
+            body.applied_torque,
+            body.force,
+            progress,
+        )
 
     # An unknown session (404) or one that takes no more points (409) is refused now, not as a job.
-    return await average(service, "calibration point", body.samples, work,
-                         check=lambda: service.bench.check_point(session_id))
+    return await average(
+        service, "calibration point", body.samples, work, check=lambda: service.bench.check_point(session_id)
+    )
 
 
-@router.post("/sessions/{session_id}/fit", response_model=Fit, dependencies=[Authorized],
-             responses=errors(401, 404, 409, body=True),
-             summary="Fit the correction (a matrix by least squares, or the gain VF) and its leave-one-out residuals")
+@router.post(
+    "/sessions/{session_id}/fit",
+    response_model=Fit,
+    dependencies=[Authorized],
+    responses=errors(401, 404, 409, body=True),
+    summary="Fit the correction (a matrix by least squares, or the gain VF) and its leave-one-out residuals",
+)
 def fit(session_id: str, service: ServiceDep, body: FitRequest | None = None) -> Fit:
     return _call(service.bench.fit, session_id, (body or FitRequest()).kind)
 
 
-@router.post("/sessions/{session_id}/apply", response_model=Calibration, dependencies=[Authorized],
-             responses=errors(401, 404, 409, 413), summary="Make a fitted calibration active")
+@router.post(
+    "/sessions/{session_id}/apply",
+    response_model=Calibration,
+    dependencies=[Authorized],
+    responses=errors(401, 404, 409, 413),
+    summary="Make a fitted calibration active",
+)
 def apply(session_id: str, service: ServiceDep) -> Calibration:
     return _call(service.bench.apply, session_id)
 
@@ -102,13 +133,19 @@ def active(service: ServiceDep) -> Active:
     return Active(active=service.bench.active())
 
 
-@router.get("/history", response_model=list[Calibration],
-            summary="Calibrations applied, oldest first; the last is active")
+@router.get(
+    "/history", response_model=list[Calibration], summary="Calibrations applied, oldest first; the last is active"
+)
 def history(service: ServiceDep) -> list[Calibration]:
     return service.bench.history()
 
 
-@router.post("/rollback", response_model=Active, dependencies=[Authorized], responses=errors(401, 409, 413),
-             summary="Go back to the calibration before the active one")
+@router.post(
+    "/rollback",
+    response_model=Active,
+    dependencies=[Authorized],
+    responses=errors(401, 409, 413),
+    summary="Go back to the calibration before the active one",
+)
 def rollback(service: ServiceDep) -> Active:
     return Active(active=_call(service.bench.rollback))

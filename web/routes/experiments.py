@@ -30,7 +30,8 @@ class StartRequest(StrictBody):
 
 class ConfirmRequest(StrictBody):
     measured_displacement: list[Annotated[float, Field(ge=-1.0, le=1.0)]] | None = Field(
-        None, min_length=2, max_length=3, description="the tip's measured displacement (MD), m")
+        None, min_length=2, max_length=3, description="the tip's measured displacement (MD), m"
+    )
 
 
 class RunSummary(BaseModel):
@@ -42,8 +43,9 @@ class RunSummary(BaseModel):
     steps_done: int = Field(description="steps measured")
     steps: int = Field(description="steps in the protocol")
     error: str = Field(description="why it failed, was cancelled or interrupted; empty when it completed")
-    folder: str = Field(description="the run's files: metadata.json, and table.csv, table.parquet, plot.png once a "
-                                    "step is done")
+    folder: str = Field(
+        description="the run's files: metadata.json, and table.csv, table.parquet, plot.png once a step is done"
+    )
 
 
 class RunOut(RunSummary):
@@ -53,14 +55,23 @@ class RunOut(RunSummary):
 
 
 def _summary(rec: RunRecord) -> RunSummary:
-    return RunSummary(id=rec.id, protocol=rec.protocol, state=rec.state, started_at=rec.started_at,
-                      finished_at=rec.finished_at, steps_done=rec.steps_done, steps=rec.steps_total, error=rec.error,
-                      folder=str(rec.folder))
+    return RunSummary(
+        id=rec.id,
+        protocol=rec.protocol,
+        state=rec.state,
+        started_at=rec.started_at,
+        finished_at=rec.finished_at,
+        steps_done=rec.steps_done,
+        steps=rec.steps_total,
+        error=rec.error,
+        folder=str(rec.folder),
+    )
 
 
 def _describe(rec: RunRecord) -> RunOut:
-    return RunOut(**_summary(rec).model_dump(), notes=rec.notes, rows=list(rec.rows),
-                  waiting_for_step=rec.waiting_for_step)
+    return RunOut(
+        **_summary(rec).model_dump(), notes=rec.notes, rows=list(rec.rows), waiting_for_step=rec.waiting_for_step
+    )
 
 
 def _call(fn, *args):
@@ -72,9 +83,13 @@ def _call(fn, *args):
         raise HTTPException(409, str(exc)) from exc
 
 
-@router.post("", response_model=RunOut, dependencies=[Authorized],
-             responses=errors(401, 404, 409, body=True),
-             summary="Start a protocol; on the simulator it hangs the loads itself (409 while anything holds the bench)")
+@router.post(
+    "",
+    response_model=RunOut,
+    dependencies=[Authorized],
+    responses=errors(401, 404, 409, body=True),
+    summary="Start a protocol; on the simulator it hangs the loads itself (409 while anything holds the bench)",
+)
 def start(body: StartRequest, service: ServiceDep) -> RunOut:
     try:
         protocol = load_protocol(body.protocol)
@@ -91,15 +106,25 @@ def list_runs(service: ServiceDep) -> list[RunSummary]:
     return [_summary(rec) for rec in service.bench.experiments.list()]
 
 
-@router.get("/{run_id}", response_model=RunOut, responses=errors(404),
-            summary="A run, live or past: its state, the step waiting for the operator, its rows")
+@router.get(
+    "/{run_id}",
+    response_model=RunOut,
+    responses=errors(404),
+    summary="A run, live or past: its state, the step waiting for the operator, its rows",
+)
 def get_run(run_id: str, service: ServiceDep) -> RunOut:
     return _describe(_call(service.bench.experiments.get, run_id))
 
 
-@router.get("/{run_id}/table.csv", response_class=FileResponse, responses={
-    200: {"content": {"text/csv": {}}, "description": "step, MF, CF, errors: one row per step done"}, **errors(404, 409)},
-    summary="The run's table of the steps done (409 before its first step)")
+@router.get(
+    "/{run_id}/table.csv",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"text/csv": {}}, "description": "step, MF, CF, errors: one row per step done"},
+        **errors(404, 409),
+    },
+    summary="The run's table of the steps done (409 before its first step)",
+)
 def table(run_id: str, service: ServiceDep) -> FileResponse:
     rec = _call(service.bench.experiments.get, run_id)
     path = rec.folder / "table.csv"
@@ -108,16 +133,24 @@ def table(run_id: str, service: ServiceDep) -> FileResponse:
     return FileResponse(path, media_type="text/csv", filename=f"{rec.id}_{rec.protocol}.csv")
 
 
-@router.post("/{run_id}/cancel", response_model=RunOut, dependencies=[Authorized],
-             responses=errors(401, 404, 409, 413),
-             summary="Cancel a ready or running run: it ends cancelled, its steps done kept, the bench released")
+@router.post(
+    "/{run_id}/cancel",
+    response_model=RunOut,
+    dependencies=[Authorized],
+    responses=errors(401, 404, 409, 413),
+    summary="Cancel a ready or running run: it ends cancelled, its steps done kept, the bench released",
+)
 def cancel(run_id: str, service: ServiceDep) -> RunOut:
     return _describe(_call(service.bench.experiments.cancel, run_id))
 
 
-@router.post("/{run_id}/steps/{index}/confirm", response_model=RunOut, dependencies=[Authorized],
-             responses=errors(401, 404, 409, body=True),
-             summary="The operator has hung step index's weight (0-based), optionally with the measured MD")
+@router.post(
+    "/{run_id}/steps/{index}/confirm",
+    response_model=RunOut,
+    dependencies=[Authorized],
+    responses=errors(401, 404, 409, body=True),
+    summary="The operator has hung step index's weight (0-based), optionally with the measured MD",
+)
 def confirm(run_id: str, index: Annotated[int, Path(ge=0)], body: ConfirmRequest, service: ServiceDep) -> RunOut:
     md = None if body.measured_displacement is None else list(body.measured_displacement)
     return _describe(_call(service.bench.experiments.confirm, run_id, index, md))

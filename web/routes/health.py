@@ -32,8 +32,10 @@ class HealthCounters(BaseModel):
 class Validity(BaseModel):
     redundancy: int = Field(description="cables - degrees of freedom: what the consistency tests have to work with")
     note: str = Field(description="what that redundancy can and cannot detect")
-    false_alarm_rate: float = Field(description="alpha of the per-sample consistency test on a clean bench; the "
-                                                "three tests together mark about 1.7 alpha of its samples")
+    false_alarm_rate: float = Field(
+        description="alpha of the per-sample consistency test on a clean bench; the "
+        "three tests together mark about 1.7 alpha of its samples"
+    )
     sensor_noise_m: list[float] = Field(description="declared noise per channel with the resolution's share, m")
 
 
@@ -46,10 +48,12 @@ class Health(BaseModel):
     model: str
     counters: HealthCounters
     validity: Validity
-    transport: dict[str, int] = Field(description="the transport's own counters; CAN: foreign_frames, late_frames, "
-                                                   "duplicate_frames, incomplete_cycles, missing_frames, lost_syncs, "
-                                                   "host_timestamps (bus stamps not believed), receive_timestamps "
-                                                   "(1 when the adapter's are used)")
+    transport: dict[str, int] = Field(
+        description="the transport's own counters; CAN: foreign_frames, late_frames, "
+        "duplicate_frames, incomplete_cycles, missing_frames, lost_syncs, "
+        "host_timestamps (bus stamps not believed), receive_timestamps "
+        "(1 when the adapter's are used)"
+    )
     stale: bool = Field(description="the latest reading is stale: the state is not ENABLED, or no sample for 0.5 s")
     last_sample_age_s: float | None = Field(description="since the latest sample was received, s; null before any")
 
@@ -58,6 +62,13 @@ class Health(BaseModel):
 def get_health(service: ServiceDep) -> Health:
     s = service.settings
     snap = service.pipeline.snapshot()
-    return Health(**{**service.pipeline.health(), "device_id": s.device_id, "mechanism": service.mechanism.name,
-                     "model": s.model, "stale": snap.stale,
-                     "last_sample_age_s": snap.age_s if math.isfinite(snap.age_s) else None})
+    return Health(
+        **{
+            **service.pipeline.health(),
+            "device_id": s.device_id,
+            "mechanism": service.mechanism.name,
+            "model": s.model,
+            "stale": snap.stale,
+            "last_sample_age_s": snap.age_s if math.isfinite(snap.age_s) else None,
+        }
+    )

@@ -35,8 +35,17 @@ class JobOut(BaseModel):
 
 def describe(job: Job) -> JobOut:
     result = job.result.model_dump() if isinstance(job.result, BaseModel) else job.result
-    return JobOut(id=job.id, kind=job.kind, state=job.state, done=job.done, total=job.total,
-                  url=f"/api/v1/jobs/{job.id}", status=job.status, error=job.error, result=result)
+    return JobOut(
+        id=job.id,
+        kind=job.kind,
+        state=job.state,
+        done=job.done,
+        total=job.total,
+        url=f"/api/v1/jobs/{job.id}",
+        status=job.status,
+        error=job.error,
+        result=result,
+    )
 
 
 def _refusal(exc: Exception) -> int | None:
@@ -45,8 +54,14 @@ def _refusal(exc: Exception) -> int | None:
     return 409 if isinstance(exc, Conflict | TareRefused) else None
 
 
-async def average(service, kind: str, samples: int, work: Callable[[Callable[[int], None] | None], Any],
-                  refused: str = "", check: Callable[[], None] | None = None) -> Any:
+async def average(
+    service,
+    kind: str,
+    samples: int,
+    work: Callable[[Callable[[int], None] | None], Any],
+    refused: str = "",
+    check: Callable[[], None] | None = None,
+) -> Any:
     """Run ``work(progress)``: here when it takes at most MAX_WAIT_S at the device's rate, else as a
     job answered 202 with its URL. A refusal is 409 (404 for an unknown session) either way, with
     ``refused`` before its message; ``check`` refuses what can be refused before any sample, at once."""
@@ -75,8 +90,12 @@ def accepted() -> dict:
     return {202: {"model": JobOut, "description": "the average takes more than about a second: a job, poll its url"}}
 
 
-@router.get("/{job_id}", response_model=JobOut, responses=errors(404),
-            summary="A job: its progress, then its result (or why it failed)")
+@router.get(
+    "/{job_id}",
+    response_model=JobOut,
+    responses=errors(404),
+    summary="A job: its progress, then its result (or why it failed)",
+)
 def get_job(job_id: str, service: ServiceDep) -> JobOut:
     job = service.jobs.get(job_id)
     if job is None:

@@ -12,8 +12,10 @@ router = APIRouter(prefix="/readings", tags=["readings"])
 class ReadingOut(BaseModel):
     t: float = Field(description="unix time the frame was received, s")
     t_device: float = Field(description="device clock, s: unwrapped, continuous across device restarts")
-    t_device_host: float | None = Field(description="the device's clock mapped onto the host's unix clock (offset and "
-                                                    "drift fitted online), s; null until mapped")
+    t_device_host: float | None = Field(
+        description="the device's clock mapped onto the host's unix clock (offset and "
+        "drift fitted online), s; null until mapped"
+    )
     seq: int
     frame: str = Field(description="frame of force, torque and positions")
     force: list[float | None] = Field(description="N, at P (null where an invalid estimate has no number)")
@@ -25,12 +27,15 @@ class ReadingOut(BaseModel):
     elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
     cables: list[str]
     force_uncalibrated: list[float | None] = Field(description="the estimator's force before the active calibration, N")
-    torque_uncalibrated: list[float | None] = Field(description="the estimator's torque before the active calibration, "
-                                                               "N m")
+    torque_uncalibrated: list[float | None] = Field(
+        description="the estimator's torque before the active calibration, N m"
+    )
     displacement_uncalibrated: list[float | None]
     spring_stretch: list[float] = Field(description="raw: each spring's stretch from its free length, m")
-    sigma_force: list[float | None] = Field(description="1-sigma of each force axis from the sensors' noise (and a "
-                                                        "declared stiffness uncertainty), through the calibration, N")
+    sigma_force: list[float | None] = Field(
+        description="1-sigma of each force axis from the sensors' noise (and a "
+        "declared stiffness uncertainty), through the calibration, N"
+    )
     sigma_torque: list[float | None] = Field(description="1-sigma of each torque axis, through the calibration, N m")
     sigma_force_uncalibrated: list[float | None] = Field(description="the estimator's own 1-sigma of the force, N")
     chi2: float | None = Field(description="the cable-length residual's chi-square against the declared noise")

@@ -20,7 +20,8 @@ MAX_LOAD_N = 100.0  # per axis: far beyond a surgical instrument's working loads
 
 class LoadRequest(StrictBody):
     force: list[Annotated[float, Field(ge=-MAX_LOAD_N, le=MAX_LOAD_N)]] | None = Field(
-        min_length=2, max_length=3, description="N at P, B frame: the bench's weights; null for the schedule")
+        min_length=2, max_length=3, description="N at P, B frame: the bench's weights; null for the schedule"
+    )
 
 
 class LoadOut(BaseModel):
@@ -32,11 +33,15 @@ class LoadOut(BaseModel):
 def _describe(service) -> LoadOut:
     sim = service.bench.sim
     if sim is None:
-        raise HTTPException(409, f"the driver is {service.settings.driver.type!r}, not the simulator: "
-                                 "there is no simulated load")
+        raise HTTPException(
+            409, f"the driver is {service.settings.driver.type!r}, not the simulator: there is no simulated load"
+        )
     override = sim.override()
-    return LoadOut(force=None if override is None else override.tolist(), hung=sim.hung_load().tolist(),
-                   schedule=service.settings.driver.schedule)
+    return LoadOut(
+        force=None if override is None else override.tolist(),
+        hung=sim.hung_load().tolist(),
+        schedule=service.settings.driver.schedule,
+    )
 
 
 @router.get("/load", response_model=LoadOut, responses=errors(409), summary="The load the simulated bench applies")
@@ -44,9 +49,13 @@ def get_load(service: ServiceDep) -> LoadOut:
     return _describe(service)
 
 
-@router.post("/load", response_model=LoadOut, dependencies=[Authorized],
-             responses=errors(401, 409, body=True),
-             summary="Set the load the simulated bench applies (409 while an experiment or an average holds the bench)")
+@router.post(
+    "/load",
+    response_model=LoadOut,
+    dependencies=[Authorized],
+    responses=errors(401, 409, body=True),
+    summary="Set the load the simulated bench applies (409 while an experiment or an average holds the bench)",
+)
 async def set_load(body: LoadRequest, service: ServiceDep) -> LoadOut:
     force = None if body.force is None else [*body.force, 0.0][:3]
     try:
@@ -54,6 +63,7 @@ async def set_load(body: LoadRequest, service: ServiceDep) -> LoadOut:
     except Conflict as exc:
         raise HTTPException(409, f"load not set: {exc}") from exc
     except NoBalance as exc:  # in range, but the mechanism has no rest pose under it (a cable would go slack)
-        raise RequestValidationError([{"type": "value_error", "loc": ("body", "force"), "msg": str(exc),
-                                       "input": body.force}]) from exc
+        raise RequestValidationError(
+            [{"type": "value_error", "loc": ("body", "force"), "msg": str(exc), "input": body.force}]
+        ) from exc
     return _describe(service)

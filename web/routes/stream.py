@@ -29,17 +29,27 @@ def event(service, snapshot, reading_fields: dict | None) -> dict:
     if not math.isfinite(fresh["age_s"]):
         fresh["age_s"] = None  # no reading yet: JSON has no infinity
     health = {**service.pipeline.health(), "stale": snapshot.stale, "last_sample_age_s": fresh["age_s"]}
-    return {"reading": None if reading_fields is None else {**reading_fields, **fresh}, "freshness": fresh,
-            "health": health}
+    return {
+        "reading": None if reading_fields is None else {**reading_fields, **fresh},
+        "freshness": fresh,
+        "health": health,
+    }
 
 
-@router.get("/stream", response_class=StreamingResponse,
-            responses={200: {"content": {"text/event-stream": {}},
-                             "description": "`data: {\"reading\": ... or null, \"freshness\": {\"valid\", "
-                                            "\"reason\", \"stale\", \"age_s\", \"operating_state\"}, "
-                                            "\"health\": ...}` every 1/hz s, fresh or stale"},
-                        503: {"model": Problem, "description": f"{MAX_STREAMS} streams already open"}},
-            summary="Server-Sent Events: the latest reading, how fresh it is, and health, 1-60 times a second")
+@router.get(
+    "/stream",
+    response_class=StreamingResponse,
+    responses={
+        200: {
+            "content": {"text/event-stream": {}},
+            "description": '`data: {"reading": ... or null, "freshness": {"valid", '
+            '"reason", "stale", "age_s", "operating_state"}, '
+            '"health": ...}` every 1/hz s, fresh or stale',
+        },
+        503: {"model": Problem, "description": f"{MAX_STREAMS} streams already open"},
+    },
+    summary="Server-Sent Events: the latest reading, how fresh it is, and health, 1-60 times a second",
+)
 async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, ge=1.0, le=60.0)) -> StreamingResponse:
     cables = list(service.mechanism.cable_names)
     if _open["streams"] >= MAX_STREAMS:
@@ -75,16 +85,25 @@ class MechanismOut(BaseModel):
     protocols: list[str] = Field(description="packaged experiment protocols for this mechanism")
 
 
-@router.get("/mechanism", response_model=MechanismOut,
-            summary="The mechanism's geometry in SI (for the dashboard's sketch)")
+@router.get(
+    "/mechanism", response_model=MechanismOut, summary="The mechanism's geometry in SI (for the dashboard's sketch)"
+)
 def mechanism(service: ServiceDep) -> MechanismOut:
     from estimators.statics import to3
 
     m = service.mechanism
-    return MechanismOut(name=m.name, model=m.model, planar=m.planar, cables=list(m.cable_names),
-                        fixed=to3(m.fixed).tolist(), mobile=to3(m.mobile).tolist(), point_p=to3(m.point_p).tolist(),
-                        preload_n=m.preload.tolist(), simulated=service.sim_bench is not None,
-                        protocols=[p for p, proto in _protocols_for(m.name)])
+    return MechanismOut(
+        name=m.name,
+        model=m.model,
+        planar=m.planar,
+        cables=list(m.cable_names),
+        fixed=to3(m.fixed).tolist(),
+        mobile=to3(m.mobile).tolist(),
+        point_p=to3(m.point_p).tolist(),
+        preload_n=m.preload.tolist(),
+        simulated=service.sim_bench is not None,
+        protocols=[p for p, proto in _protocols_for(m.name)],
+    )
 
 
 def _protocols_for(mechanism: str):

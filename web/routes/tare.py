@@ -14,10 +14,17 @@ router = APIRouter(prefix="/tare", tags=["tare"])
 
 
 class TareRequest(StrictBody):
-    samples: Count = Field(DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
-    max_spread_m: float = Field(MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m")
-    allow_loaded: bool = Field(False, description="tare even though the bench looks loaded (a load hung on the "
-                                                  "simulator, or a reading far from the zero in use)")
+    samples: Count = Field(
+        DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)"
+    )
+    max_spread_m: float = Field(
+        MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m"
+    )
+    allow_loaded: bool = Field(
+        False,
+        description="tare even though the bench looks loaded (a load hung on the "
+        "simulator, or a reading far from the zero in use)",
+    )
 
 
 class TareOut(BaseModel):
@@ -35,9 +42,14 @@ def get_tare(service: ServiceDep) -> TareOut:
     return TareOut(**service.bench.describe_tare())
 
 
-@router.post("", response_model=TareOut, dependencies=[Authorized], responses={**accepted(), **errors(401, 409, body=True)},
-             summary="Average N samples at the current state and make them the zero (409 while it moves or looks "
-                     "loaded; 202 with a job when it takes more than about a second)")
+@router.post(
+    "",
+    response_model=TareOut,
+    dependencies=[Authorized],
+    responses={**accepted(), **errors(401, 409, body=True)},
+    summary="Average N samples at the current state and make them the zero (409 while it moves or looks "
+    "loaded; 202 with a job when it takes more than about a second)",
+)
 async def post_tare(service: ServiceDep, body: TareRequest | None = None):
     body = body or TareRequest()
 
@@ -45,8 +57,14 @@ async def post_tare(service: ServiceDep, body: TareRequest | None = None):
         service.bench.take_tare(body.samples, body.max_spread_m, body.allow_loaded, progress=progress)
         return TareOut(**service.bench.describe_tare())
 
-    return await average(service, "tare", body.samples, work, refused="tare refused: ",
-                         check=lambda: service.bench.check_tare(body.allow_loaded))
+    return await average(
+        service,
+        "tare",
+        body.samples,
+        work,
+        refused="tare refused: ",
+        check=lambda: service.bench.check_tare(body.allow_loaded),
+    )
 
 
 @router.get("/history", response_model=list[TareOut], summary="The zeros before the one in use, oldest first")
@@ -54,8 +72,13 @@ def history(service: ServiceDep) -> list[TareOut]:
     return [TareOut(**t.as_dict()) for t in service.bench.tare_history]
 
 
-@router.post("/rollback", response_model=TareOut, dependencies=[Authorized], responses=errors(401, 409, 413),
-             summary="Go back to the zero before the one in use (the model's when there was none)")
+@router.post(
+    "/rollback",
+    response_model=TareOut,
+    dependencies=[Authorized],
+    responses=errors(401, 409, 413),
+    summary="Go back to the zero before the one in use (the model's when there was none)",
+)
 def rollback(service: ServiceDep) -> TareOut:
     try:
         service.bench.rollback_tare()
