@@ -13,6 +13,7 @@ import abc
 import enum
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -129,7 +130,7 @@ class DriverBase(abc.ABC):
     seq_modulo: int = 1 << 32
     device_time_wrap_s: float | None = None
 
-    def __init__(self, channel_names) -> None:
+    def __init__(self, channel_names: Iterable[str]) -> None:
         from drivers.clock import DeviceClock
 
         self.channel_names = tuple(channel_names)

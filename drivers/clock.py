@@ -121,9 +121,10 @@ class DeviceClock:
                 return None
             dt = raw.t_device - self._raw_t
             elapsed = max(raw.t_mono - self._t_mono, 0.0) + PLAUSIBLE_SLACK_S
-            wrapped = False
+            unwrap_s = 0.0  # the device time wrap taken off this step, s (0 when it did not wrap)
             if dt < 0 and self.wrap_s is not None and dt + self.wrap_s <= elapsed:
-                dt, wrapped = dt + self.wrap_s, True
+                unwrap_s = self.wrap_s
+                dt += unwrap_s
             # The host's clock tells a restart from a wrap or a gap: a device cannot have moved on by
             # more time, nor by more samples, than the host saw pass.
             skipped_s = (step - 1) * self._period if self._period else 0.0
@@ -141,8 +142,7 @@ class DeviceClock:
                     counters.gaps += step - 1
                     status |= Status.GAP_BEFORE
                 seq = self._seq + step
-                if wrapped:
-                    self._t_offset += self.wrap_s
+                self._t_offset += unwrap_s
         self._raw_seq, self._raw_t, self._seq, self._t_mono = raw.seq, raw.t_device, seq, raw.t_mono
         t_device = raw.t_device + self._t_offset
         self._t_out = t_device

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from drivers.base import DriverBase, Sample, Status
+from drivers.base import DriverBase, DriverError, Sample, Status
 from estimators.mechanism import Mechanism
 from simulated_hw.bench import SimulatedBench
 from simulated_hw.schedule import make_schedule
@@ -42,6 +42,8 @@ class SimDriver(DriverBase):
         self._t0 = None
 
     def _read_once(self, timeout: float) -> Sample | None:
+        if self._t0 is None:
+            raise DriverError("the simulated bench is not open")
         due = self._t0 + self.bench.seq / self.bench.rate_hz
         wait = due - time.monotonic()
         if wait > timeout:
