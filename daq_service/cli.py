@@ -11,18 +11,28 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import ValidationError
 
 from daq_service import __version__
 
+if TYPE_CHECKING:
+    from estimators.mechanism import Mechanism
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.can_device import SlcanDevice, SocketcandDevice
+
+# What add_subparsers gives: add_parser makes one subcommand's parser.
+Subparsers = argparse._SubParsersAction  # the stdlib's own name for it; argparse has no public one
+
 
 class CliError(Exception):
     """A failure to report in one line, with a non-zero exit."""
 
 
-def _add_run(sub) -> None:
+def _add_run(sub: Subparsers[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("run", help="run the acquisition service (the simulated MM2 bench by default)")
     p.add_argument("--config", type=Path, help="TOML settings file")
     src = p.add_mutually_exclusive_group()
@@ -87,7 +97,7 @@ def _add_run(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no live status line")
 
 
-def _add_sim(sub) -> None:
+def _add_sim(sub: Subparsers[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("sim", help="the simulated bench as a device in its own process")
     p.add_argument("--mechanism", default="mm2_bench_ii")
     link = p.add_mutually_exclusive_group(required=True)
@@ -118,7 +128,7 @@ def _add_sim(sub) -> None:
     )
 
 
-def _add_estimate(sub) -> None:
+def _add_estimate(sub: Subparsers[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("estimate", help="re-process a CSV of spring elongations (mm, from the tare)")
     p.add_argument("--mechanism", required=True)
     p.add_argument("--input", type=Path, required=True)
@@ -134,7 +144,7 @@ def _add_estimate(sub) -> None:
     p.add_argument("--config", type=Path, help="the service's TOML: its [validity] and driver noise model apply")
 
 
-def _add_client(p) -> None:
+def _add_client(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--url", default=os.environ.get("DAQ_URL", "http://127.0.0.1:8000"), help="the running service (or DAQ_URL)"
     )
@@ -410,7 +420,7 @@ def cmd_sim(a: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_can(a: argparse.Namespace, mech, bench) -> int:
+def _sim_can(a: argparse.Namespace, mech: Mechanism, bench: SimulatedBench) -> int:
     import json
 
     from drivers.can.channels import default_channels
@@ -423,6 +433,7 @@ def _sim_can(a: argparse.Namespace, mech, bench) -> int:
         )
     faults = CanFaults(loss_rate=a.drop_rate, corrupt_rate=a.corrupt_rate, bus_error_rate=a.bus_error_rate)
     source = CanFrameSource(bench, default_channels(mech.cable_names), faults)
+    device: SlcanDevice | SocketcandDevice
     if a.can == "slcan":
         device = SlcanDevice(source)
         print(f"slcan device: {device.path}", flush=True)
@@ -513,7 +524,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     service = run = None
     signals: list[int] = []
 
-    def stop(signum: int, _frame) -> None:
+    def stop(signum: int, _frame: FrameType | None) -> None:
         """The first Ctrl-C or SIGTERM ends the run at its next wait, its files written. Before the
         run there is nothing to save, and a second signal stops at once: either raises here."""
         signals.append(signum)
@@ -521,7 +532,7 @@ def cmd_experiment(a: argparse.Namespace) -> int:
             raise KeyboardInterrupt
         run.stop("interrupted", f"interrupted by {signal.Signals(signum).name}")
 
-    def progress(done, total):
+    def progress(done: int, total: int) -> None:
         bar = "#" * done + "." * (total - done)
         print(f"\r[{bar}] step {done}/{total}", end="" if done < total else "\n", file=sys.stderr, flush=True)
 
@@ -673,7 +684,7 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
 
     from daq_service.client import call
 
-    def need_session():
+    def need_session() -> str:
         if not a.session:
             raise CliError(f"calibrate {a.action} needs --session ID (from 'calibrate new')")
         return f"/api/v1/calibration/sessions/{a.session}"
@@ -837,9 +848,8 @@ def main(argv: list[str] | None = None) -> int:
         ValueError,
         OSError,
     ) as exc:
-        if isinstance(exc, ValidationError):
-            exc = _settings_message(exc)
-        print(f"daq-service: error: {exc}", file=sys.stderr)
+        message = _settings_message(exc) if isinstance(exc, ValidationError) else exc
+        print(f"daq-service: error: {message}", file=sys.stderr)
         return 2
 
 

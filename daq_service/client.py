@@ -7,6 +7,10 @@ import os
 import time
 import urllib.error
 import urllib.request
+from typing import Any
+
+# A parsed JSON answer: an object or an array, its shape the endpoint's (web/routes), so Any.
+Json = Any
 
 
 class ApiError(RuntimeError):
@@ -14,8 +18,13 @@ class ApiError(RuntimeError):
 
 
 def call(
-    url: str, method: str, path: str, token: str | None = None, body: dict | None = None, timeout: float = 120.0
-) -> dict | list:
+    url: str,
+    method: str,
+    path: str,
+    token: str | None = None,
+    body: dict[str, Any] | None = None,
+    timeout: float = 120.0,
+) -> Json:
     """The answer to one request; a 202 (a job: an average too long for one request) is followed
     to its result, polling its URL."""
     status, out = _request(url, method, path, token, body, timeout)
@@ -36,8 +45,8 @@ def call(
 
 
 def _request(
-    url: str, method: str, path: str, token: str | None, body: dict | None, timeout: float
-) -> tuple[int, dict | list]:
+    url: str, method: str, path: str, token: str | None, body: dict[str, Any] | None, timeout: float
+) -> tuple[int, Json]:
     token = token or os.environ.get("DAQ_TOKEN")
     headers = {"Content-Type": "application/json"}
     if token:

@@ -47,7 +47,7 @@ class Console:
         ]
 
     @staticmethod
-    def _device(key_expr) -> str:
+    def _device(key_expr: zenoh.KeyExpr) -> str:
         return str(key_expr).split("/")[1]
 
     def _on_cf(self, s: zenoh.Sample) -> None:

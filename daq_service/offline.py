@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
-from estimators.estimator import Estimator
+from estimators.estimator import BatchEstimate, Estimator, WrenchModel
 from estimators.mechanism import MM, load_mechanism
 from estimators.validity import DEFAULT_VALIDITY, ValidityConfig
+
+if TYPE_CHECKING:
+    from drivers.can.channels import ChannelConfig
 
 
 class InputError(ValueError):
@@ -38,7 +43,9 @@ def read_elongations(path: Path, cable_names: tuple[str, ...]) -> tuple[pa.Table
     return table, np.column_stack(cols) * MM if cols else np.zeros((table.num_rows, 0))
 
 
-def write_estimates(b, dst: Path, first: dict | None = None, valid: np.ndarray | None = None) -> None:
+def write_estimates(
+    b: BatchEstimate, dst: Path, first: dict[str, Any] | None = None, valid: np.ndarray | None = None
+) -> None:
     """The columns of ``estimate``: [first...], f, m, tip displacement, valid, sigma, diagnostics."""
     out = dict(first or {})
     for name, arr in (("f", b.force), ("m", b.torque), ("tip_d", b.displacement)):
@@ -55,7 +62,13 @@ def write_estimates(b, dst: Path, first: dict | None = None, valid: np.ndarray |
     pacsv.write_csv(pa.table(out), dst)
 
 
-def replay_file(log: Path, mechanism: str | Path, dst: Path, model: str = "exact", channels=None) -> tuple[int, dict]:
+def replay_file(
+    log: Path,
+    mechanism: str | Path,
+    dst: Path,
+    model: WrenchModel = "exact",
+    channels: Sequence[ChannelConfig] | None = None,
+) -> tuple[int, dict[str, int]]:
     """A python-can log through the CAN decoder and the estimator; returns (samples, driver counters)."""
     from drivers.base import Status
     from drivers.can.driver import CanDriver
@@ -82,15 +95,16 @@ def estimate_file(
     mechanism: str | Path,
     src: Path,
     dst: Path,
-    model: str = "exact",
-    sensor_noise_m: float = 1e-6,
+    model: WrenchModel = "exact",
+    sensor_noise_m: float | Sequence[float] = 1e-6,  # one value, or one per cable
     resolution_m: float = 1e-7,
-    stiffness_uncertainty: float = 0.0,
+    stiffness_uncertainty: float | Sequence[float] = 0.0,
     validity: ValidityConfig = DEFAULT_VALIDITY,
 ) -> tuple[int, float]:
     """Estimate every row, with the live service's validity tests in row order; returns (rows,
     seconds spent estimating, I/O excluded)."""
-    est = Estimator(load_mechanism(mechanism), model, sensor_noise_m, resolution_m, validity, stiffness_uncertainty)
+    noise, stiffness = np.asarray(sensor_noise_m, float), np.asarray(stiffness_uncertainty, float)
+    est = Estimator(load_mechanism(mechanism), model, noise, resolution_m, validity, stiffness)
     table, elong = read_elongations(src, est.mech.cable_names)
     t0 = time.perf_counter()
     b = est.estimate_batch(elong)

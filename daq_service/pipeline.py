@@ -17,11 +17,19 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
 
 from daq_service.reading import Reading
 from daq_service.sinks.base import LatestValue, SinkRunner
 from drivers.base import Driver, DriverBase, DriverError, EndOfStream, Sample, Status
 from estimators.estimator import Estimator
+
+if TYPE_CHECKING:
+    from daq_service.bench.calibration import Fit
+    from daq_service.sinks.filters import Limits
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +78,7 @@ class Snapshot:
             return f"stale: {self.state.value}, {why}"
         return self.reading.reason
 
-    def freshness(self) -> dict:
+    def freshness(self) -> dict[str, Any]:
         """What every "latest" answer carries beside the reading's own fields."""
         return {
             "valid": self.valid,
@@ -86,7 +94,7 @@ class RateMeter:
     """Samples per second over a sliding window of arrival times."""
 
     window_s: float = 1.0
-    _times: deque = field(default_factory=deque)
+    _times: deque[float] = field(default_factory=deque)
 
     def tick(self, t: float) -> None:
         self._times.append(t)
@@ -106,7 +114,7 @@ class Pipeline:
 
     def __init__(self, driver: Driver, estimator: Estimator, sinks: list[SinkRunner] | None = None) -> None:
         self.driver, self.estimator = driver, estimator
-        self.sinks = sinks or []
+        self.sinks: list[SinkRunner] = sinks or []
         self.latest = LatestValue()
         self.counters = Counters()
         self.rate = RateMeter()
@@ -115,11 +123,11 @@ class Pipeline:
         mech = estimator.mech
         # The model's tare: the spring stretch of the unloaded balance under gravity. Swapped whole
         # (one reference) by a tare, so that no sample sees half of one.
-        self.model_offsets = estimator.T0 / mech.k_spring
-        self.offsets = self.model_offsets.copy()
-        self.correction = None  # calibration.Fit, swapped whole too
-        self.limits = None  # sinks.filters.Limits
-        self._collectors: list[tuple[list, int, threading.Event]] = []
+        self.model_offsets: npt.NDArray[np.float64] = estimator.T0 / mech.k_spring
+        self.offsets: npt.NDArray[np.float64] = self.model_offsets.copy()  # m, one per channel
+        self.correction: Fit | None = None  # swapped whole too
+        self.limits: Limits | None = None
+        self._collectors: list[tuple[list[Reading], int, threading.Event]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._stage = "driver"
@@ -200,7 +208,7 @@ class Pipeline:
         """The next ``n`` readings, as the loop makes them (for tare, calibration and experiments).
         However long ``n`` takes at the device's rate, it fails only when no reading arrives for
         ``stall_s``. ``progress`` is told the count so far, about ten times a second."""
-        entry: tuple[list, int, threading.Event] = ([], n, threading.Event())
+        entry: tuple[list[Reading], int, threading.Event] = ([], n, threading.Event())
         self._collectors = [*self._collectors, entry]
         try:
             got, since = 0, time.monotonic()
@@ -293,7 +301,7 @@ class Pipeline:
             except Exception as exc:  # noqa: BLE001 - supervised: a reopening that raises is retried
                 self._failed(exc)
 
-    def health(self) -> dict:
+    def health(self) -> dict[str, Any]:
         return {
             "operating_state": self.state.value,
             "fault": self.fault,

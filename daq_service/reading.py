@@ -3,43 +3,78 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
 
 from drivers.base import Sample
 from estimators.estimator import Estimate
 
+Vector = npt.NDArray[np.float64]
 
-def _finite(v) -> list[float | None]:
+
+def _finite(v: Iterable[float]) -> list[float | None]:
     """JSON has no NaN: an undefined sigma (an invalid estimate) is null."""
     return [float(x) if math.isfinite(x) else None for x in v]
 
 
-@dataclass(frozen=True, slots=True)
+def _tolist(a: np.ndarray | None) -> list[Any] | None:
+    """An array as a list; an absent one (an estimate without sigmas or lengths) is null."""
+    return None if a is None else a.tolist()
+
+
+@dataclass(frozen=True, slots=True, init=False)
 class Reading:
     """``force``, ``torque``, ``displacement`` and their sigmas are tared and calibrated (the
-    estimate's own when no calibration is active); ``estimate`` is the estimator's own."""
+    estimate's own when no calibration is active); ``estimate`` is the estimator's own.
+
+    The constructor takes None for any of those five for "the estimate's own" (hence an
+    ``__init__`` of its own: the attributes are always arrays, the arguments may be None)."""
 
     sample: Sample
     estimate: Estimate
     valid: bool
     reason: str
-    force: object = None  # np.ndarray; the estimate's when no calibration is active
-    displacement: object = None
-    exceeded: tuple[str, ...] = ()  # axes beyond the configured limits
-    torque: object = None  # np.ndarray, N m about P
-    sigma_force: object = None  # np.ndarray, 1 sigma per axis, N
-    sigma_torque: object = None  # np.ndarray, N m
+    force: Vector  # N; the estimate's when no calibration is active
+    displacement: Vector  # m
+    exceeded: tuple[str, ...]  # axes beyond the configured limits
+    torque: Vector  # N m about P
+    sigma_force: Vector | None  # 1 sigma per axis, N (None when the estimate has none)
+    sigma_torque: Vector | None  # N m
 
-    def __post_init__(self) -> None:
-        for name in ("force", "displacement", "torque", "sigma_force", "sigma_torque"):
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, getattr(self.estimate, name))
+    def __init__(
+        self,
+        sample: Sample,
+        estimate: Estimate,
+        valid: bool,
+        reason: str,
+        force: Vector | None = None,
+        displacement: Vector | None = None,
+        exceeded: tuple[str, ...] = (),
+        torque: Vector | None = None,
+        sigma_force: Vector | None = None,
+        sigma_torque: Vector | None = None,
+    ) -> None:
+        init = object.__setattr__  # frozen
+        init(self, "sample", sample)
+        init(self, "estimate", estimate)
+        init(self, "valid", valid)
+        init(self, "reason", reason)
+        init(self, "force", estimate.force if force is None else force)
+        init(self, "displacement", estimate.displacement if displacement is None else displacement)
+        init(self, "exceeded", exceeded)
+        init(self, "torque", estimate.torque if torque is None else torque)
+        init(self, "sigma_force", estimate.sigma_force if sigma_force is None else sigma_force)
+        init(self, "sigma_torque", estimate.sigma_torque if sigma_torque is None else sigma_torque)
 
     @property
     def seq(self) -> int:
         return self.sample.seq
 
-    def measured_cf(self) -> dict:
+    def measured_cf(self) -> dict[str, Any]:
         return {
             "t": self.sample.t_wall,
             "seq": self.seq,
@@ -50,19 +85,19 @@ class Reading:
             **({"limits_exceeded": list(self.exceeded)} if self.exceeded else {}),
         }
 
-    def measured_js(self, names: tuple[str, ...]) -> dict:
+    def measured_js(self, names: tuple[str, ...]) -> dict[str, Any]:
         e = self.estimate
         return {
             "t": self.sample.t_wall,
             "seq": self.seq,
             "name": list(names),
-            "length": e.lengths.tolist(),
+            "length": _tolist(e.lengths),
             "elongation": e.elongations.tolist(),
             "tension": e.tensions.tolist(),
             "valid": self.valid,
         }
 
-    def measured_cp(self) -> dict:
+    def measured_cp(self) -> dict[str, Any]:
         e = self.estimate
         return {
             "t": self.sample.t_wall,
@@ -72,7 +107,7 @@ class Reading:
             "valid": self.valid,
         }
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """Everything, JSON-safe: an undefined number (an estimate that failed) is null."""
         e, s = self.estimate, self.sample
         return {
@@ -80,7 +115,7 @@ class Reading:
             for k, v in self._fields(e, s).items()
         }
 
-    def _fields(self, e, s) -> dict:
+    def _fields(self, e: Estimate, s: Sample) -> dict[str, Any]:
         return {
             "t": s.t_wall,
             "t_device": s.t_device,
@@ -98,9 +133,9 @@ class Reading:
             "orientation": e.orientation.tolist(),
             "tensions": e.tensions.tolist(),
             "elongations": e.elongations.tolist(),
-            "sigma_force": self.sigma_force.tolist(),
-            "sigma_torque": self.sigma_torque.tolist(),
-            "sigma_force_uncalibrated": e.sigma_force.tolist(),
+            "sigma_force": _tolist(self.sigma_force),
+            "sigma_torque": _tolist(self.sigma_torque),
+            "sigma_force_uncalibrated": _tolist(e.sigma_force),
             "residual_m": e.residual_m if math.isfinite(e.residual_m) else None,
             "chi2": e.chi2 if math.isfinite(e.chi2) else None,
             "status": int(s.status),

@@ -206,7 +206,7 @@ def reproduce(out: Path, workers: int = 2) -> dict:
 def report_text(summary: dict) -> str:
     rows = summary["rows"]
 
-    def table(fig):
+    def table(fig: str) -> str:
         lines = [
             "| scenario | model | MF (N) | CF (N) | error % | MD (mm) | CD (mm) | error (mm) | settled after (s) |",
             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",

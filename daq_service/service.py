@@ -7,6 +7,7 @@ import os
 import secrets
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
@@ -23,6 +24,13 @@ from drivers.base import ChannelScale, Driver
 from drivers.registry import create_driver
 from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
+
+if TYPE_CHECKING:
+    from daq_service.sinks.rerun_sink import RerunSink
+    from drivers.can.channels import ChannelConfig
+    from drivers.can.driver import CanDriver
+    from simulated_hw.bench import SimulatedBench
+    from simulated_hw.can_device import VirtualCanDevice
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +68,7 @@ def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.
     """Each channel's declared noise and resolution (m): the noise from settings, the resolution
     from the driver's scale (one count)."""
     d, n = settings.driver, mech.n_cables
-    noise = per_cable(d.sensor_noise_m, "driver.sensor_noise_m", mech)
+    noise = per_cable(np.asarray(d.sensor_noise_m, float), "driver.sensor_noise_m", mech)
     if d.type == "serial":
         resolution = np.full(n, d.scale_m_per_count)
     elif d.type in ("can", "replay"):
@@ -75,7 +83,7 @@ def declared_noise(settings: Settings, mech: Mechanism) -> tuple[np.ndarray, np.
     return noise, resolution
 
 
-def can_channels(settings: Settings, mech: Mechanism) -> list:
+def can_channels(settings: Settings, mech: Mechanism) -> list[ChannelConfig]:
     """The CAN channels, stuck detection following the declared noise: a spring sensor quieter than
     one count repeats its count at rest as a matter of course, so it is never judged stuck unless
     its channel asks to be (``stuck_after``)."""
@@ -92,7 +100,7 @@ def can_channels(settings: Settings, mech: Mechanism) -> list:
     ]
 
 
-def simulated_can_device(settings: Settings, mech: Mechanism, driver):
+def simulated_can_device(settings: Settings, mech: Mechanism, driver: CanDriver) -> VirtualCanDevice:
     """The simulated bench on python-can's virtual bus, beside the driver, in this process."""
     from simulated_hw.bench import SimulatedBench
     from simulated_hw.can_device import CanFrameSource, VirtualCanDevice
@@ -111,10 +119,16 @@ def simulated_can_device(settings: Settings, mech: Mechanism, driver):
     return VirtualCanDevice(CanFrameSource(bench, driver.channels), d.bus.get("channel", "miri"))
 
 
-def _env_config():
+def _env_config() -> Path | None:
     """The zenoh configuration file named by ZENOH_CONFIG, zenoh's own convention."""
     path = os.environ.get("ZENOH_CONFIG")
     return Path(path) if path else None
+
+
+def _per_axis(limit: list[float] | None) -> tuple[float, float, float]:
+    """A limit per axis as settings give it (three values, or none: no limit)."""
+    x, y, z = limit or (float("inf"),) * 3  # settings validate three
+    return x, y, z
 
 
 class Service:
@@ -130,19 +144,16 @@ class Service:
             noise,
             resolution,
             settings.validity.config(),
-            settings.driver.stiffness_uncertainty,
+            np.asarray(settings.driver.stiffness_uncertainty, float),
         )
         self.session: zenoh.Session | None = None
-        self.zenoh_config_file = None
+        self.zenoh_config_file: Path | None = None
         self.status: StatusLine | None = None
         self.running = False
         driver = build_driver(settings, self.mechanism)
         self.pipeline = Pipeline(driver, self.estimator)
         if settings.limits.force_n or settings.limits.torque_nm:
-            inf = (float("inf"),) * 3
-            self.pipeline.limits = Limits(
-                tuple(settings.limits.force_n or inf), tuple(settings.limits.torque_nm or inf)
-            )
+            self.pipeline.limits = Limits(_per_axis(settings.limits.force_n), _per_axis(settings.limits.torque_nm))
         if settings.zenoh.enabled:
             z = settings.zenoh
             self.zenoh_config_file = z.config_file or _env_config()
@@ -163,20 +174,29 @@ class Service:
                 )
             )
         self.bench = BenchController(
-            settings.data_dir, settings.device_id, self.pipeline, self.sim_bench, settings.driver.stiffness_uncertainty
+            settings.data_dir,
+            settings.device_id,
+            self.pipeline,
+            self.sim_bench,
+            # The tare's loaded check takes one relative uncertainty for every force axis: with one
+            # per cable, the largest (a list here broke that check with a shape mismatch).
+            float(np.max(settings.driver.stiffness_uncertainty)),
         )
         self.jobs = Jobs()  # averages too long for a request (REST answers 202 with the job's URL)
-        self.rerun_sink = None
+        self.rerun_sink: RerunSink | None = None
         if settings.rerun:
             self._add_rerun(settings.rerun)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
-        self.can_device = None
+        self.can_device: VirtualCanDevice | None = None
         if settings.driver.type == "can" and settings.driver.simulate:
+            from drivers.can.driver import CanDriver
+
+            assert isinstance(driver, CanDriver)  # build_driver made it so for driver.type "can"
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
 
     @property
-    def sim_bench(self):
+    def sim_bench(self) -> SimulatedBench | None:
         """The simulated bench behind the driver, or None on hardware."""
         return getattr(self.pipeline.driver, "bench", None)
 
@@ -186,11 +206,12 @@ class Service:
         rec, where = open_recording(target)
         bench = self.sim_bench
         applied = (lambda: bench.load_at(bench.seq / bench.rate_hz)) if bench is not None else None
-        self.rerun_sink = RerunSink(rec, self.mechanism, applied)  # decimated on device time, at any rate
-        self.pipeline.sinks.append(SinkRunner(self.rerun_sink, capacity=20_000))
+        sink = RerunSink(rec, self.mechanism, applied)  # decimated on device time, at any rate
+        self.rerun_sink = sink
+        self.pipeline.sinks.append(SinkRunner(sink, capacity=20_000))
         print(f"rerun: {where}", file=sys.stderr)
 
-    def _state(self) -> dict:
+    def _state(self) -> dict[str, str]:
         p = self.pipeline
         return {"state": p.state.value, "fault": p.fault}
 

@@ -29,42 +29,48 @@ Relative = Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)]
 
 class DriverSettings(_Section):
     type: Literal["sim", "serial", "can", "replay"] = "sim"
-    port: str | None = Field(None, description="serial device path or pyserial URL; for replay, the log")
-    baudrate: int = Field(921600, gt=0)
-    scale_m_per_count: float = Field(1e-7, gt=0, description="spring sensor resolution")
-    noise_m: float = Field(1e-6, ge=0, description="simulated sensor noise, 1 sigma")
+    port: str | None = Field(default=None, description="serial device path or pyserial URL; for replay, the log")
+    baudrate: int = Field(default=921600, gt=0)
+    scale_m_per_count: float = Field(default=1e-7, gt=0, description="spring sensor resolution")
+    noise_m: float = Field(default=1e-6, ge=0, description="simulated sensor noise, 1 sigma")
     # "none": nothing hung until asked (sim-load); "bench_ii": a new load every 2 s, to watch the stream move.
     schedule: Literal["bench_ii", "none"] = "none"
-    damping_n_s_per_m: float | None = Field(None, gt=0, description="simulated bench with dynamics, cable damping")
-    ramp_s: float = Field(0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
-    stiffness_scale: float = Field(1.0, gt=0, description="the simulated springs are this many times stiffer")
+    damping_n_s_per_m: float | None = Field(
+        default=None, gt=0, description="simulated bench with dynamics, cable damping"
+    )
+    ramp_s: float = Field(default=0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
+    stiffness_scale: float = Field(default=1.0, gt=0, description="the simulated springs are this many times stiffer")
     bus: dict[str, Any] = Field(
         default_factory=lambda: {"interface": "virtual", "channel": "miri"},
         description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)",
     )
-    simulate: bool = Field(False, description="CAN: run the simulated bench on the virtual bus in this process")
-    stuck_after: int = Field(200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off")
+    simulate: bool = Field(default=False, description="CAN: run the simulated bench on the virtual bus in this process")
+    stuck_after: int = Field(
+        default=200, ge=0, description="CAN: identical counts in a row that make a channel stuck; 0: off"
+    )
     sensor_noise_m: Metres | list[Metres] = Field(
-        1e-6,
+        default=1e-6,
         description="declared noise of each spring sensor, 1 sigma, m: one value, or one per cable in the "
         "mechanism's order; with the resolution (the driver's scale) it sets sigma and validity",
     )
     stiffness_uncertainty: Relative | list[Relative] = Field(
-        0.0,
+        default=0.0,
         description="declared uncertainty of each spring's rate against the mechanism file, relative, 1 sigma "
         "(0.1 for stock springs of +-10 %): it widens sigma and the consistency tests under load",
     )
 
 
 class ValiditySettings(_Section):
-    alpha: float = Field(1e-3, gt=0, lt=0.1, description="false-alarm rate of each consistency test on a clean bench")
+    alpha: float = Field(
+        default=1e-3, gt=0, lt=0.1, description="false-alarm rate of each consistency test on a clean bench"
+    )
     windows: list[Annotated[int, Field(ge=2, le=100_000)]] = Field(
-        [8, 256],
+        default=[8, 256],
         min_length=1,
         max_length=8,
         description="sliding windows of the noise-level test, 2 to 100,000 samples",
     )
-    max_condition: float = Field(1e3, gt=1, description="Q's condition number above which a reading is invalid")
+    max_condition: float = Field(default=1e3, gt=1, description="Q's condition number above which a reading is invalid")
 
     def config(self) -> ValidityConfig:
         return ValidityConfig(self.alpha, tuple(self.windows), self.max_condition)
@@ -73,24 +79,26 @@ class ValiditySettings(_Section):
 class ApiSettings(_Section):
     enabled: bool = True
     host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
+    port: int = Field(default=8000, ge=0, le=65535)
     cors_origins: list[str] = Field(default_factory=list, description="origins allowed cross-origin; none by default")
-    max_body_bytes: int = Field(65_536, ge=1024, description="larger request bodies get 413")
+    max_body_bytes: int = Field(default=65_536, ge=1024, description="larger request bodies get 413")
 
 
 class ZenohSettings(_Section):
     enabled: bool = True
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: list[str] | None = Field(None, description="tcp/127.0.0.1:7447 unless a zenoh config file says")
+    listen: list[str] | None = Field(default=None, description="tcp/127.0.0.1:7447 unless a zenoh config file says")
     connect: list[str] = []
-    config_file: Path | None = Field(None, description="a zenoh configuration file; ZENOH_CONFIG if unset")
+    config_file: Path | None = Field(default=None, description="a zenoh configuration file; ZENOH_CONFIG if unset")
     encoding: Literal["json", "binary"] = "json"
-    lowpass_hz: float | None = Field(None, gt=0, description="also publish a low-pass filtered wrench")
+    lowpass_hz: float | None = Field(default=None, gt=0, description="also publish a low-pass filtered wrench")
 
 
 class LimitSettings(_Section):
-    force_n: list[float] | None = Field(None, min_length=3, max_length=3, description="|F| limit per axis, N")
-    torque_nm: list[float] | None = Field(None, min_length=3, max_length=3, description="|M| limit per axis, N m")
+    force_n: list[float] | None = Field(default=None, min_length=3, max_length=3, description="|F| limit per axis, N")
+    torque_nm: list[float] | None = Field(
+        default=None, min_length=3, max_length=3, description="|M| limit per axis, N m"
+    )
 
 
 class Settings(BaseSettings):
@@ -98,26 +106,33 @@ class Settings(BaseSettings):
 
     mechanism: str = "mm2_bench_ii"
     model: Literal["exact", "paper"] = "exact"
-    rate_hz: float = Field(1000.0, gt=0, le=100_000)
-    duration_s: float | None = Field(None, gt=0)
-    device_id: str = Field("bench", pattern=r"^[A-Za-z0-9_\-]+$")
+    rate_hz: float = Field(default=1000.0, gt=0, le=100_000)
+    duration_s: float | None = Field(default=None, gt=0)
+    device_id: str = Field(default="bench", pattern=r"^[A-Za-z0-9_\-]+$")
     status_line: bool = True
     data_dir: Path = Field(
         default_factory=lambda: Path(platformdirs.user_data_dir("miri-daq")),
         description="tare, calibrations and experiment runs",
     )
-    token: str | None = Field(None, description="bearer token for mutating endpoints; DAQ_TOKEN; random if unset")
+    token: str | None = Field(
+        default=None, description="bearer token for mutating endpoints; DAQ_TOKEN; random if unset"
+    )
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
     limits: LimitSettings = LimitSettings()
     validity: ValiditySettings = ValiditySettings()
-    rerun: str | None = Field(None, description="save:FILE, spawn, connect:URL or serve")
+    rerun: str | None = Field(default=None, description="save:FILE, spawn, connect:URL or serve")
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 
     @classmethod
     def settings_customise_sources(
-        cls, settings_cls, init_settings, env_settings, dotenv_settings, file_secret_settings
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
         sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
         if (path := _toml_file.get()) is not None:
@@ -129,7 +144,7 @@ class SettingsError(ValueError):
     pass
 
 
-def load_settings(config_file: Path | None = None, **overrides) -> Settings:
+def load_settings(config_file: Path | None = None, **overrides: Any) -> Settings:
     """Settings from a TOML file (if given), the environment and explicit overrides (flags)."""
     if config_file is not None and not Path(config_file).is_file():
         raise SettingsError(f"{config_file}: no such configuration file")

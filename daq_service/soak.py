@@ -12,6 +12,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import Any
 
 import httpx
 import numpy as np
@@ -30,10 +31,13 @@ def _port() -> int:
 
 def _rss_mib(pid: int) -> float:
     with open(f"/proc/{pid}/status") as fh:
-        return int(re.search(r"VmRSS:\s+(\d+)", fh.read()).group(1)) / 1024
+        found = re.search(r"VmRSS:\s+(\d+)", fh.read())
+    if found is None:  # a process that has exited (a zombie) has no resident set
+        raise RuntimeError(f"process {pid} has no VmRSS: did the service exit?")
+    return int(found.group(1)) / 1024
 
 
-def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: float = 0.0) -> dict:
+def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: float = 0.0) -> dict[str, Any]:
     api, zp = _port(), _port()
     base, ep = f"http://127.0.0.1:{api}/api/v1", f"tcp/127.0.0.1:{zp}"
     proc = subprocess.Popen(
@@ -72,18 +76,19 @@ def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: floa
             except httpx.TransportError:
                 pass
             if proc.poll() is not None or time.monotonic() > deadline:
+                assert proc.stderr is not None  # stderr=PIPE
                 raise RuntimeError(f"the service did not start: {proc.stderr.read()[-500:]}")
             time.sleep(0.2)
         session = zenoh.open(zenoh_config([], [ep]))
 
-        def on_cf(s):
+        def on_cf(s: zenoh.Sample) -> None:
             msg = json.loads(s.payload.to_bytes())
             seqs.append(msg["seq"])
             latencies.append(time.time() - msg["t"])
 
         session.declare_subscriber("miri/bench/measured_cf", on_cf)
 
-        def sse(i):
+        def sse(i: int) -> None:
             with httpx.stream("GET", f"{base}/stream?hz=30", timeout=None) as r:
                 for line in r.iter_lines():
                     if line.startswith("data:"):
@@ -91,7 +96,7 @@ def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: floa
                     if stop.is_set():
                         return
 
-        def rest_load():
+        def rest_load() -> None:
             client = httpx.Client(timeout=5)
             period = 1.0 / rest_rps
             t_next = time.monotonic()
@@ -150,7 +155,7 @@ def soak(duration_s: float, rate_hz: float, sse_clients: int = 0, rest_rps: floa
     }
 
 
-def print_report(r: dict) -> None:
+def print_report(r: dict[str, Any]) -> None:
     print(
         f"soak: {r['duration_s']:.0f} s at {r['rate_hz']:.0f} Hz, {r['sse_clients']} SSE clients, "
         f"{r['rest_rps']:.0f} REST requests/s"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from typing import TextIO
 
 import numpy as np
 
@@ -44,7 +45,7 @@ def format_line(pipeline: Pipeline, color: bool = False) -> str:
 class StatusLine:
     """Rewrites one line on a terminal (10 Hz); prints a line a second when not a terminal."""
 
-    def __init__(self, pipeline: Pipeline, stream=None) -> None:
+    def __init__(self, pipeline: Pipeline, stream: TextIO | None = None) -> None:
         self.pipeline = pipeline
         self.stream = stream or sys.stderr
         self._stop = threading.Event()

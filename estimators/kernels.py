@@ -27,7 +27,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 from numba import njit, prange
+
+# What the kernels take (numba compiles from the arrays it is given; these say what they are).
+Floats = npt.NDArray[np.float64]
+Indices = npt.NDArray[np.intp]  # the degrees of freedom solved for, rows of Q
 
 # Columns of one estimate row.
 FORCE, TORQUE, POSITION, DISPLACEMENT, QUAT = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 16)
@@ -47,14 +52,14 @@ STEP_TOL_RAD = 1e-6
 
 
 @njit(cache=True)
-def cross(a, b, out):
+def cross(a: Floats, b: Floats, out: Floats) -> None:
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
 
 
 @njit(cache=True)
-def rotate_by(omega, S):
+def rotate_by(omega: Floats, S: Floats) -> Floats:
     """exp(omega) S, Rodrigues' formula; exact at small angles too."""
     x, y, z = omega[0], omega[1], omega[2]
     t2 = x * x + y * y + z * z
@@ -74,7 +79,7 @@ def rotate_by(omega, S):
 
 
 @njit(cache=True)
-def cables(fixed, mobile, p, S, Q, length):
+def cables(fixed: Floats, mobile: Floats, p: Floats, S: Floats, Q: Floats, length: Floats) -> None:
     """eq. 1-2 at pose (p, S): fills Q (6, n) = [r_i ; (S p_Ai) x r_i] and the lengths (n,)."""
     for i in range(fixed.shape[0]):
         mx, my, mz = mobile[i, 0], mobile[i, 1], mobile[i, 2]
@@ -92,7 +97,7 @@ def cables(fixed, mobile, p, S, Q, length):
 
 
 @njit(cache=True)
-def cholesky_in_place(A):
+def cholesky_in_place(A: Floats) -> bool:
     """A = L L^T for symmetric positive-definite A, L written over A's lower triangle; False when
     A is singular."""
     n = A.shape[0]
@@ -116,7 +121,7 @@ def cholesky_in_place(A):
 
 
 @njit(cache=True)
-def cholesky_solve(L, b, x):
+def cholesky_solve(L: Floats, b: Floats, x: Floats) -> None:
     """x with L L^T x = b, L from ``cholesky_in_place``."""
     n = b.shape[0]
     for i in range(n):
@@ -132,7 +137,7 @@ def cholesky_solve(L, b, x):
 
 
 @njit(cache=True)
-def solve_spd(A, b, x):
+def solve_spd(A: Floats, b: Floats, x: Floats) -> bool:
     """x with A x = b (A overwritten); False (x untouched) when A is singular."""
     if not cholesky_in_place(A):
         return False
@@ -141,7 +146,17 @@ def solve_spd(A, b, x):
 
 
 @njit(cache=True)
-def solve_pose(fixed, mobile, target, weight, p, S, dofs, Q, length):
+def solve_pose(
+    fixed: Floats,
+    mobile: Floats,
+    target: Floats,
+    weight: Floats,
+    p: Floats,
+    S: Floats,
+    dofs: Indices,
+    Q: Floats,
+    length: Floats,
+) -> tuple[int, bool]:
     """Weighted Gauss-Newton from (p, S), updated in place; returns (iterations, converged).
 
     Q and length are left evaluated at the final pose."""
@@ -176,7 +191,7 @@ def solve_pose(fixed, mobile, target, weight, p, S, dofs, Q, length):
 
 
 @njit(cache=True)
-def quaternion_xyzw(S, out):
+def quaternion_xyzw(S: Floats, out: Floats) -> None:
     """Rotation matrix -> unit quaternion xyzw with w >= 0 (Shepperd's method)."""
     tr = S[0, 0] + S[1, 1] + S[2, 2]
     if tr >= S[0, 0] and tr >= S[1, 1] and tr >= S[2, 2]:
@@ -194,21 +209,23 @@ def quaternion_xyzw(S, out):
 
 
 @njit(cache=True)
-def _skew(v, out):
+def _skew(v: Floats, out: Floats) -> None:
     out[0, 0], out[0, 1], out[0, 2] = 0.0, -v[2], v[1]
     out[1, 0], out[1, 1], out[1, 2] = v[2], 0.0, -v[0]
     out[2, 0], out[2, 1], out[2, 2] = -v[1], v[0], 0.0
 
 
 @njit(cache=True)
-def _matmul3(A, B, out):
+def _matmul3(A: Floats, B: Floats, out: Floats) -> None:
     for k in range(3):
         for j in range(3):
             out[k, j] = A[k, 0] * B[0, j] + A[k, 1] * B[1, j] + A[k, 2] * B[2, j]
 
 
 @njit(cache=True)
-def balance_jacobian(fixed, mobile, com, weight, p, S, T, dofs):
+def balance_jacobian(
+    fixed: Floats, mobile: Floats, com: Floats, weight: Floats, p: Floats, S: Floats, T: Floats, dofs: Indices
+) -> Floats:
     """G = d(Q T + U_G)/d twist at fixed tensions, (6, len(dofs)): how the cables' and gravity's
     wrench turns with the pose (the geometric part of the stiffness).
 
@@ -262,7 +279,7 @@ def balance_jacobian(fixed, mobile, com, weight, p, S, T, dofs):
 
 
 @njit(cache=True)
-def wrench_sigma(J, sigma, arm_p, out):
+def wrench_sigma(J: Floats, sigma: Floats, arm_p: Floats, out: Floats) -> None:
     """Propagates independent sensor noise (sigma per channel, m) through U = J elongation: the
     1-sigma of U (about G), of the force, and of the torque about P (M_P = M_G - arm_p x F)."""
     n = J.shape[1]
@@ -293,7 +310,7 @@ def wrench_sigma(J, sigma, arm_p, out):
 
 
 @njit(cache=True)
-def normal_matrix(Q, weight, dofs):
+def normal_matrix(Q: Floats, weight: Floats, dofs: Indices) -> Floats:
     """Q_d W Q_d^T, the normal matrix of the weighted least squares, (nd, nd)."""
     nd, n = dofs.shape[0], Q.shape[1]
     A = np.empty((nd, nd))
@@ -307,7 +324,7 @@ def normal_matrix(Q, weight, dofs):
 
 
 @njit(cache=True)
-def noise_jacobian(Q, G, dofs, k_spring, k_eq, weight):
+def noise_jacobian(Q: Floats, G: Floats, dofs: Indices, k_spring: Floats, k_eq: Floats, weight: Floats) -> Floats:
     """dU/d elongation for the exact model: U = -Q T - U_G with T = T_0 + k_s d and the pose moving
     by dx = -(Q_d W Q_d^T)^-1 Q_d W dl, dl = k_s d / k_eq, so
     J = [-Q + G (Q_d W Q_d^T)^-1 Q_d W / k_eq] k_s."""
@@ -333,7 +350,9 @@ def noise_jacobian(Q, G, dofs, k_spring, k_eq, weight):
 
 
 @njit(cache=True)
-def consistency(Q, dofs, residual, sigma_l, weight, size, out):
+def consistency(
+    Q: Floats, dofs: Indices, residual: Floats, sigma_l: Floats, weight: Floats, size: float, out: Floats
+) -> None:
     """chi2 of the length residuals, Baarda's w per cable, and Q's scaled condition number."""
     nd, n = dofs.shape[0], Q.shape[1]
     chi2 = 0.0
@@ -365,7 +384,20 @@ def consistency(Q, dofs, residual, sigma_l, weight, size, out):
 
 
 @njit(cache=True)
-def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongation, p, S, out):
+def estimate_one(
+    fixed: Floats,
+    mobile: Floats,
+    vectors: Floats,
+    springs: Floats,
+    Q0: Floats,
+    S0: Floats,
+    dofs: Indices,
+    paper: bool,
+    elongation: Floats,
+    p: Floats,
+    S: Floats,
+    out: Floats,
+) -> bool:
     """One sample, warm-started from (p, S) (updated in place when the estimate is valid).
 
     vectors rows: com, point_p, weight (m g), tip0, p0, (size L, 0, 0); springs rows: k_spring,
@@ -443,7 +475,19 @@ def estimate_one(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongatio
 
 
 @njit(cache=True, parallel=True)
-def estimate_rows(fixed, mobile, vectors, springs, Q0, S0, dofs, paper, elongations, chunk, out):
+def estimate_rows(
+    fixed: Floats,
+    mobile: Floats,
+    vectors: Floats,
+    springs: Floats,
+    Q0: Floats,
+    S0: Floats,
+    dofs: Indices,
+    paper: bool,
+    elongations: Floats,
+    chunk: int,
+    out: Floats,
+) -> None:
     """Many rows, in parallel chunks; within a chunk each row warm-starts from the one before."""
     N = elongations.shape[0]
     chunks = (N + chunk - 1) // chunk

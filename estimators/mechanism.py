@@ -28,7 +28,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -251,7 +251,7 @@ def _check_geometry(mech: Mechanism, p: np.ndarray, S: np.ndarray, where: str) -
     lever arm of the load about O is under ``min_arm_m``."""
     r = _Reader({}, mech.source)
 
-    def pad(v):
+    def pad(v: np.ndarray) -> np.ndarray:
         return np.concatenate([v, np.zeros((*v.shape[:-1], 3 - v.shape[-1]))], -1)
 
     anchors = pad(mech.mobile) @ S.T
@@ -314,7 +314,7 @@ class _Reader:
     def __init__(self, doc: Any, source: str, prefix: str = "") -> None:
         self.doc, self.source, self.prefix = doc, source, prefix
 
-    def fail(self, key: str, why: str):
+    def fail(self, key: str, why: str) -> NoReturn:
         raise MechanismError(f"{self.source}: key '{self.prefix}{key}': {why}")
 
     def _get(self, key: str) -> Any:

@@ -60,7 +60,7 @@ def solve_balance(model: Model, force: np.ndarray) -> tuple[np.ndarray, np.ndarr
     """The balance under gravity and a force at P (N, B frame), as (p, S): eq. 3 solved for the pose."""
     force = to3(force)
 
-    def residual(x):
+    def residual(x: np.ndarray) -> np.ndarray:
         p, S = model.pose(x)
         Q, length = model.cables(p, S)
         load = np.concatenate([force, np.cross(S @ model.point_p, force)])

@@ -120,6 +120,7 @@ class CanFrameSource:
             if self._rng.random() < f.loss_rate:
                 f.dropped += 1
                 continue
+            buf: bytes | bytearray
             if self._rng.random() < f.corrupt_rate:
                 buf = bytearray(data)
                 buf[int(self._rng.integers(0, len(buf) - 1))] ^= 0x10
@@ -277,10 +278,13 @@ class SocketcandDevice(_Paced):
         self._client, self._state, self._inbox = client, "hello", b""
 
     def _handshake(self) -> None:
+        client = self._client
+        if client is None:
+            return
         try:
-            ready, _, _ = select.select([self._client], [], [], 0)
+            ready, _, _ = select.select([client], [], [], 0)
             if ready:
-                data = self._client.recv(4096)
+                data = client.recv(4096)
                 if not data:
                     return self._drop()
                 self._inbox += data
@@ -301,10 +305,13 @@ class SocketcandDevice(_Paced):
                 self._send(b"< error unknown channel >")
 
     def _send(self, data: bytes) -> None:
+        client = self._client
+        if client is None:  # dropped by an earlier send of the same handshake
+            return
         try:
-            self._client.setblocking(True)
-            self._client.sendall(data)
-            self._client.setblocking(False)
+            client.setblocking(True)
+            client.sendall(data)
+            client.setblocking(False)
         except OSError:
             self._drop()
 

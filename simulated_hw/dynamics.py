@@ -79,7 +79,7 @@ class Dynamics:
         self.state = DynamicState(0.0, ph.unloaded.coords.copy(), np.zeros(ph.n_coords))
         self.refresh_every = 10
         self._steps = 0
-        self._KC: tuple[np.ndarray, np.ndarray] | None = None
+        self._KC: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # K, C and M, refreshed
 
     def _rotation(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(p, rotation matrix) at x, without SciPy's per-call overhead for the planar cases."""

@@ -71,7 +71,8 @@ class BenchPhysics:
             return np.array([x[0], x[1], 0.0]), Rotation.from_euler("z", x[2])
         return x[:3], Rotation.from_rotvec(x[3:])
 
-    def state(self, x: np.ndarray):
+    def state(self, x: np.ndarray) -> tuple[np.ndarray, Rotation, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """At coords x: (p, R, anchors, cables, lengths, tensions)."""
         p, R = self.pose(x)
         anchors = p + R.apply(self.mobile)
         cables = self.fixed - anchors

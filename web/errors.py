@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NoReturn
+
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel
 from starlette.routing import compile_path
@@ -36,8 +38,9 @@ def api_fallback(prefix: str) -> APIRouter:
         prefix + "/{rest:path}",
         methods=["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"],
         include_in_schema=False,
+        response_model=None,  # it only raises: nothing for FastAPI to make of NoReturn
     )
-    def fallback(request: Request, rest: str):
+    def fallback(request: Request, rest: str) -> NoReturn:
         path = request.scope["path"]
         methods = {
             m.upper()

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import uuid
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from functools import cached_property
@@ -104,7 +105,7 @@ def point_from_readings(
     )
 
 
-def _vec(v) -> str:
+def _vec(v: Iterable[float]) -> str:
     return "(" + ", ".join(f"{x:+.3f}" for x in v) + ")"
 
 
@@ -251,6 +252,11 @@ def _rms(r: np.ndarray | None) -> list[float | None]:
     return [None] * 3 if r is None else np.sqrt(np.mean(r**2, axis=0)).tolist()
 
 
+def _rms_defined(r: np.ndarray) -> list[float]:
+    """``_rms`` of residuals that are always defined (in-sample ones)."""
+    return np.sqrt(np.mean(r**2, axis=0)).tolist()
+
+
 def _max(r: np.ndarray | None) -> list[float | None]:
     return [None] * 3 if r is None else np.abs(r).max(axis=0).tolist()
 
@@ -359,7 +365,7 @@ def fit_points(points: list[Point], dim: int, kind: str = "auto", max_condition:
         None,
         _rms(force.loo),
         _max(force.loo),
-        _rms(force.in_sample),
+        _rms_defined(force.in_sample),
         force.condition,
         list(force.notes),
     )
@@ -397,7 +403,7 @@ def _fit_torque(fit: Fit, points: list[Point], dim: int, kind: str, max_conditio
     fit.notes.extend(f"torque: {note}" for note in torque.notes)
     fit.torque_kind, fit.torque_matrix, fit.torque_bias = torque.kind, torque.matrix.tolist(), torque.bias.tolist()
     fit.torque_residual_rms_nm, fit.torque_residual_max_nm = _rms(torque.loo), _max(torque.loo)
-    fit.torque_fit_residual_rms_nm, fit.torque_condition = _rms(torque.in_sample), torque.condition
+    fit.torque_fit_residual_rms_nm, fit.torque_condition = _rms_defined(torque.in_sample), torque.condition
 
 
 @dataclass

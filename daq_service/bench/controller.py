@@ -26,17 +26,20 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, TextIO
 
 import numpy as np
 
 from daq_service import __version__
 from daq_service.bench import records
-from daq_service.bench.calibration import Calibration, CalibrationError, Point, fit_points, new_calibration
+from daq_service.bench.calibration import Calibration, CalibrationError, Fit, Point, fit_points, new_calibration
 from daq_service.bench.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
 from daq_service.store import write_json
+
+if TYPE_CHECKING:
+    from simulated_hw.physics import Balance, BenchPhysics
 
 STALL_S = 5.0  # an average fails when no sample arrives for this long, however many it wants
 # An average may lose a few samples to the validity tests' false alarms (about 0.2 % on a clean
@@ -92,6 +95,15 @@ class SimControl(Protocol):
         """The load set by hand, or None while the schedule runs."""
         ...
 
+    def balance_at(self, t: float) -> Balance:
+        """The bench at rest under what hangs at time ``t`` (the load set by hand, if any): its true pose."""
+        ...
+
+    @property
+    def physics(self) -> BenchPhysics:
+        """The simulated bench's own physics (its unloaded balance among them)."""
+        ...
+
 
 @dataclass
 class TareHistory:
@@ -145,7 +157,7 @@ class BenchController:
 
         self.experiments = Experiments(self)
 
-    def _lock_folder(self):
+    def _lock_folder(self) -> TextIO:
         """One service per device folder: a second (the same --device-id twice) would overwrite the
         first's zero and calibrations. Held until close() or the process ends, however it ends."""
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -211,7 +223,9 @@ class BenchController:
     def _load(self) -> None:
         for leftover in self.dir.rglob(".*.tmp") if self.dir.exists() else ():
             leftover.unlink(missing_ok=True)  # a write that a kill interrupted: never renamed, never read
-        tare, warnings = records.load(self.dir / "tare.json", Tare, self._unusable)
+        # Through a variable: unpacked at once, mypy infers T as Tare | None (python/mypy#20219).
+        loaded_tare = records.load(self.dir / "tare.json", Tare, self._unusable)
+        tare, warnings = loaded_tare
         self.warnings += warnings
         if tare is None and warnings:
             self._warn(f"{self.dir / 'tare.json'}: the model's zero is used (take a new tare)")
@@ -223,7 +237,8 @@ class BenchController:
         for path in sorted((self.dir / "calibrations").glob("*.json")):
             if path.name == "active.json":
                 continue
-            cal, warnings = records.load(path, Calibration, self._bad_calibration, Calibration.from_dict)
+            loaded_cal = records.load(path, Calibration, self._bad_calibration, Calibration.from_dict)
+            cal, warnings = loaded_cal  # through a variable, as the tare's
             self.warnings += warnings
             if cal is not None:
                 self.sessions[cal.id] = cal
@@ -262,8 +277,8 @@ class BenchController:
                 return f"key '{name}': shape {'x'.join(map(str, a.shape))}, not {'x'.join(map(str, shape))}"
             if not np.all(np.isfinite(a)):
                 return f"key '{name}': a number that is not finite"
-        for name, value in (("fit.vf", fit.vf), ("fit.vd", fit.vd)):
-            if value is not None and not np.isfinite(value):
+        for name, gain in (("fit.vf", fit.vf), ("fit.vd", fit.vd)):
+            if gain is not None and not np.isfinite(gain):
                 return f"key '{name}': not finite"
         return ""
 
@@ -353,7 +368,10 @@ class BenchController:
                 f"({reason}): the bench looks loaded"
             )
         force = np.mean([r.estimate.force for r in valid], axis=0)
-        sigma = np.mean([r.estimate.sigma_force for r in valid], axis=0)
+        # The estimator gives every estimate its sigma; were one without, the spring rates' uncertainty
+        # alone would judge it.
+        sigmas = [r.estimate.sigma_force for r in valid if r.estimate.sigma_force is not None]
+        sigma = np.mean(sigmas, axis=0) if sigmas else np.zeros_like(force)
         allowed = TARE_MAX_SIGMAS * np.hypot(sigma, self.stiffness_uncertainty * np.abs(force))
         if np.any(np.abs(force) > allowed):
             axis = int(np.argmax(np.abs(force) / np.maximum(allowed, 1e-12)))
@@ -459,7 +477,7 @@ class BenchController:
             )
         return cal
 
-    def fit(self, cal_id: str, kind: str = "auto"):
+    def fit(self, cal_id: str, kind: str = "auto") -> Fit:
         cal = self.session(cal_id)
         if cal.applied_at is not None:
             raise Conflict(

@@ -21,6 +21,7 @@ was killed (its process gone, its state still ``running``) is listed as ``interr
 
 from __future__ import annotations
 
+import builtins
 import json
 import logging
 import os
@@ -122,7 +123,7 @@ def load_protocol(name_or_path: str | Path) -> ExperimentProtocol:
             f = [float(x) for x in s["force"]]
             if len(f) not in (2, 3):
                 raise ExperimentError(f"{path}: key 'step[{i}].force': expected 2 or 3 numbers, got {s['force']}")
-            f3 = (*f, 0.0)[:3]
+            f3 = (f[0], f[1], f[2] if len(f) == 3 else 0.0)
             steps.append(Step(f3, s.get("label", f"{np.linalg.norm(f3):.2f} N")))
         timeout = float(doc.get("settle_timeout_s", SETTLE_TIMEOUT_S))
         if not timeout > 0:
@@ -181,6 +182,8 @@ class SimOperator(Operator):
 
     def measured_displacement(self) -> np.ndarray | None:
         sim = self.bench.sim  # a SimulatedBench: its own physics, with its stiffness error if any
+        if sim is None:  # begin refused a bench without the simulator
+            return None
         return sim.balance_at(0.0).tip - sim.physics.unloaded.tip
 
     def unload(self) -> None:
@@ -198,7 +201,8 @@ class TerminalOperator(Operator):
     name = "terminal"
 
     def __init__(self, stdin: TextIO | None = None, stdout: TextIO | None = None) -> None:
-        self.stdin, self.stdout, self._md = stdin or sys.stdin, stdout or sys.stdout, None
+        self.stdin, self.stdout = stdin or sys.stdin, stdout or sys.stdout
+        self._md: np.ndarray | None = None  # the displacement typed for the step hung last, m
         self._pending = b""  # read from the descriptor, not yet a whole line
 
     def apply(self, step: Step, index: int) -> None:
@@ -529,7 +533,7 @@ class ExperimentRun:
             cf.tolist(),
             float(np.linalg.norm(mf)),
             float(np.linalg.norm(cf)),
-            float(np.linalg.norm(cf - mf) / max(np.linalg.norm(mf), 1e-12) * 100),
+            float(np.linalg.norm(cf - mf) / max(float(np.linalg.norm(mf)), 1e-12) * 100),
             sigma.tolist(),
             None if md is None else md.tolist(),
             cd.tolist(),
@@ -746,7 +750,8 @@ class Experiments:
         run.wait(STOP_WAIT_S)
         return run.record()
 
-    def confirm(self, run_id: str, index: int, measured_displacement: list[float] | None) -> RunRecord:
+    # builtins.list: in this class ``list`` is the method above.
+    def confirm(self, run_id: str, index: int, measured_displacement: builtins.list[float] | None) -> RunRecord:
         """The REST operator has hung step ``index``'s weight (0-based)."""
         run = self.live(run_id)
         if not isinstance(run.operator, RestOperator):

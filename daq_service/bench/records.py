@@ -11,7 +11,7 @@ import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from pydantic import TypeAdapter, ValidationError
 
@@ -70,6 +70,6 @@ def load(
     return None, warnings
 
 
-def dump(record) -> dict:
+def dump(record: object) -> dict[str, Any]:
     """A record as the JSON object it is written as."""
     return json.loads(TypeAdapter(type(record)).dump_json(record))

@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
 from daq_service.reading import Reading
+from estimators.mechanism import Mechanism
 from estimators.statics import to3
 
 GEOMETRY_HZ = 30.0
@@ -83,7 +85,14 @@ def _rotation(q: np.ndarray) -> np.ndarray:
 class RerunSink:
     name = "rerun"
 
-    def __init__(self, rec: rr.RecordingStream, mech, applied_load=None, geometry_hz: float = GEOMETRY_HZ) -> None:
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        mech: Mechanism,
+        applied_load: Callable[[], np.ndarray | None] | None = None,
+        geometry_hz: float = GEOMETRY_HZ,
+    ) -> None:
+        """``applied_load``: the load hung at P now (N, B frame), logged beside the estimate (the simulator's)."""
         self.rec, self.mech = rec, mech
         self.cables = mech.cable_names
         self.fixed, self.mobile, self.point_p = to3(mech.fixed), to3(mech.mobile), to3(mech.point_p)

@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -99,7 +99,9 @@ def _flags(r: Reading, valid: bool | None = None) -> int:
     return (FLAG_VALID if (r.valid if valid is None else valid) else 0) | (FLAG_LIMIT if r.exceeded else 0)
 
 
-def pack_cf(r: Reading, force=None, torque=None, valid: bool | None = None) -> bytes:
+def pack_cf(
+    r: Reading, force: np.ndarray | None = None, torque: np.ndarray | None = None, valid: bool | None = None
+) -> bytes:
     f = r.force if force is None else force
     m = r.torque if torque is None else torque
     return CF.pack(r.seq, r.sample.t_wall, *f, *m, _flags(r, valid))
@@ -116,7 +118,9 @@ def pack_cp(r: Reading) -> bytes:
 
 def pack_js(r: Reading) -> bytes:
     e = r.estimate
-    body = np.column_stack([e.lengths, e.elongations, e.tensions]).astype("<f8").tobytes()
+    # The estimator gives every estimate its lengths; were one without, they would go out as NaN.
+    lengths = e.lengths if e.lengths is not None else np.full(len(e.tensions), np.nan)
+    body = np.column_stack([lengths, e.elongations, e.tensions]).astype("<f8").tobytes()
     return JS_HEAD.pack(r.seq, r.sample.t_wall, len(e.tensions)) + body + bytes([_flags(r)])
 
 
@@ -143,7 +147,7 @@ class ZenohSink:
         cable_names: Sequence[str],
         encoding: str = "json",
         lowpass: LowPass | None = None,
-        state=None,
+        state: Callable[[], dict[str, str]] | None = None,
         snapshot: Callable[[], Snapshot] | None = None,
     ) -> None:
         """``snapshot`` (``Pipeline.snapshot``) gives a get's answer the state and the staleness;
@@ -156,11 +160,6 @@ class ZenohSink:
         # sink drops (and counts) what cannot be sent. A subscriber that cannot keep up subscribes
         # with a ring channel (as `daq-service console` does): it loses its own oldest samples,
         # seen as gaps in seq, and holds up no one.
-        common = {
-            "congestion_control": zenoh.CongestionControl.BLOCK,
-            "reliability": zenoh.Reliability.RELIABLE,
-            "express": True,
-        }
         topics = ["measured_cf", "measured_cp", "measured_js"] + (["measured_cf_filtered"] if lowpass else [])
         self._enc = {t: self._encoding(t) for t in [*topics, "operating_state", "events"]}
         self._pub = {
@@ -168,7 +167,9 @@ class ZenohSink:
                 key(device_id, t),
                 encoding=self._enc[t],
                 priority=zenoh.Priority.REAL_TIME if t == "measured_cf" else zenoh.Priority.DATA,
-                **common,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+                express=True,
             )
             for t in [*topics, "operating_state", "events"]
         }
@@ -190,21 +191,21 @@ class ZenohSink:
             return binary_encoding(topic)
         return zenoh.Encoding.APPLICATION_JSON
 
-    def _answer(self, topic: str):
+    def _answer(self, topic: str) -> Callable[[zenoh.Query], None]:
         def reply(query: zenoh.Query) -> None:
             if (entry := self._latest.get(topic)) is not None:
                 query.reply(key(self.device_id, topic), self._answer_payload(*entry), encoding=self._enc[topic])
 
         return reply
 
-    def freshness(self, reading: Reading) -> dict:
+    def freshness(self, reading: Reading) -> dict[str, Any]:
         """How fresh the latest value of a topic is: its age, and stale when the pipeline's
         snapshot is (state not ENABLED, or no sample for STALL_S) or the value itself is older
         than STALL_S (this sink behind the pipeline)."""
         age = time.monotonic() - reading.sample.t_mono
         snap = self._snapshot() if self._snapshot is not None else None
         stale = age > STALL_S or (snap is not None and snap.stale)
-        out = {"stale": stale, "age_s": age}
+        out: dict[str, Any] = {"stale": stale, "age_s": age}
         if snap is not None:
             out["operating_state"] = snap.state.value
         if stale:
@@ -217,6 +218,8 @@ class ZenohSink:
         fresh = self.freshness(reading)
         if self.binary:
             return mark_stale(payload) if fresh["stale"] else payload
+        if message is None:  # a JSON topic's value is always put with its message: never here
+            return payload
         return json.dumps({**message, **fresh, **({"valid": False} if fresh["stale"] else {})}).encode()
 
     def _put(self, topic: str, payload: bytes, reading: Reading | None = None, message: dict | None = None) -> None:
@@ -270,9 +273,12 @@ class ZenohSink:
             self._exceeded = reading.exceeded
 
     def _publish_states(self) -> None:
+        state_fn = self._state_fn
+        if state_fn is None:  # the thread runs only with one
+            return
         last, last_t = None, 0.0
         while not self._stop.wait(0.05):
-            state = self._state_fn()
+            state = state_fn()
             now = time.monotonic()
             if state != last or now - last_t > STATE_PERIOD_S:
                 self._put("operating_state", json.dumps({"t": time.time(), **state}).encode())

@@ -14,6 +14,7 @@ import json
 import subprocess
 import sys
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 import zenoh
@@ -23,6 +24,9 @@ from daq_service.sinks.zenoh_sink import unpack_cf, zenoh_config
 from estimators import Estimator, load_mechanism
 from simulated_hw import BenchPhysics
 from simulated_hw.schedule import bench_ii_schedule
+
+if TYPE_CHECKING:
+    from daq_service.pipeline import Pipeline
 
 
 def _free_port() -> int:
@@ -54,7 +58,7 @@ def naive_estimate(est: Estimator, row: np.ndarray) -> np.ndarray:
     dT = est.mech.k_spring * row
     target = est.l0 + dT / m.k_eq
 
-    def residual(x):
+    def residual(x: np.ndarray) -> np.ndarray:
         p, S = m.pose(x)
         return m.cables(p, S)[1] - target
 
@@ -96,7 +100,7 @@ def _probe(endpoint: str, key: str, count: int, timeout: float) -> None:
     session = zenoh.open(zenoh_config([], [endpoint]))
     lat: list[float] = []
 
-    def on(s):
+    def on(s: zenoh.Sample) -> None:
         raw = s.payload.to_bytes()
         binary = str(s.encoding).startswith("application/octet-stream")
         t = unpack_cf(raw)["t"] if binary else json.loads(raw)["t"]
@@ -117,7 +121,9 @@ def _start_probe(endpoint: str, key: str, count: int) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         text=True,
     )
-    assert p.stdout.readline().strip() == "ready"
+    # Not an assert: the handshake's readline must run under python -O too.
+    if p.stdout is None or p.stdout.readline().strip() != "ready":
+        raise RuntimeError("the latency probe did not start")
     time.sleep(0.5)  # let the subscription reach the publisher
     return p
 
@@ -161,6 +167,8 @@ def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -
             text=True,
         )
         try:
+            if device.stdout is None:  # never: stdout is a pipe
+                raise RuntimeError("the simulated device's stdout is not a pipe")
             path = device.stdout.readline().split(": ", 1)[1].strip()
             probe = _start_probe(ep, "miri/bench/measured_cf", count)
             sink = ZenohSink(session, "bench", mech.cable_names, encoding)
@@ -184,7 +192,7 @@ def latencies(seconds: float, rate_hz: float = 1000.0, encoding: str = "json") -
     }
 
 
-def sink_dropped(pipe) -> int:
+def sink_dropped(pipe: Pipeline) -> int:
     return sum(r.dropped for r in pipe.sinks)
 
 

@@ -184,9 +184,9 @@ class FaultyBench(DriverBase):
         if f.drop_rate and inside and self._rng.random() < f.drop_rate:
             return None
         if f.corrupt_rate and inside:
-            wire = bytearray(encode(Frame(seq, round(t * 1e6), int(status), counts)))
-            hit = self._rng.random(len(wire)) < f.corrupt_rate
-            wire = bytes(b ^ int(self._rng.integers(1, 256)) if h else b for b, h in zip(wire, hit, strict=True))
+            clean = encode(Frame(seq, round(t * 1e6), int(status), counts))
+            hit = self._rng.random(len(clean)) < f.corrupt_rate
+            wire = bytes(b ^ int(self._rng.integers(1, 256)) if h else b for b, h in zip(clean, hit, strict=True))
             before = self._decoder.bad_frames
             frames = self._decoder.feed(wire)
             self.counters.bad_frames += self._decoder.bad_frames - before
@@ -325,7 +325,9 @@ def run_fault(
         out.valid += 1
         axes = slice(0, mech.dim) if mech.dim == 3 else slice(0, 2)
         error = np.abs(r.force[axes] - truth[axes])
-        sigmas = float(np.max(error / np.maximum(r.estimate.sigma_force[axes], 1e-12)))
+        if (sigma := r.estimate.sigma_force) is None:  # the estimator gives every estimate its sigma
+            raise RuntimeError(f"seq {r.seq}: an estimate without its sigma, its error cannot be judged")
+        sigmas = float(np.max(error / np.maximum(sigma[axes], 1e-12)))
         out.worst_valid_sigmas = max(out.worst_valid_sigmas, sigmas)
         if sigmas > SIGMAS:
             out.wrong_valid += 1

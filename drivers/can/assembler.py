@@ -100,16 +100,19 @@ class CycleAssembler:
     def add(self, frame: ChannelFrame | SyncFrame, t_mono: float = math.nan, t_wall: float = math.nan) -> list[Cycle]:
         """One frame in (with its receive times); the cycles it closes, oldest first."""
         out: list[Cycle] = []
-        is_sync = type(frame) is SyncFrame
-        if is_sync:
-            number, i = frame.counter % CYCLE_MODULO, -1
+        # One of the two: ``sync`` for a Sync, ``data`` for a channel's frame.
+        sync: SyncFrame | None = None
+        data: ChannelFrame | None = None
+        if type(frame) is SyncFrame:
+            sync, number, i = frame, frame.counter % CYCLE_MODULO, -1
         else:
-            i = self._index.get((frame.kind, frame.node), -1)
+            data = frame
+            i = self._index.get((data.kind, data.node), -1)
             if i < 0:
                 self.counters.foreign_frames += 1
                 return out
-            number = frame.cycle
-        if is_sync and self._late_sync(frame, number):
+            number = data.cycle
+        if sync is not None and self._late_sync(sync, number):
             self.counters.late_frames += 1
             return out
         if t_mono - self._last_t > SILENCE_CYCLES * self.period_s:  # False while either is NaN
@@ -125,15 +128,13 @@ class CycleAssembler:
                 break
         if k >= 0:
             slot = self._open[k]
-            if is_sync:
-                if slot.sync is not None and slot.sync.counter == frame.counter:
+            if sync is not None:
+                if slot.sync is not None and slot.sync.counter == sync.counter:
                     self.counters.duplicate_frames += 1
                     return out
                 again = slot.sync is not None or (
                     slot.after is not None
-                    and CYCLE_MODULO - self.window
-                    <= (frame.counter - slot.after) % COUNTER_MODULO
-                    < COUNTER_MODULO // 2
+                    and CYCLE_MODULO - self.window <= (sync.counter - slot.after) % COUNTER_MODULO < COUNTER_MODULO // 2
                 )
             elif slot.seen[i]:  # the channel's frame again: a repeat (a slot never stays open 256 cycles)
                 self.counters.duplicate_frames += 1
@@ -143,7 +144,7 @@ class CycleAssembler:
             if again:  # the number came round again: another cycle
                 self._close_through(k, out)
                 k = -1
-        elif self._is_late(number, frame if is_sync else None):
+        elif self._is_late(number, sync):
             self.counters.late_frames += 1
             return out
         if k < 0:
@@ -158,11 +159,11 @@ class CycleAssembler:
             while len(self._open) > self.window:
                 self._close_through(0, out)
                 k -= 1
-        if is_sync:
-            slot.sync, slot.t_mono, slot.t_wall = frame, t_mono, t_wall
-            self._last_counter = frame.counter
-        else:
-            slot.counts[i], slot.status[i], slot.seen[i] = frame.counts, frame.status, True
+        if sync is not None:
+            slot.sync, slot.t_mono, slot.t_wall = sync, t_mono, t_wall
+            self._last_counter = sync.counter
+        elif data is not None:
+            slot.counts[i], slot.status[i], slot.seen[i] = data.counts, data.status, True
             slot.n_seen += 1
         if slot.sync is not None and slot.n_seen == len(slot.seen):
             self._close_through(k, out)

@@ -28,14 +28,14 @@ class ChannelConfig(BaseModel):
     cable: str = Field(description="the mechanism cable this channel measures")
     kind: Literal["spring", "encoder"] = "spring"
     node: int = Field(ge=1, le=MAX_NODE, description="CAN node: frame 0x680 + node (spring) or 0x6A0 + node (encoder)")
-    gain_m_per_count: float = Field(1e-7, description="spring: metres per ADC count")
+    gain_m_per_count: float = Field(default=1e-7, description="spring: metres per ADC count")
     offset_m: float = 0.0
-    counts_per_rev: int = Field(4096, gt=0, description="encoder counts per motor revolution")
-    gear_ratio: float = Field(1.0, gt=0, description="motor turns per pulley turn")
-    pulley_radius_mm: float = Field(3.4577, gt=0, description="encoder: the pulley's radius, mm")
-    range_m: tuple[float, float] = Field((-0.05, 0.05), description="readings outside are saturated")
+    counts_per_rev: int = Field(default=4096, gt=0, description="encoder counts per motor revolution")
+    gear_ratio: float = Field(default=1.0, gt=0, description="motor turns per pulley turn")
+    pulley_radius_mm: float = Field(default=3.4577, gt=0, description="encoder: the pulley's radius, mm")
+    range_m: tuple[float, float] = Field(default=(-0.05, 0.05), description="readings outside are saturated")
     stuck_after: int | None = Field(
-        None,
+        default=None,
         ge=0,
         description=(
             "identical counts in a row that make this channel stuck; 0: never; unset: the driver's stuck_after "

@@ -38,6 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
+from typing import cast, final
 
 import cantools
 
@@ -85,6 +86,7 @@ class FrameError(ValueError):
     pass
 
 
+@final
 @dataclass(frozen=True, slots=True)
 class ChannelFrame:
     kind: str  # "spring" or "encoder"
@@ -95,6 +97,7 @@ class ChannelFrame:
     cycle: int
 
 
+@final
 @dataclass(frozen=True, slots=True)
 class SyncFrame:
     counter: int  # u24
@@ -171,19 +174,25 @@ def dbc_text() -> str:
 @cache
 def database() -> cantools.database.Database:
     with resources.as_file(resources.files("drivers.can") / "miri.dbc") as path:
-        return cantools.database.load_file(str(path))
+        db = cantools.database.load_file(str(path))
+    if not isinstance(db, cantools.database.Database):  # load_file also reads diagnostics (CDD) files
+        raise TypeError(f"{path} is not a CAN database")
+    return db
 
 
 @cache
-def _message(can_id: int):
+def _message(can_id: int) -> cantools.database.Message | None:
     try:
         return database().get_message_by_frame_id(can_id)
     except KeyError:
         return None
 
 
-def _encode(can_id: int, fields: dict) -> bytes:
-    raw = bytearray(_message(can_id).encode({**fields, "Crc": 0}))
+def _encode(can_id: int, fields: dict[str, int]) -> bytes:
+    msg = _message(can_id)
+    if msg is None:
+        raise ValueError(f"0x{can_id:03X} is not one of our frames")
+    raw = bytearray(msg.encode({**fields, "Crc": 0}))
     raw[-1] = frame_crc(can_id, bytes(raw[:-1]))
     return bytes(raw)
 
@@ -206,7 +215,7 @@ def sync_frame(counter: int, device_time_us: int) -> tuple[int, bytes]:
     )
 
 
-def decode(can_id: int, data: bytes) -> ChannelFrame | SyncFrame | None:
+def decode(can_id: int, data: bytes | bytearray) -> ChannelFrame | SyncFrame | None:
     """A frame of ours -> its fields; None for an identifier that is not ours; FrameError if broken."""
     msg = _message(can_id)
     if msg is None:
@@ -216,7 +225,9 @@ def decode(can_id: int, data: bytes) -> ChannelFrame | SyncFrame | None:
         raise FrameError(f"{msg.name} 0x{can_id:03X}: {len(data)} bytes, expected {msg.length}")
     if frame_crc(can_id, data[:-1]) != data[-1]:
         raise FrameError(f"{msg.name} 0x{can_id:03X}: CRC mismatch")
-    fields = msg.decode(data, decode_choices=False, scaling=False)
+    # Unscaled, without choices, and none of our messages a container: every signal an int (cantools
+    # types decode for scaled floats, choice names and containers as well).
+    fields = cast("dict[str, int]", msg.decode(data, decode_choices=False, scaling=False))
     if can_id == SYNC_ID:
         return SyncFrame(fields["Counter"], fields["DeviceTime"])
     if can_id < ENCODER_BASE:

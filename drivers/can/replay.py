@@ -14,8 +14,9 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import can
+from can.io.generic import MessageReader
 
-from drivers.base import DeviceNotFound, DriverBase, EndOfStream, Sample
+from drivers.base import DeviceNotFound, DriverBase, DriverError, EndOfStream, Sample
 from drivers.can.channels import ChannelConfig
 from drivers.can.driver import CanDriver
 from drivers.can.protocol import COUNTER_MODULO, DEVICE_TIME_WRAP_S
@@ -34,7 +35,7 @@ def raw_log_samples(path: Path, decoder: CanDriver) -> Iterator[Sample]:
     return _decoded(reader, decoder)
 
 
-def _decoded(reader, decoder: CanDriver) -> Iterator[Sample]:
+def _decoded(reader: MessageReader, decoder: CanDriver) -> Iterator[Sample]:
     with reader:
         for msg in reader:
             yield from decoder.feed(msg, msg.timestamp, msg.timestamp)
@@ -69,7 +70,8 @@ class ReplayDriver(DriverBase):
         self._decoder.counters = self.counters  # one set of counters: the decoder's are the driver's
         self._samples: Iterator[Sample] | None = None
         self._next: Sample | None = None
-        self._t0, self._log_t0 = 0.0, None
+        self._t0 = 0.0
+        self._log_t0: float | None = None  # the log's time of its first sample, once read
 
     def open(self) -> None:
         self._samples = raw_log_samples(self.path, self._decoder)
@@ -81,6 +83,8 @@ class ReplayDriver(DriverBase):
 
     def _read_once(self, timeout: float) -> Sample | None:
         if self._next is None:
+            if self._samples is None:
+                raise DriverError(f"replay of {self.path} is not open")
             self._next = next(self._samples, None)
             if self._next is None:
                 raise EndOfStream(f"replay finished: {self.path} has no more samples")

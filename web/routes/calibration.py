@@ -1,8 +1,10 @@
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from collections.abc import Callable
+from typing import Annotated, Literal, ParamSpec, TypeVar
 
 from fastapi import APIRouter, HTTPException
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from daq_service.bench.calibration import Calibration, Fit, Point
@@ -23,19 +25,23 @@ NewtonMetres = Annotated[float, Field(ge=-100.0, le=100.0)]
 class PointRequest(StrictBody):
     applied_force: list[Newtons] = Field(min_length=2, max_length=3, description="the known load at P, N, B frame")
     measured_displacement: list[Metres] | None = Field(
-        None, min_length=2, max_length=3, description="the tip's measured displacement, m (for VD)"
+        default=None, min_length=2, max_length=3, description="the tip's measured displacement, m (for VD)"
     )
-    samples: Count = Field(500, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
-    max_spread_n: float = Field(0.05, gt=0, le=1000.0, description="refuse while the force's 1 sigma exceeds this, N")
+    samples: Count = Field(default=500, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)")
+    max_spread_n: float = Field(
+        default=0.05, gt=0, le=1000.0, description="refuse while the force's 1 sigma exceeds this, N"
+    )
     applied_torque: list[NewtonMetres] | None = Field(
-        None, min_length=3, max_length=3, description="the known torque at P, N m, B frame (to correct torque)"
+        default=None, min_length=3, max_length=3, description="the known torque at P, N m, B frame (to correct torque)"
     )
-    force: bool = Field(False, description="add the point even when its estimate is implausibly far from the load")
+    force: bool = Field(
+        default=False, description="add the point even when its estimate is implausibly far from the load"
+    )
 
 
 class FitRequest(StrictBody):
     kind: Literal["auto", "matrix", "gain"] = Field(
-        "auto",
+        default="auto",
         description="'matrix' (refused, naming the missing directions, when the points do not span the "
         "force space well), 'gain' (the paper's VF), or 'auto': the matrix when it may be made",
     )
@@ -49,9 +55,14 @@ class Active(BaseModel):
     active: Calibration | None = Field(description="the calibration in use, null before any")
 
 
-def _call(fn, *args):
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def _call(fn: Callable[P, R], *args: P.args, **kwargs: P.kwargs) -> R:
+    """``fn(*args)``, its NotFound answered 404 and its Conflict 409."""
     try:
-        return fn(*args)
+        return fn(*args, **kwargs)
     except NotFound as exc:
         raise HTTPException(404, str(exc.args[0])) from exc
     except Conflict as exc:
@@ -84,15 +95,15 @@ def get_session(session_id: str, service: ServiceDep) -> Calibration:
     summary="Record an averaged sample under a known load, with its spread (409 while it moves or when its "
     "estimate is implausibly far from the load; 202 with a job when it takes more than about a second)",
 )
-async def add_point(session_id: str, body: PointRequest, service: ServiceDep):
-    def pad(v):
-        return None if v is None else [*v, 0.0][:3]
+async def add_point(session_id: str, body: PointRequest, service: ServiceDep) -> Point | JSONResponse:
+    def pad(v: list[float]) -> list[float]:
+        return [*v, 0.0][:3]
 
-    def work(progress):
+    def work(progress: Callable[[int], None] | None) -> Point:
         return service.bench.add_point(
             session_id,
             pad(body.applied_force),
-            pad(body.measured_displacement),
+            None if body.measured_displacement is None else pad(body.measured_displacement),
             body.samples,
             body.max_spread_n,
             body.applied_torque,

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, ParamSpec, TypeVar
 
 from fastapi import APIRouter, HTTPException, Path
 from fastapi.responses import FileResponse
@@ -74,9 +75,14 @@ def _describe(rec: RunRecord) -> RunOut:
     )
 
 
-def _call(fn, *args):
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def _call(fn: Callable[P, R], *args: P.args, **kwargs: P.kwargs) -> R:
+    """``fn(*args)``, its NotFound answered 404 and its Conflict 409."""
     try:
-        return fn(*args)
+        return fn(*args, **kwargs)
     except NotFound as exc:
         raise HTTPException(404, exc.args[0]) from exc
     except Conflict as exc:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import JSONResponse
@@ -15,6 +15,9 @@ from daq_service.bench.jobs import Job
 from daq_service.bench.tare import TareRefused
 from web.deps import ServiceDep
 from web.errors import errors
+
+if TYPE_CHECKING:
+    from daq_service.service import Service
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
@@ -55,12 +58,12 @@ def _refusal(exc: Exception) -> int | None:
 
 
 async def average(
-    service,
+    service: Service,
     kind: str,
     samples: int,
     work: Callable[[Callable[[int], None] | None], Any],
     refused: str = "",
-    check: Callable[[], None] | None = None,
+    check: Callable[[], object] | None = None,
 ) -> Any:
     """Run ``work(progress)``: here when it takes at most MAX_WAIT_S at the device's rate, else as a
     job answered 202 with its URL. A refusal is 409 (404 for an unknown session) either way, with
@@ -72,7 +75,7 @@ async def average(
         if check is not None:
             check()
     except (Conflict, NotFound) as exc:
-        raise HTTPException(_refusal(exc), f"{refused}{exc.args[0]}") from exc
+        raise HTTPException(404 if isinstance(exc, NotFound) else 409, f"{refused}{exc.args[0]}") from exc
     if bench.seconds_for(samples) <= MAX_WAIT_S:
         try:
             return await run_in_threadpool(work, None)

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import APIRouter, HTTPException
 from fastapi.exceptions import RequestValidationError
@@ -12,6 +12,9 @@ from simulated_hw.physics import NoBalance
 from web.deps import Authorized, ServiceDep
 from web.errors import errors
 from web.limits import StrictBody
+
+if TYPE_CHECKING:
+    from daq_service.service import Service
 
 router = APIRouter(prefix="/sim", tags=["simulator"])
 
@@ -30,7 +33,7 @@ class LoadOut(BaseModel):
     schedule: str = Field(description="the simulator's load schedule: 'none' (nothing hung unless set) or 'bench_ii'")
 
 
-def _describe(service) -> LoadOut:
+def _describe(service: Service) -> LoadOut:
     sim = service.bench.sim
     if sim is None:
         raise HTTPException(

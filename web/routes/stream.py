@@ -8,6 +8,8 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+from collections.abc import AsyncIterator, Iterator
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import StreamingResponse
@@ -16,13 +18,18 @@ from pydantic import BaseModel, Field
 from web.deps import ServiceDep
 from web.errors import Problem
 
+if TYPE_CHECKING:
+    from daq_service.bench.experiments import ExperimentProtocol
+    from daq_service.pipeline import Snapshot
+    from daq_service.service import Service
+
 router = APIRouter(tags=["stream"])
 
 MAX_STREAMS = 32  # open event streams at once: each costs a task and a JSON encoding per event
 _open = {"streams": 0}  # the app's event loop is one thread: a plain count
 
 
-def event(service, snapshot, reading_fields: dict | None) -> dict:
+def event(service: Service, snapshot: Snapshot, reading_fields: dict[str, Any] | None) -> dict[str, Any]:
     """One event: the reading (null before the first) with its freshness, the freshness alone
     (``valid``, ``reason``, ``stale``, ``age_s``, ``operating_state``) and the health."""
     fresh = snapshot.freshness()
@@ -56,7 +63,7 @@ async def stream(request: Request, service: ServiceDep, hz: float = Query(30.0, 
         raise HTTPException(503, f"{MAX_STREAMS} event streams are open already: close one (a dashboard tab)")
     _open["streams"] += 1
 
-    async def events():
+    async def events() -> AsyncIterator[str]:
         last, fields = None, None  # the reading behind ``fields``: as_dict once per reading, not per event
         try:
             while not await request.is_disconnected():
@@ -106,7 +113,7 @@ def mechanism(service: ServiceDep) -> MechanismOut:
     )
 
 
-def _protocols_for(mechanism: str):
+def _protocols_for(mechanism: str) -> Iterator[tuple[str, ExperimentProtocol]]:
     from daq_service.bench.experiments import load_protocol, packaged_protocols
 
     for name in sorted(packaged_protocols()):

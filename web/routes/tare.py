@@ -1,6 +1,9 @@
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from fastapi import APIRouter, HTTPException
+from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 
 from daq_service.bench.controller import Conflict
@@ -15,13 +18,13 @@ router = APIRouter(prefix="/tare", tags=["tare"])
 
 class TareRequest(StrictBody):
     samples: Count = Field(
-        DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)"
+        default=DEFAULT_SAMPLES, ge=10, le=MAX_SAMPLES, description="samples to average (at the device's rate)"
     )
     max_spread_m: float = Field(
-        MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m"
+        default=MAX_SPREAD_M, gt=0, le=1.0, description="refuse when a channel's 1 sigma exceeds this, m"
     )
     allow_loaded: bool = Field(
-        False,
+        default=False,
         description="tare even though the bench looks loaded (a load hung on the "
         "simulator, or a reading far from the zero in use)",
     )
@@ -50,10 +53,10 @@ def get_tare(service: ServiceDep) -> TareOut:
     summary="Average N samples at the current state and make them the zero (409 while it moves or looks "
     "loaded; 202 with a job when it takes more than about a second)",
 )
-async def post_tare(service: ServiceDep, body: TareRequest | None = None):
+async def post_tare(service: ServiceDep, body: TareRequest | None = None) -> TareOut | JSONResponse:
     body = body or TareRequest()
 
-    def work(progress):
+    def work(progress: Callable[[int], None] | None) -> TareOut:
         service.bench.take_tare(body.samples, body.max_spread_m, body.allow_loaded, progress=progress)
         return TareOut(**service.bench.describe_tare())
 
