@@ -51,6 +51,53 @@ def test_the_cutoff_is_3_db_at_any_device_rate(rate_hz):
     assert gain_db(t, y, 10 * FC) == pytest.approx(-20.04, abs=0.75)
 
 
+def test_a_step_reaches_63_percent_after_one_time_constant_and_a_sine_at_fc_lags_45_degrees():
+    """The first-order low-pass's own definition: y = 1 - exp(-t / tau) for a unit step, tau = 1 / (2 pi fc);
+    at fc the gain is 1 / sqrt(2) and the phase -45 degrees."""
+    rate = 1000.0
+    tau = 1.0 / (2 * np.pi * FC)
+    t = np.arange(1, 400) / rate
+    x = np.ones(len(t))
+    lp = LowPass(FC)
+    run(lp, np.array([0.0]), np.array([0.0]))  # the filter starts at 0 (its first valid input)
+    y, ok = run(lp, t, x)
+    np.testing.assert_allclose(y, 1.0 - np.exp(-t / tau), rtol=0, atol=1e-12)  # the discrete filter is exact here
+    k = round(tau * rate)
+    assert y[k - 1] == pytest.approx(1.0 - math.exp(-1.0), abs=0.01)  # 63 % after tau (16 ms at 10 Hz)
+    assert lp.delay_s == pytest.approx(tau)
+    assert ok[-1]
+    t, x = sine_at(rate)
+    y, _ = run(LowPass(FC), t, x)
+    keep = t >= t[-1] - 2.0
+    basis = np.column_stack([np.sin(2 * np.pi * FC * t[keep]), np.cos(2 * np.pi * FC * t[keep])])
+    (a, b), *_ = np.linalg.lstsq(basis, y[keep], rcond=None)
+    assert math.hypot(a, b) == pytest.approx(1 / math.sqrt(2), rel=0.01)
+    # The sampled filter's exact response, H = alpha / (1 - (1 - alpha) e^(-j w T)): its phase leads
+    # the analog -45 degrees by about half a sample (1.8 degrees at 10 Hz on 1 kHz).
+    alpha = 1.0 - math.exp(-2 * math.pi * FC / rate)
+    h = alpha / (1.0 - (1.0 - alpha) * np.exp(-2j * np.pi * FC / rate))
+    assert complex(a, b) == pytest.approx(
+        complex(abs(h) * math.cos(np.angle(h)), abs(h) * math.sin(np.angle(h))), abs=1e-3
+    )
+    assert math.degrees(math.atan2(b, a)) == pytest.approx(-45.0 + 180.0 * FC / rate, abs=0.2)
+
+
+def test_invalid_inputs_are_never_averaged_in():
+    """A run of invalid samples carrying a large value between valid ones: the output after them is
+    the filter of the valid input alone, restarted (not the average of the two)."""
+    rate, lp = 1000.0, LowPass(FC)
+    t = np.arange(600) / rate
+    x = np.where(t < 0.3, 1.0, 2.0)
+    valid = np.ones(len(t), bool)
+    x[200:210], valid[200:210] = 1000.0, False
+    y, ok = run(lp, t, x, valid)
+    assert np.all(y[200:210] == 1000.0) and not ok[200:210].any()
+    tau = 1.0 / (2 * np.pi * FC)
+    np.testing.assert_allclose(y[210:300], 1.0, rtol=0, atol=1e-12)  # restarted on 1.0: nothing of the 1000
+    step = 1.0 + (1.0 - np.exp(-(t[300:] - t[299]) / tau))
+    np.testing.assert_allclose(y[300:], step, rtol=0, atol=1e-9)
+
+
 def test_500_hz_and_1_khz_attenuate_the_same_sine_alike():
     gains = []
     for rate in (500.0, 1000.0):

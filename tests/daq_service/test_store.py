@@ -45,9 +45,10 @@ def test_a_corrupt_file_is_reported_and_the_previous_version_used(tmp_path):
     path = tmp_path / "tare.json"
     write_json(path, {"v": 1})
     write_json(path, {"v": 2})
+    # By construction: the second write moved {"v": 1} to .prev; the corrupt text replaced {"v": 2}.
+    assert json.loads((tmp_path / "tare.json.prev").read_text()) == {"v": 1}
     path.write_text('{"v": 3, "trunc')
     doc, warning = read_json(path)
-    assert doc == {"v": 1} or doc == {"v": 2}
-    assert doc == json.loads((tmp_path / "tare.json.prev").read_text())
+    assert doc == {"v": 1}
     assert "tare.json is corrupt" in warning and "last good version" in warning
     assert read_json(tmp_path / "missing.json") == (None, "")

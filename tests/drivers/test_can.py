@@ -35,7 +35,6 @@ from drivers.can.protocol import (
     dbc_text,
     decode,
     encoder_frame,
-    frame_crc,
     identifier,
     spring_frame,
     sync_frame,
@@ -55,6 +54,21 @@ def test_crc8_is_the_catalogued_crc8_autosar():
         for _ in range(50):
             data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
             assert crc8(data) == Crc8Autosar.calc(data)
+
+
+def _reference_frame_crc(can_id: int, payload: bytes) -> int:
+    """The Crc byte as the frame layout defines it, with crccheck's CRC-8/AUTOSAR, not the driver's."""
+    return Crc8Autosar.calc(can_id.to_bytes(2, "little") + payload)
+
+
+def test_frames_are_the_known_bytes():
+    """Whole frames as bytes, the Crc byte last (computed once with crccheck over the identifier,
+    little-endian, then the payload): a change of CRC, byte order or layout shows here."""
+    assert spring_frame(1, 1000, 0, 0) == (0x681, bytes.fromhex("e803000000d2"))
+    assert encoder_frame(2, -5, 7, 0, 3) == (0x6A2, bytes.fromhex("fbffff0f07000319"))
+    assert sync_frame(12345, 678_900) == (0x6C0, bytes.fromhex("393000f45b0a00e2"))
+    for can_id, data in (spring_frame(1, 1000, 0, 0), encoder_frame(2, -5, 7, 0, 3), sync_frame(12345, 678_900)):
+        assert data[-1] == _reference_frame_crc(can_id, data[:-1])
 
 
 def test_identifiers_stay_out_of_canopen():
@@ -92,7 +106,8 @@ def test_the_dbc_decodes_every_identifier_the_simulator_sends():
         assert can_id == 0x680 + node
         fields = db.decode_message(can_id, data)
         assert (fields["Adc"], fields["Status"], fields["Cycle"]) == (-COUNT_LIMIT + node, 2, (250 + node) % 256)
-        assert fields["Crc"] == frame_crc(can_id, data[:-1]) and db.get_message_by_frame_id(can_id).length == 6
+        assert fields["Crc"] == _reference_frame_crc(can_id, data[:-1])
+        assert db.get_message_by_frame_id(can_id).length == 6
         can_id, data = encoder_frame(node, COUNT_LIMIT - node, -300, 1, node + 3)
         assert can_id == 0x6A0 + node
         fields = db.decode_message(can_id, data)
@@ -105,7 +120,7 @@ def test_the_dbc_decodes_every_identifier_the_simulator_sends():
     can_id, data = sync_frame(COUNTER_MODULO + 9, DEVICE_TIME_MODULO_US + 123_000)
     fields = db.decode_message(can_id, data)
     assert (can_id, fields["Counter"], fields["DeviceTime"]) == (0x6C0, 9, 123_000)
-    assert fields["Crc"] == frame_crc(can_id, data[:-1])
+    assert fields["Crc"] == _reference_frame_crc(can_id, data[:-1])
     assert decode(can_id, data) == SyncFrame(9, 123_000)
 
 
@@ -310,6 +325,39 @@ def test_an_encoder_at_rest_is_never_stuck_and_a_frozen_spring_is():
     assert not s.status & Status.STUCK
     drv = CanDriver({}, names, [*chans[:1], chans[1].model_copy(update={"stuck_after": 100}), chans[2]])
     assert list(drv.stuck_limits) == [200, 100, 0]  # the driver's default, and an encoder that must move
+
+
+def test_an_encoder_is_judged_stuck_only_when_asked_and_then_when_frozen():
+    """The documented rule (drivers/can/channels.py): by default an encoder is never stuck, since a
+    motor at rest repeats its count while working; an encoder given ``stuck_after=N`` is stuck on
+    its N-th repeat of one count in a row, and no longer once its count changes. No spring here:
+    what the detector does on encoders is all that is seen."""
+    names = ("at_rest", "watched")
+    kinds = ("encoder", "encoder")
+    chans = [
+        ChannelConfig(cable="at_rest", kind="encoder", node=1),
+        ChannelConfig(cable="watched", kind="encoder", node=2, stuck_after=100),
+    ]
+    drv = CanDriver({}, names, chans, stuck_after=50)  # the driver's default is for springs only
+    assert list(drv.stuck_limits) == [0, 100]
+    k = 0
+    for _ in range(1000):  # the first motor at rest throughout; the second turning, one count a cycle
+        s = _feed(drv, k, [81920, k], 1000 * k, kinds)
+        assert not s.status & Status.STUCK, k
+        k += 1
+    flagged = []
+    for _ in range(300):  # the second one's count frozen (its encoder stopped reporting)
+        flagged.append(bool(_feed(drv, k, [81920, 4242], 1000 * k, kinds).status & Status.STUCK))
+        k += 1
+    assert flagged.index(True) == 100 and all(flagged[100:]) and drv.counters.stuck == 1
+    assert not _feed(drv, k, [81920, 4243], 1000 * k, kinds).status & Status.STUCK  # moving again
+
+    # The same frozen count on an encoder left at its default: never stuck, whatever the driver's default.
+    drv = CanDriver({}, names, [chans[0], chans[1].model_copy(update={"stuck_after": None})], stuck_after=50)
+    assert list(drv.stuck_limits) == [0, 0]
+    for k in range(500):
+        assert not _feed(drv, k, [81920, 4242], 1000 * k, kinds).status & Status.STUCK, k
+    assert drv.counters.stuck == 0
 
 
 def _bus_pair(**driver_kw):

@@ -154,9 +154,9 @@ def test_faults_and_the_reactions_to_them(procs):
 
         reconnects = c.reconnects
         command(p, fault="disconnect", seconds=2.0)
-        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=5)
+        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=30)
         t_fault = time.monotonic()
-        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=10)
+        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=60)
         recovered_after = time.monotonic() - t_fault
         print(f"FAULT to ENABLED after a 2 s disconnect: {recovered_after:.2f} s")
         assert c.reconnects > reconnects

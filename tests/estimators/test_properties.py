@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 
 import numpy as np
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from estimators import Estimator
@@ -135,10 +137,27 @@ def test_exact_recovers_random_planar_loads(doc, direction, magnitude):
     assert np.linalg.norm(e.force[:2] - load) <= 1e-6 * magnitude
 
 
+# A geometry (found by a local run) where the estimator's sigma is wrong, kept as a strict
+# expected failure until the estimator is fixed: under 2 um of noise 11 % of the rows do not
+# converge in 30 Gauss-Newton iterations, and the valid ones fall outside their reported sigma
+# (within 1 sigma 61-64 %, within 2 sigma 88-91 %) although that sigma equals a finite-difference
+# linearisation at the centre to 1e-6: the solve is not linear at the noise level and nothing
+# says so. When it passes, hypothesis reports the example as an error: remove it then.
+COUNTEREXAMPLE = json.loads((Path(__file__).parent / "sigma_counterexample.json").read_text())
+
+INVALID_SHARE_MAX = 0.02  # chi2's false alarms are under 1 % (test_validity); measured 0-0.5 % here
+
+
 @settings(max_examples=6, deadline=None)
 @given(spatial, unit3, st.floats(0.5, 3.0), st.sampled_from(["exact", "paper"]))
+@example(
+    COUNTEREXAMPLE["doc"], tuple(COUNTEREXAMPLE["direction"]), COUNTEREXAMPLE["magnitude"], COUNTEREXAMPLE["model"]
+).xfail(reason=COUNTEREXAMPLE["why"], raises=AssertionError)
 def test_noise_stays_within_the_reported_sigma_at_the_expected_rate(doc, direction, magnitude, model):
-    """2,000 noisy copies of one reading: each axis within 1 sigma about 68 % of the time, 2 sigma 95 %."""
+    """2,000 noisy copies of one reading: at most 2 % of them invalid (a row the estimator cannot
+    vouch for carries no sigma: NaN, never inside it), and each axis of the valid ones within 1
+    sigma about 68 % of the time, 2 sigma 95 % (bounds of 4 and 2 binomial sigmas at n = 2,000:
+    0.68 +- 0.05, 0.95 +- 0.02)."""
     load = magnitude * np.array(direction) / np.linalg.norm(direction)
     mech = parse_mechanism(doc)
     assume(well_conditioned(mech))
@@ -152,7 +171,11 @@ def test_noise_stays_within_the_reported_sigma_at_the_expected_rate(doc, directi
     noisy = clean + rng.normal(0.0, noise, (2000, mech.n_cables))
     b = est.estimate_batch(noisy)
     centre = est.estimate_batch(clean[None, :])
-    z = (b.force - centre.force) / b.sigma_force
+    assert centre.valid[0], centre.reason[0]
+    invalid_share = 1.0 - b.valid.mean()
+    assert invalid_share <= INVALID_SHARE_MAX, (invalid_share, sorted(set(b.reason))[:3])
+    assert np.all(np.isfinite(b.sigma_force[b.valid]))
+    z = (b.force[b.valid] - centre.force) / b.sigma_force[b.valid]
     within1 = np.mean(np.abs(z) < 1, axis=0)
     within2 = np.mean(np.abs(z) < 2, axis=0)
     assert np.all((within1 > 0.63) & (within1 < 0.73)), within1

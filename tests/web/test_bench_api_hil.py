@@ -224,7 +224,12 @@ def test_an_operator_confirms_each_step_over_rest(procs, tmp_path):
         assert ok.status_code == 200
     done = wait_until(lambda: (r := httpx.get(url, timeout=5).json())["state"] == "completed" and r, timeout=60)
     assert len(done["rows"]) == 7 and done["rows"][0]["md_m"] == [0.0, 0.0, -0.001]
-    assert done["folder"] and all(r["force_error_pct"] > 90 for r in done["rows"])  # nothing was hung
+    # Nothing was hung on the serial device's bench (its schedule is none): each step reads the zero,
+    # and its error is the whole of the load the operator claimed, to the sensors' noise.
+    assert done["folder"]
+    for r in done["rows"]:
+        assert np.linalg.norm(r["cf_n"]) < 0.05, r
+        assert r["force_error_pct"] == pytest.approx(100.0, abs=0.05 / r["mf_magnitude_n"] * 100), r
 
 
 def _up(base):

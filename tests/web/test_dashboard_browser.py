@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
+import time
 from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from ..conftest import ROOT, free_port, wait_until
@@ -66,6 +69,8 @@ def dashboard(base, **page_options):
             page = browser.new_page(**page_options)
             page.on("console", lambda m: m.type == "error" and errors.append(m.text))
             page.on("pageerror", lambda e: errors.append(str(e)))
+            # Nothing from outside (no CDN, no font service): every request the page makes is the service's.
+            page.on("request", lambda r: r.url.startswith(base + "/") or errors.append(f"request outside: {r.url}"))
             page.goto(base + "/")
             yield page, errors
         finally:
@@ -129,6 +134,19 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
         assert active and len(active["points"]) == 5
         # The wizard gave the bench back as it found it: the 5 N hung before it, none of its own.
         assert httpx.get(f"{service}/api/v1/sim/load", timeout=5).json()["force"] == [0.0, 0.0, -5.0]
+        # And the calibration is worth applying: a load not among the points reads right, calibrated,
+        # where the springs' 10 % error leaves the uncalibrated reading percent off.
+        check = [1.5, -1.0, -4.0]
+        httpx.post(
+            f"{service}/api/v1/sim/load",
+            json={"force": check},
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=10,
+        )
+        calibrated, raw = mean_force(service, 200)
+        error = np.linalg.norm(calibrated - check) / np.linalg.norm(check)
+        assert error < 0.01, (calibrated, check)
+        assert np.linalg.norm(raw - check) / np.linalg.norm(check) > 3 * error
         assert "upper_000" in text(page, "tensions") and "samples" in text(page, "counters")
 
         shot = Path(os.environ.get("DASHBOARD_SCREENSHOT", tmp_path / "dashboard.png"))
@@ -138,9 +156,37 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
     assert errors == []
 
 
+def mean_force(base: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The mean calibrated and uncalibrated force over n fresh valid readings taken after the load settled."""
+    time.sleep(0.3)  # the simulator jumps to the new balance; let readings of the old one pass
+    seen, cal, raw = set(), [], []
+    while len(cal) < n:
+        r = httpx.get(f"{base}/api/v1/readings/latest", timeout=5).json()
+        if r["seq"] not in seen and r["valid"]:
+            seen.add(r["seq"])
+            cal.append(r["force"])
+            raw.append(r["force_uncalibrated"])
+    return np.mean(cal, axis=0), np.mean(raw, axis=0)
+
+
 def test_the_page_needs_nothing_from_outside():
-    html = (ROOT / "web" / "static" / "index.html").read_text() + (ROOT / "web" / "static" / "app.js").read_text()
-    assert "http://" not in html and "https://" not in html  # no CDN: it works offline
+    """Every src and href in the page is the service's own (relative): no CDN, so it works offline.
+    (The browser tests also fail on any request the page makes beyond the service.)"""
+    from html.parser import HTMLParser
+
+    links: list[str] = []
+
+    class Links(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            links.extend(v or "" for k, v in attrs if k in ("src", "href"))
+
+    Links().feed((ROOT / "web" / "static" / "index.html").read_text())
+    assert links, "the page links nothing: the parser is not reading it"
+    # Relative, or an inline data: URL (the empty favicon): nothing names a host.
+    outside = [u for u in links if not u.startswith("data:") and (u.startswith("//") or ":" in u.split("/")[0])]
+    assert outside == []
+    script = (ROOT / "web" / "static" / "app.js").read_text()
+    assert re.findall(r"(?:https?:)?//[A-Za-z0-9-]+\.[A-Za-z]", script) == []  # no URL of a host in the code
 
 
 def test_the_experiment_runner_on_the_page(procs, tmp_path):
