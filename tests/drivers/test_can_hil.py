@@ -152,14 +152,14 @@ def test_faults_and_the_reactions_to_them(procs):
             timeout=30,
         )
 
-        reconnects = c.reconnects
+        reconnects, faults = c.reconnects, pipe.counters.faults
         command(p, fault="disconnect", seconds=2.0)
-        wait_until(lambda: pipe.state is OperatingState.FAULT, timeout=30)
+        # The FAULT lasts under a second: judged by the latched count of entries into it, which a
+        # poller starved by a busy machine cannot miss, then the state it comes back to.
+        wait_until(lambda: pipe.counters.faults > faults, timeout=60)
         t_fault = time.monotonic()
-        wait_until(lambda: pipe.state is OperatingState.ENABLED, timeout=60)
-        recovered_after = time.monotonic() - t_fault
-        print(f"FAULT to ENABLED after a 2 s disconnect: {recovered_after:.2f} s")
-        assert c.reconnects > reconnects
+        wait_until(lambda: pipe.state is OperatingState.ENABLED and c.reconnects > reconnects, timeout=60)
+        print(f"FAULT to ENABLED after a 2 s disconnect: {time.monotonic() - t_fault:.2f} s")
         n = pipe.counters.samples
         assert wait_for_samples(pipe, n + 100, 30)
         b = before_next_step(0.1)  # and one more load, clean, after it all

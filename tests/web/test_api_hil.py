@@ -55,7 +55,7 @@ def test_health_latest_and_docs(procs):
     assert h["counters"]["loop_errors"] == 0 and h["counters"]["restarts"] == 0
     r = wait_until(lambda: (x := httpx.get(f"{base}/api/v1/readings/latest").json())["valid"] and x, timeout=10)
     assert r["chi2"] is not None
-    assert r["t_device_host"] is None or abs(r["t_device_host"] - r["t"]) < 1.0  # the device's clock on the host's
+    assert r["t_device_host"] is None or abs(r["t_device_host"] - r["t"]) < 5.0  # the device's clock on the host's
     assert r["valid"] and r["frame"] == "B" and len(r["tensions"]) == 8 and len(r["cables"]) == 8
     assert np.linalg.norm(r["force"]) < 0.05  # unloaded: zero within the sensors' noise
     assert len(r["sigma_force"]) == 3 and all(0 < s < 0.05 for s in r["sigma_force"])

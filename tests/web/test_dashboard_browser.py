@@ -137,12 +137,13 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
         # And the calibration is worth applying: a load not among the points reads right, calibrated,
         # where the springs' 10 % error leaves the uncalibrated reading percent off.
         check = [1.5, -1.0, -4.0]
-        httpx.post(
+        hung = httpx.post(
             f"{service}/api/v1/sim/load",
             json={"force": check},
             headers={"Authorization": f"Bearer {TOKEN}"},
             timeout=10,
         )
+        assert hung.status_code == 200 and hung.json()["hung"] == check, hung.text
         calibrated, raw = mean_force(service, 200)
         error = np.linalg.norm(calibrated - check) / np.linalg.norm(check)
         assert error < 0.01, (calibrated, check)
@@ -156,13 +157,18 @@ def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
     assert errors == []
 
 
-def mean_force(base: str, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """The mean calibrated and uncalibrated force over n fresh valid readings taken after the load settled."""
-    time.sleep(0.3)  # the simulator jumps to the new balance; let readings of the old one pass
-    seen, cal, raw = set(), [], []
+def mean_force(base: str, n: int, timeout: float = 60.0) -> tuple[np.ndarray, np.ndarray]:
+    """The mean calibrated and uncalibrated force over n fresh valid readings of the load just hung:
+    those whose sequence number comes after the first reading seen once the load was set (the
+    simulator's balance changes at the device's next tick, so every later reading is of it)."""
+    first = httpx.get(f"{base}/api/v1/readings/latest", timeout=5).json()["seq"] + 1
+    seen: set[int] = set()
+    cal, raw = [], []
+    deadline = time.monotonic() + timeout
     while len(cal) < n:
+        assert time.monotonic() < deadline, f"only {len(cal)} of {n} valid readings in {timeout} s"
         r = httpx.get(f"{base}/api/v1/readings/latest", timeout=5).json()
-        if r["seq"] not in seen and r["valid"]:
+        if r["seq"] > first and r["seq"] not in seen and r["valid"]:
             seen.add(r["seq"])
             cal.append(r["force"])
             raw.append(r["force_uncalibrated"])
