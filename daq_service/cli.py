@@ -329,7 +329,11 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     settings = load_settings(a.config, **_run_overrides(a))
     service = Service(settings)
-    service.start()
+    try:
+        service.start()
+    except BaseException:
+        service.stop(summary=False)  # nothing left running (zenoh's threads, the device folder's lock)
+        raise
     print(
         f"daq-service {__version__}: {service.mechanism.name} ({settings.model}), driver {settings.driver.type}, "
         f"device '{settings.device_id}'",

@@ -154,25 +154,6 @@ class Service:
         self.pipeline = Pipeline(driver, self.estimator)
         if settings.limits.force_n or settings.limits.torque_nm:
             self.pipeline.limits = Limits(_per_axis(settings.limits.force_n), _per_axis(settings.limits.torque_nm))
-        if settings.zenoh.enabled:
-            z = settings.zenoh
-            self.zenoh_config_file = z.config_file or _env_config()
-            self.session = zenoh.open(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
-            # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
-            lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
-            self.pipeline.sinks.append(
-                SinkRunner(
-                    ZenohSink(
-                        self.session,
-                        settings.device_id,
-                        self.mechanism.cable_names,
-                        z.encoding,
-                        lowpass,
-                        self._state,
-                        snapshot=self.pipeline.snapshot,
-                    )
-                )
-            )
         self.bench = BenchController(
             settings.data_dir,
             settings.device_id,
@@ -194,6 +175,27 @@ class Service:
 
             assert isinstance(driver, CanDriver)  # build_driver made it so for driver.type "can"
             self.can_device = simulated_can_device(settings, self.mechanism, driver)
+        # zenoh last: whatever can refuse the start above (the device's folder held, a rerun target, the
+        # CAN simulator's bus) does so before a session exists whose threads would keep the process up.
+        if settings.zenoh.enabled:
+            z = settings.zenoh
+            self.zenoh_config_file = z.config_file or _env_config()
+            self.session = zenoh.open(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
+            # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
+            lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
+            self.pipeline.sinks.append(
+                SinkRunner(
+                    ZenohSink(
+                        self.session,
+                        settings.device_id,
+                        self.mechanism.cable_names,
+                        z.encoding,
+                        lowpass,
+                        self._state,
+                        snapshot=self.pipeline.snapshot,
+                    )
+                )
+            )
 
     @property
     def sim_bench(self) -> SimulatedBench | None:
@@ -227,8 +229,8 @@ class Service:
             self.status = StatusLine(self.pipeline)
             self.status.start()
 
-    def stop(self) -> None:
-        """Stop everything; calling it again does nothing."""
+    def stop(self, summary: bool = True) -> None:
+        """Stop everything; calling it again does nothing. ``summary``: print the counters' line."""
         if not self.running:
             return
         self.running = False
@@ -242,6 +244,8 @@ class Service:
             self.session.close()
             self.session = None
         self.bench.close()
+        if not summary:
+            return
         c = self.pipeline.health()["counters"]
         print(
             f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "

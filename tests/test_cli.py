@@ -33,6 +33,20 @@ def test_missing_serial_device():
     assert "serial device '/dev/ttyNOPE9' cannot be opened" in p.stderr and "Traceback" not in p.stderr
 
 
+@pytest.mark.hil
+def test_missing_serial_device_with_zenoh_on_ends_at_once(tmp_path):
+    """Zenoh's session threads once kept the process up after the error, holding its port."""
+    listen = f"tcp/127.0.0.1:{free_port()}"
+    args = ("run", "--serial", "/dev/ttyNOPE9", "--api-port", str(free_port()), "--zenoh-listen", listen)
+    p = run(*args, "--data-dir", str(tmp_path), "--duration", "1")
+    assert p.returncode == 2
+    assert "serial device '/dev/ttyNOPE9' cannot be opened" in p.stderr and "Traceback" not in p.stderr
+    assert "stopped:" not in p.stderr  # no summary of a run that never started
+    # Nothing was left holding the device's folder or the zenoh port: the same start again ends the same way.
+    again = run(*args, "--data-dir", str(tmp_path), "--duration", "1")
+    assert again.returncode == 2 and "in use" not in again.stderr
+
+
 def test_bad_setting_in_config_file(tmp_path):
     cfg = tmp_path / "daq.toml"
     cfg.write_text("rate_hz = -5\n[api]\nport = 8001\nbogus = 1\n")

@@ -7,13 +7,14 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from daq_service import __version__
 from daq_service.service import Service
 from daq_service.settings import Settings
-from web.errors import api_fallback
+from web.errors import api_fallback, validation_error
 from web.limits import BodyLimit
 from web.routes import calibration, experiments, health, jobs, readings, sim, stream, tare
 
@@ -34,6 +35,7 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
             svc.stop()
 
     app = FastAPI(title="MIRI cable-driven sensing DAQ", version=__version__, lifespan=lifespan)
+    app.add_exception_handler(RequestValidationError, validation_error)
     app.add_middleware(BodyLimit, max_bytes=settings.api.max_body_bytes)
     if settings.api.cors_origins:  # closed unless configured: no CORS header at all
         app.add_middleware(

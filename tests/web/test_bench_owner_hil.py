@@ -255,3 +255,20 @@ def test_a_calibration_of_the_wrong_shape_is_refused_at_start_not_a_fault_per_sa
     finally:
         pipe.stop()
         bench.close()
+
+
+def test_nan_and_infinity_in_a_body_are_a_422_naming_the_field(procs, tmp_path):
+    """JSON's parser takes NaN and Infinity; the 422 once crashed echoing them back (a plain-text 500)."""
+    bench = Bench(procs, tmp_path)
+    headers = {**AUTH, "Content-Type": "application/json"}
+    for path, body, field in (
+        ("/sim/load", b'{"force": [NaN, 0, 0]}', ["body", "force", 0]),
+        ("/tare", b'{"max_spread_m": Infinity}', ["body", "max_spread_m"]),
+        ("/calibration/sessions/x/points", b'{"applied_force": [0, -Infinity, 0]}', ["body", "applied_force", 1]),
+    ):
+        r = httpx.post(bench.base + path, content=body, headers=headers, timeout=10)
+        assert r.status_code == 422 and r.headers["content-type"] == "application/json", (path, r.text)
+        detail = r.json()["detail"][0]
+        assert detail["loc"] == field and detail["input"] in ("NaN", "-Infinity", "Infinity"), (path, detail)
+    assert bench.get("/health")["operating_state"] == "ENABLED"
+    bench.stop()
