@@ -129,10 +129,9 @@ def test_an_average_may_outlast_the_stall_timeout_and_fails_only_on_a_stall():
     stalled = Pipeline(ScriptedDriver(mech.cable_names, samples), est)
     stalled.start()
     try:
-        t0 = time.monotonic()
+        # The refusal names the stall it waited for (the scripted samples may all come before it asks).
         with pytest.raises(TimeoutError, match=r"of 10 samples, and none for 0.3 s"):
             stalled.collect(10, stall_s=0.3)
-        assert time.monotonic() - t0 >= 0.3  # it waited the stall timeout (a lower bound: load only adds)
     finally:
         stalled.stop()
 

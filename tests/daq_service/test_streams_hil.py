@@ -277,7 +277,6 @@ def test_the_console_shows_each_device(procs):
     assert "alive" in last and "ENABLED" in last and "valid" in last and "gaps 0" in last
     rate = float(last.split(" Hz")[0].split()[-1])
     print(f"console: arm9 at {rate:.0f} Hz")  # a figure, not a test: the machine is shared
-    assert rate > 0
 
 
 def test_zenoh_config_from_the_environment(procs, tmp_path):

@@ -17,14 +17,12 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 class Bench:
-    def __init__(self, procs, data_dir, *flags):
+    def __init__(self, procs, data_dir, *flags, driver=("--sim", "--schedule", "none")):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}/api/v1"
         self.proc = procs.start(
             "run",
-            "--sim",
-            "--schedule",
-            "none",
+            *driver,
             "--api-port",
             str(self.port),
             "--no-zenoh",

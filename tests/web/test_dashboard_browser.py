@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -29,8 +28,8 @@ FLAGS = [
 TOKEN = "browser-token"
 
 
-@pytest.fixture
-def service(procs, tmp_path):
+def start_service(procs, tmp_path, *flags) -> str:
+    """The service on the unloaded simulator, with the browser tests' token; its base URL once it answers."""
     port = free_port()
     procs.start(
         "run",
@@ -47,14 +46,16 @@ def service(procs, tmp_path):
         str(tmp_path),
         "--token",
         TOKEN,
-        "--sim-stiffness-scale",
-        "1.1",
-        "--stiffness-uncertainty",
-        "0.1",
+        *flags,
     )
     base = f"http://127.0.0.1:{port}"
     wait_until(lambda: _up(base), timeout=40)
     return base
+
+
+@pytest.fixture
+def service(procs, tmp_path):
+    return start_service(procs, tmp_path, "--sim-stiffness-scale", "1.1", "--stiffness-uncertainty", "0.1")
 
 
 @contextmanager
@@ -162,17 +163,17 @@ def mean_force(base: str, n: int, timeout: float = 60.0) -> tuple[np.ndarray, np
     those whose sequence number comes after the first reading seen once the load was set (the
     simulator's balance changes at the device's next tick, so every later reading is of it)."""
     first = httpx.get(f"{base}/api/v1/readings/latest", timeout=5).json()["seq"] + 1
-    seen: set[int] = set()
-    cal, raw = [], []
-    deadline = time.monotonic() + timeout
-    while len(cal) < n:
-        assert time.monotonic() < deadline, f"only {len(cal)} of {n} valid readings in {timeout} s"
+    readings: dict[int, dict] = {}  # by sequence number: each reading once
+
+    def enough() -> bool:
         r = httpx.get(f"{base}/api/v1/readings/latest", timeout=5).json()
-        if r["seq"] > first and r["seq"] not in seen and r["valid"]:
-            seen.add(r["seq"])
-            cal.append(r["force"])
-            raw.append(r["force_uncalibrated"])
-    return np.mean(cal, axis=0), np.mean(raw, axis=0)
+        if r["seq"] > first and r["valid"]:
+            readings[r["seq"]] = r
+        return len(readings) >= n
+
+    wait_until(enough, timeout=timeout, interval=0.0)
+    kept = list(readings.values())[:n]
+    return np.mean([r["force"] for r in kept], axis=0), np.mean([r["force_uncalibrated"] for r in kept], axis=0)
 
 
 def test_the_page_needs_nothing_from_outside():
@@ -196,25 +197,7 @@ def test_the_page_needs_nothing_from_outside():
 
 
 def test_the_experiment_runner_on_the_page(procs, tmp_path):
-    port = free_port()
-    procs.start(
-        "run",
-        "--sim",
-        "--schedule",
-        "none",
-        "--api-port",
-        str(port),
-        "--no-zenoh",
-        "--quiet",
-        "--duration",
-        "150",
-        "--data-dir",
-        str(tmp_path),
-        "--token",
-        TOKEN,
-    )
-    base = f"http://127.0.0.1:{port}"
-    wait_until(lambda: _up(base), timeout=40)
+    base = start_service(procs, tmp_path)
     with dashboard(base) as (page, errors):
         wait_until(lambda: text(page, "state") == "ENABLED", timeout=20)
         page.get_by_test_id("token").fill(TOKEN)

@@ -11,8 +11,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from ..conftest import free_port, wait_until
-from .test_bench_api_hil import TOKEN, Bench
+from ..conftest import wait_until
+from .test_bench_api_hil import Bench
 
 pytestmark = pytest.mark.hil
 ENDED = ("completed", "failed", "cancelled", "interrupted")
@@ -24,25 +24,7 @@ class SerialBench(Bench):
 
     def __init__(self, procs, data_dir):
         dev = procs.start("sim", "--serial-link", "--schedule", "none")
-        path = dev.stdout.readline().split(": ", 1)[1].strip()
-        self.port = free_port()
-        self.base = f"http://127.0.0.1:{self.port}/api/v1"
-        self.proc = procs.start(
-            "run",
-            "--serial",
-            path,
-            "--api-port",
-            str(self.port),
-            "--no-zenoh",
-            "--quiet",
-            "--duration",
-            "120",
-            "--data-dir",
-            str(data_dir),
-            "--token",
-            TOKEN,
-        )
-        wait_until(self._ready, timeout=40)
+        super().__init__(procs, data_dir, driver=("--serial", dev.stdout.readline().split(": ", 1)[1].strip()))
 
 
 def ended(b, run_id, timeout=120):
