@@ -143,6 +143,10 @@ def _add_run(sub: Subparsers[Parser]) -> None:
     p.add_argument("--zenoh-mode", choices=["peer", "client", "router"])
     p.add_argument("--zenoh-encoding", choices=["json", "binary"], help="the streams' encoding (binary: see README)")
     p.add_argument("--lowpass", type=positive, metavar="HZ", help="also publish measured_cf_filtered at this cut-off")
+    p.add_argument("--ros2", action="store_true", help="also a ROS 2 node on rmw_zenoh: topics under /miri/<device>/")
+    p.add_argument(
+        "--ros-domain-id", type=int, metavar="N", help="with --ros2: the ROS 2 domain (default ROS_DOMAIN_ID, else 0)"
+    )
     p.add_argument("--force-limit", type=finite, nargs=3, metavar="N", help="|F| limits per axis: events and flags")
     p.add_argument("--torque-limit", type=finite, nargs=3, metavar="NM", help="|M| limits per axis")
     p.add_argument("--device-id")
@@ -398,7 +402,14 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         o["limits"] = lim
     if a.no_zenoh:
         zen["enabled"] = False
-    for name, section in (("driver", driver), ("api", api), ("zenoh", zen)):
+    ros2: dict = {}
+    if a.ros2:
+        ros2["enabled"] = True
+    if a.ros_domain_id is not None:
+        if not a.ros2:
+            raise CliError("--ros-domain-id goes with --ros2")
+        ros2["domain_id"] = a.ros_domain_id
+    for name, section in (("driver", driver), ("api", api), ("zenoh", zen), ("ros2", ros2)):
         if section:
             o[name] = section
     if a.quiet:
@@ -471,6 +482,12 @@ def _say_started(service: Service, settings: Settings) -> None:
             else ("as its configuration file says" if service.zenoh_config_file else "tcp/127.0.0.1:7447")
         )
         print(f"zenoh: {z.mode}, listening on {where}", file=sys.stderr)
+    if (node := service.ros2_node) is not None:
+        print(
+            f"ROS 2 (rmw_zenoh): node {node.namespace}/{node.node_name}, domain {node.domain_id}, "
+            f"topics {node.namespace}/measured_cf ...",
+            file=sys.stderr,
+        )
 
 
 def _run_headless(service: Service, settings: Settings) -> int:

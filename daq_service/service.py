@@ -27,6 +27,7 @@ from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
 
 if TYPE_CHECKING:
+    from daq_service.ros2.rmw_zenoh import Ros2Node
     from daq_service.sinks.rerun_sink import RerunSink
     from drivers.can.channels import ChannelConfig
     from drivers.can.driver import CanDriver
@@ -128,6 +129,16 @@ def _env_config() -> Path | None:
     return Path(path) if path else None
 
 
+def _ros_domain_id() -> int:
+    """ROS 2's own convention: ROS_DOMAIN_ID, 0 when unset."""
+    value = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    if not value:
+        return 0
+    if not value.isdigit() or int(value) > 232:
+        raise ValueError(f"ROS_DOMAIN_ID={value!r}: give a domain from 0 to 232, or unset it (domain 0)")
+    return int(value)
+
+
 def _per_axis(limit: list[float] | None) -> tuple[float, float, float]:
     """A limit per axis as settings give it (three values, or none: no limit)."""
     x, y, z = limit or (float("inf"),) * 3  # settings validate three
@@ -150,6 +161,7 @@ class Service:
             np.asarray(settings.driver.stiffness_uncertainty, float),
         )
         self.session: zenoh.Session | None = None
+        self.ros2_node: Ros2Node | None = None
         self.zenoh_config_file: Path | None = None
         self.status: StatusLine | None = None
         self.running = False
@@ -204,6 +216,34 @@ class Service:
                     )
                 )
             )
+            if settings.ros2.enabled:
+                self._add_ros2()
+        elif settings.ros2.enabled:
+            self.bench.close()
+            raise ValueError("ros2 (--ros2) needs zenoh: rmw_zenoh is zenoh; drop --no-zenoh (zenoh.enabled = false)")
+
+    def _add_ros2(self) -> None:
+        from daq_service.ros2.rmw_zenoh import Ros2Node
+
+        assert self.session is not None  # after zenoh's
+        s = self.settings
+        domain = s.ros2.domain_id if s.ros2.domain_id is not None else _ros_domain_id()
+        self.ros2_node = Ros2Node(
+            self.session,
+            s.device_id,
+            self.mechanism.cable_names,
+            self.mechanism.frame_id,
+            domain,
+            LowPass(s.zenoh.lowpass_hz) if s.zenoh.lowpass_hz else None,
+            self._state,
+            self._ros2_tare if s.ros2.tare_service else None,
+        )
+        self.pipeline.sinks.append(InlineRunner(self.ros2_node))  # in the loop, as the JSON publisher
+
+    def _ros2_tare(self) -> str:
+        """The ROS 2 tare service's tare: what REST's POST /api/v1/tare does with its defaults."""
+        tare = self.bench.take_tare()
+        return f"tared: {tare.samples} samples, offsets {[round(x * 1e3, 4) for x in tare.offsets_m]} mm"
 
     @property
     def sim_bench(self) -> SimulatedBench | None:

@@ -103,6 +103,14 @@ class ZenohSettings(_Section):
     lowpass_hz: float | None = Field(default=None, gt=0, description="also publish a low-pass filtered wrench")
 
 
+class Ros2Settings(_Section):
+    enabled: bool = Field(default=False, description="also be a ROS 2 node on rmw_zenoh (--ros2)")
+    domain_id: int | None = Field(
+        default=None, ge=0, le=232, description="the ROS 2 domain; ROS_DOMAIN_ID when unset, else 0"
+    )
+    tare_service: bool = Field(default=True, description="serve /miri/<device>/tare (std_srvs/srv/Trigger)")
+
+
 class LimitSettings(_Section):
     force_n: list[float] | None = Field(default=None, min_length=3, max_length=3, description="|F| limit per axis, N")
     torque_nm: list[float] | None = Field(
@@ -129,6 +137,7 @@ class Settings(BaseSettings):
     driver: DriverSettings = DriverSettings()
     api: ApiSettings = ApiSettings()
     zenoh: ZenohSettings = ZenohSettings()
+    ros2: Ros2Settings = Ros2Settings()
     limits: LimitSettings = LimitSettings()
     validity: ValiditySettings = ValiditySettings()
     rerun: str | None = Field(default=None, description="save:FILE, spawn, connect:URL or serve")

@@ -78,6 +78,7 @@ class Mechanism:
     vf: float | None = None
     vd: float | None = None
     load_direction: np.ndarray | None = None
+    frame_id: str = "B"  # the base frame's name in ROS 2 headers (and tf): the file's ``frame_id``
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -218,6 +219,9 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
         if not np.linalg.norm(load_direction) > 0:
             r.fail("load_direction", "must not be zero")
         load_direction = load_direction / np.linalg.norm(load_direction)
+    frame_id = r.string("frame_id") if "frame_id" in doc else "B"
+    if not all(c.isalnum() or c in "_/" for c in frame_id):
+        r.fail("frame_id", f"{frame_id!r}: a ROS frame name has letters, digits, _ and / only")
     extra = {k: v for k, v in doc.items() if k not in _KNOWN}
     mech = Mechanism(
         name=name,
@@ -237,6 +241,7 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
         vf=vf,
         vd=vd,
         load_direction=load_direction,
+        frame_id=frame_id,
         extra=extra,
     )
     if model == "MM1" and "pulley_radius_mm" in doc:
@@ -325,6 +330,7 @@ _KNOWN = {
     "cable",
     "amplification",
     "load_direction",
+    "frame_id",
 }
 
 
