@@ -143,7 +143,8 @@ class Ros2Node:
     def _declare_service(self, service: str, type_name: str, handler: Callable[[zenoh.Query], None]) -> Any:
         entity_id, name = self._entity_id(), self.topic(service)
         self._service_gid = _gid(self.zid, entity_id)
-        queryable = self.session.declare_queryable(data_key(self.domain_id, name, type_name), handler, complete=True)
+        self._service_key = data_key(self.domain_id, name, type_name)
+        queryable = self.session.declare_queryable(self._service_key, handler, complete=True)
         self._tokens.append(self.session.liveliness().declare_token(self._token(entity_id, "SS", name, type_name)))
         return queryable
 
@@ -196,8 +197,8 @@ class Ros2Node:
             success, message = False, f"tare refused: {exc}"
         log.info("ROS 2 tare: %s", message)
         answer = response(success=success, message=message)
-        query.reply(
-            query.key_expr,
+        query.reply(  # on the service's own key, as rmw_zenoh's servers reply
+            self._service_key,
             serialize(answer),
             attachment=attachment(seq, time.time_ns(), client_gid or self._service_gid),
         )
