@@ -36,7 +36,7 @@ from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from daq_service.reading import Reading
 from daq_service.ros2.interfaces import dds_name, deserialize, serialize, type_hash, typestore
-from daq_service.ros2.messages import TYPES, RosEncoder
+from daq_service.ros2.messages import TYPES, CdrEncoder, RosEncoder
 from daq_service.sinks.filters import LowPass
 
 log = logging.getLogger(__name__)
@@ -91,7 +91,8 @@ class Ros2Node:
         returns what to tell the caller, raising with the reason when it is refused."""
         self.session, self.domain_id = session, domain_id
         self.namespace, self.node_name = f"/miri/{device_id}", NODE_NAME
-        self.encoder = RosEncoder(frame_id, cable_names)
+        self.encoder = RosEncoder(frame_id, cable_names)  # the operating state's (from its thread)
+        self.cdr = CdrEncoder(frame_id, cable_names)  # the loop's
         self.lowpass = lowpass
         self._state_fn, self._tare_fn = state, tare
         self.zid = str(session.info.zid())
@@ -148,13 +149,13 @@ class Ros2Node:
         self._tokens.append(self.session.liveliness().declare_token(self._token(entity_id, "SS", name, type_name)))
         return queryable
 
-    def _publish(self, topic: str, message: Any) -> None:
+    def _publish(self, topic: str, payload: bytes | bytearray) -> None:
         pub, gid, seq = self._pub[topic]
         seq[0] += 1
-        pub.put(serialize(message), attachment=attachment(seq[0], time.time_ns(), gid))
+        pub.put(payload, attachment=attachment(seq[0], time.time_ns(), gid))
 
     def handle(self, reading: Reading) -> None:
-        enc = self.encoder
+        enc = self.cdr
         self._publish("measured_cf", enc.wrench(reading))
         if self.lowpass is not None:
             s = reading.sample
@@ -174,7 +175,7 @@ class Ros2Node:
             state = state_fn()["state"]
             now = time.monotonic()
             if state != last or now - last_t > STATE_PERIOD_S:
-                self._publish("operating_state", self.encoder.operating_state(state, time.time()))
+                self._publish("operating_state", serialize(self.encoder.operating_state(state, time.time())))
                 last, last_t = state, now
 
     def _on_tare(self, query: zenoh.Query) -> None:
