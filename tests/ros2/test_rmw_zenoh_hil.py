@@ -243,6 +243,47 @@ def test_liveliness_lists_the_node_its_publishers_and_the_tare_service(ros_servi
     assert len(set(entity_ids)) == len(entity_ids), "each entity its own id"
 
 
+def test_operating_state_and_the_filtered_wrench():
+    """A service with --lowpass: operating_state as crtk_msgs/OperatingState (ENABLED, homed, not
+    busy), on change and every second; measured_cf_filtered beside the raw wrench."""
+    from ..conftest import Processes
+
+    procs = Processes()
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    try:
+        svc = procs.start(
+            "run", "--ros2", "--ros-domain-id", "9", "--rate", "1000", "--lowpass", "20", "--zenoh-listen", ep,
+            "--no-api", "--quiet", "--device-id", "lp",
+        )  # fmt: skip
+        session = zenoh_session_to(ep, svc)
+        states, filtered = [], []
+        state_key = ros_key(
+            9, "lp", "operating_state", TOPICS["operating_state"], STORE.hash_rihs01(TOPICS["operating_state"])
+        )
+        subs = [
+            session.declare_subscriber(
+                state_key,
+                lambda s: states.append(STORE.deserialize_cdr(s.payload.to_bytes(), TOPICS["operating_state"])),
+            ),
+            session.declare_subscriber(
+                ros_key(9, "lp", "measured_cf_filtered", TOPICS["measured_cf"], WRENCH_HASH),
+                lambda s: filtered.append(STORE.deserialize_cdr(s.payload.to_bytes(), TOPICS["measured_cf"])),
+            ),
+        ]
+        wait_until(lambda: len(states) >= 2 and len(filtered) >= 500, timeout=30)
+        for sub in subs:
+            sub.undeclare()
+        session.close()
+    finally:
+        procs.close()
+    assert all(m.state == "ENABLED" and m.is_homed and not m.is_busy for m in states), states
+    assert all(m.header.stamp.sec > 0 for m in states)
+    valid = [m for m in filtered if m.header.stamp.sec > 0]
+    assert len(valid) >= 400, "the low-pass settles within 3 time constants (24 ms at 20 Hz)"
+    assert all(abs(m.wrench.force.z) < 0.05 for m in valid), "nothing hung: the filtered force is near zero"
+
+
 def _up(url: str) -> bool:
     try:
         return httpx.get(url).status_code == 200
