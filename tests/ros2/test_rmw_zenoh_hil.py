@@ -213,16 +213,19 @@ def test_invalid_readings_go_out_with_a_zero_stamp_and_valid_ones_with_theirs():
 
 def test_liveliness_lists_the_node_its_publishers_and_the_tare_service(ros_service):
     session, _, _ = ros_service
-    zid = None
-    tokens = []
-    for reply in session.liveliness().get("@ros2_lv/7/**", timeout=5.0):
-        tokens.append(str(reply.ok.key_expr))
+
+    def tokens_now():  # the session may have joined before the node declared its entities
+        got = [str(reply.ok.key_expr) for reply in session.liveliness().get("@ros2_lv/7/**", timeout=5.0)]
+        return got if any("/SS/" in t for t in got) else None
+
+    tokens = wait_until(tokens_now, timeout=30)
     nodes = [t for t in tokens if t.split("/")[5] == "NN"]
     assert len(nodes) == 1, tokens
     parts = nodes[0].split("/")
     # @ros2_lv/<domain>/<zid>/<node id>/<entity id>/NN/<enclave>/<namespace>/<node>
     assert parts[1] == "7" and parts[3] == parts[4] and parts[6:] == ["%", "%miri%rosbench", "miri_daq"]
     zid = parts[2]
+    assert zid in [str(z) for z in session.info.peers_zid()], "the zid is the service's session's"
     publishers = {}
     for t in tokens:
         p = t.split("/")
