@@ -102,7 +102,12 @@ def _add_run(sub: Subparsers[Parser]) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--sim", action="store_true", help="the simulated bench in-process (the default driver)")
     src.add_argument("--serial", metavar="PORT", help="a serial device path or pyserial URL")
-    src.add_argument("--replay", metavar="LOG", help="stream a python-can log (.asc, .blf, .log, .csv) as if live")
+    src.add_argument(
+        "--replay",
+        metavar="FILE",
+        help="stream a recording as if live: a python-can log (.asc, .blf, .log, .csv) or an MCAP recording "
+        "(.mcap, from --record: its raw samples at their own pace; give the recording's --mechanism)",
+    )
     src.add_argument(
         "--can-sim",
         action="store_true",
@@ -168,6 +173,17 @@ def _add_run(sub: Subparsers[Parser]) -> None:
     p.add_argument("--sensor-noise", type=finite, metavar="M", help="declared spring-sensor noise, 1 sigma, m")
     p.add_argument("--rerun", metavar="TARGET", help="the bench in rerun: save:FILE, spawn, connect:URL or serve")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="PATH.mcap",
+        help="record raw samples, readings (ROS 2 messages), events and context in MCAP ([record] path); "
+        "with rotation the files are PATH-0001.mcap, PATH-0002.mcap, ...",
+    )
+    p.add_argument(
+        "--record-rotate-mb", type=positive, metavar="MB", help="with --record: a new file every MB megabytes"
+    )
+    p.add_argument("--record-rotate-s", type=positive, metavar="S", help="with --record: a new file every S seconds")
 
 
 def _add_sim(sub: Subparsers[Parser]) -> None:
@@ -304,11 +320,29 @@ def parser() -> argparse.ArgumentParser:
     ca.add_argument("--print-id", action="store_true", help="new: print only the new session's id (for a script)")
     ca.add_argument("--samples", type=int, default=500)
     _add_client(ca)
-    rl = sub.add_parser("replay", help="a python-can log through the CAN decoder and the estimator, to CSV")
-    rl.add_argument("log", type=Path)
-    rl.add_argument("--mechanism", required=True)
-    rl.add_argument("--output", type=Path, required=True)
-    rl.add_argument("--model", choices=["exact", "paper"], default="exact")
+    rl = sub.add_parser(
+        "replay",
+        help="re-process a recording: an MCAP file (--record) through the live pipeline, or a python-can log",
+        description="FILE.mcap (a recording of daq-service run --record): its raw samples through the live "
+        "pipeline's own code, with the recording's context (mechanism, model, noise, validity, limits, the tares "
+        "and calibrations at the samples they applied to) unless --mechanism, --model or --calibration say "
+        "otherwise. --output by its extension: .csv or .parquet (columns seq, t, t_device, status, fx fy fz (N), "
+        "mx my mz (N m), tip_dx tip_dy tip_dz (m), valid, sigma_fx sigma_fy sigma_fz (N), residual_m, chi2, "
+        "iterations, reason, fx_uncalibrated fy_uncalibrated fz_uncalibrated: estimate's columns, seq first), or "
+        ".mcap (the recording's channels, the readings made again). Any other FILE: a python-can log through the "
+        "CAN decoder and the estimator to CSV (--mechanism needed).",
+    )
+    rl.add_argument("log", type=Path, metavar="FILE")
+    rl.add_argument("--mechanism", help="packaged name or file (an MCAP recording: its own mechanism by default)")
+    rl.add_argument("--output", type=Path, required=True, help=".csv, .parquet, or .mcap (from an MCAP recording)")
+    rl.add_argument("--model", choices=["exact", "paper"], help="wrench model (default: the recording's; a log: exact)")
+    rl.add_argument(
+        "--calibration",
+        type=Path,
+        metavar="FILE",
+        help="MCAP: apply this calibration (a calibration JSON as the bench stores it) to every sample, "
+        "instead of the recorded ones",
+    )
     rl.add_argument("--config", type=Path, help="device configuration with the [[channel]] entries of the recording")
     sub.add_parser("mechanisms", help="list the packaged mechanism files")
     an = sub.add_parser("analyze", help="stability of a mechanism's balance: stiffness, eigenvalues, Q's conditioning")
@@ -334,6 +368,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="the simulator as a device in its own process, over a pseudo-terminal",
     )
+    so.add_argument("--ros2", action="store_true", help="the service a ROS 2 node; the console on its WrenchStamped")
     so.add_argument("--json", action="store_true")
     cp = sub.add_parser(
         "campaign", help="the fault campaign on the simulator: readings published valid against the truth"
@@ -414,6 +449,13 @@ def _run_overrides(a: argparse.Namespace) -> dict:
             o[name] = section
     if a.quiet:
         o["status_line"] = False
+    rec = {
+        k: v
+        for k, v in (("path", a.record), ("rotate_mb", a.record_rotate_mb), ("rotate_s", a.record_rotate_s))
+        if v is not None
+    }
+    if rec:
+        o["record"] = rec
     return o
 
 
@@ -901,8 +943,18 @@ def cmd_replay(a: argparse.Namespace) -> int:
     from daq_service.offline import replay_file
     from daq_service.settings import load_settings
 
+    if a.log.suffix.lower() == ".mcap":
+        from daq_service.replay import replay_recording
+
+        out = replay_recording(a.log, a.output, a.mechanism, a.model, a.calibration)
+        print(out.summary(), file=sys.stderr)
+        return 0
+    if a.mechanism is None:
+        raise CliError(f"replay {a.log}: a python-can log needs --mechanism (the recording's mechanism)")
+    if a.calibration is not None:
+        raise CliError("--calibration goes with an MCAP recording (FILE.mcap), not a python-can log")
     channels = load_settings(a.config).channel or None if a.config else None
-    n, counters = replay_file(a.log, a.mechanism, a.output, a.model, channels)
+    n, counters = replay_file(a.log, a.mechanism, a.output, a.model or "exact", channels)
     print(f"{n} samples -> {a.output}; " + ", ".join(f"{k} {v}" for k, v in counters.items()), file=sys.stderr)
     return 0
 
@@ -973,7 +1025,7 @@ def cmd_soak(a: argparse.Namespace) -> int:
 
     from daq_service.soak import print_report, soak
 
-    result = soak(a.duration, a.rate, a.sse_clients, a.rest_rps, a.encoding, a.serial_link)
+    result = soak(a.duration, a.rate, a.sse_clients, a.rest_rps, a.encoding, a.serial_link, a.ros2)
     print(json.dumps(result, indent=1)) if a.json else print_report(result)
     return 0
 

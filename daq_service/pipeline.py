@@ -169,7 +169,11 @@ class Pipeline:
         if int(sample.status) & GAP_BEFORE:
             self.estimator.reset()
         offsets = self.offsets
-        if offsets is not self._offsets_seen:  # a new tare: the residuals before it say nothing of after
+        if offsets is not self._offsets_seen:
+            # A new tare: the warm start and the residuals before it say nothing of after. Here, at
+            # the first sample it applies to, not on the thread that swapped it: a replay of the
+            # recorded samples with the recorded tares makes the same estimates, to the last bit.
+            self.estimator.reset()
             self.estimator.consistency.reset()
             self._offsets_seen = offsets
         elongation = sample.values - offsets
@@ -195,7 +199,18 @@ class Pipeline:
         exceeded = self.limits.exceeded(force, estimate.torque) if self.limits is not None and valid else ()
         self._stage = "sinks"
         reading = Reading(
-            sample, estimate, valid, reason, force, displacement, exceeded, torque, sigma_force, sigma_torque
+            sample,
+            estimate,
+            valid,
+            reason,
+            force,
+            displacement,
+            exceeded,
+            torque,
+            sigma_force,
+            sigma_torque,
+            offsets,
+            fit,
         )
         self.counters.samples += 1
         for collector in self._collectors:

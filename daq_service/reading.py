@@ -5,13 +5,16 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 
 from drivers.base import Sample
 from estimators.estimator import Estimate
+
+if TYPE_CHECKING:
+    from daq_service.bench.calibration import Fit
 
 Vector = npt.NDArray[np.float64]
 
@@ -32,7 +35,12 @@ class Reading:
     estimate's own when no calibration is active); ``estimate`` is the estimator's own.
 
     The constructor takes None for any of those five for "the estimate's own" (hence an
-    ``__init__`` of its own: the attributes are always arrays, the arguments may be None)."""
+    ``__init__`` of its own: the attributes are always arrays, the arguments may be None).
+
+    ``offsets`` and ``correction`` are the tare (m, one per channel) and the calibration the reading
+    was computed with: the pipeline's own objects, by reference (each swapped whole, never changed in
+    place), so a recorder behind the loop writes a change of either at exactly the sample it first
+    applied to. None when the reading was made elsewhere (a test's, an offline estimate's)."""
 
     sample: Sample
     estimate: Estimate
@@ -44,6 +52,8 @@ class Reading:
     torque: Vector  # N m about P
     sigma_force: Vector | None  # 1 sigma per axis, N (None when the estimate has none)
     sigma_torque: Vector | None  # N m
+    offsets: Vector | None  # m, the tare subtracted from the sample's values; None: not said
+    correction: Fit | None  # the calibration applied; None: none (or not said)
 
     def __init__(
         self,
@@ -57,6 +67,8 @@ class Reading:
         torque: Vector | None = None,
         sigma_force: Vector | None = None,
         sigma_torque: Vector | None = None,
+        offsets: Vector | None = None,
+        correction: Fit | None = None,
     ) -> None:
         init = object.__setattr__  # frozen
         init(self, "sample", sample)
@@ -69,6 +81,8 @@ class Reading:
         init(self, "torque", estimate.torque if torque is None else torque)
         init(self, "sigma_force", estimate.sigma_force if sigma_force is None else sigma_force)
         init(self, "sigma_torque", estimate.sigma_torque if sigma_torque is None else sigma_torque)
+        init(self, "offsets", offsets)
+        init(self, "correction", correction)
 
     @property
     def seq(self) -> int:

@@ -27,6 +27,7 @@ from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
 
 if TYPE_CHECKING:
+    from daq_service.recording import McapRecorder
     from daq_service.ros2.rmw_zenoh import Ros2Node
     from daq_service.sinks.rerun_sink import RerunSink
     from drivers.can.channels import ChannelConfig
@@ -52,6 +53,8 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
             ramp_s=d.ramp_s,
             stiffness_scale=d.stiffness_scale,
         )
+    if d.type == "replay" and str(d.port).lower().endswith(".mcap"):
+        return create_driver("mcap_replay", path=d.port, channel_names=mech.cable_names)
     if d.type == "replay":
         return create_driver("replay", path=d.port, channel_names=mech.cable_names, channels=settings.channel or None)
     if d.type == "can":
@@ -150,6 +153,14 @@ class Service:
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
+        # Refused before anything opens (a session's threads would keep the process up).
+        self.ros_domain_id = (
+            (settings.ros2.domain_id if settings.ros2.domain_id is not None else _ros_domain_id())
+            if settings.ros2.enabled
+            else None
+        )
+        if settings.ros2.enabled and not settings.zenoh.enabled:
+            raise ValueError("ros2 (--ros2) needs zenoh: rmw_zenoh is zenoh; drop --no-zenoh (zenoh.enabled = false)")
         self.mechanism = load_mechanism(settings.mechanism)
         noise, resolution = declared_noise(settings, self.mechanism)
         self.estimator = Estimator(
@@ -185,6 +196,13 @@ class Service:
             self._add_rerun(settings.rerun)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
+        self.recorder: McapRecorder | None = None
+        if settings.record.path is not None:
+            try:
+                self._add_recorder()
+            except BaseException:
+                self.bench.close()
+                raise
         self.can_device: VirtualCanDevice | None = None
         if settings.driver.type == "can" and settings.driver.simulate:
             from drivers.can.driver import CanDriver
@@ -200,6 +218,8 @@ class Service:
                 self.session = open_session(zenoh_config(z.listen, z.connect, self.zenoh_config_file, z.mode))
             except ZenohStartError:
                 self.bench.close()  # the device's folder is free again for a start done right
+                if self.recorder is not None:
+                    self.recorder.close()
                 raise
             # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
             lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
@@ -216,18 +236,39 @@ class Service:
                     )
                 )
             )
-            if settings.ros2.enabled:
-                self._add_ros2()
-        elif settings.ros2.enabled:
-            self.bench.close()
-            raise ValueError("ros2 (--ros2) needs zenoh: rmw_zenoh is zenoh; drop --no-zenoh (zenoh.enabled = false)")
+            if self.ros_domain_id is not None:
+                self._add_ros2(self.ros_domain_id)
 
-    def _add_ros2(self) -> None:
+    def _add_recorder(self) -> None:
+        from daq_service import __version__
+        from daq_service.recording import Context, McapRecorder, mechanism_source
+
+        s, r = self.settings, self.settings.record
+        assert r.path is not None
+        name, text = mechanism_source(s.mechanism)
+        context = Context(
+            s.device_id,
+            self.mechanism,
+            name,
+            text,
+            s.model_dump(mode="json", exclude={"token"}),
+            __version__,
+            self.pipeline.model_offsets,
+            lambda: self.bench.tare.as_dict(),  # noqa: PLW0108 - the tare in use when asked, not now
+            lambda: active.as_dict() if (active := self.bench.active()) is not None else None,
+        )
+        rotate_bytes = round(r.rotate_mb * 1e6) if r.rotate_mb else None
+        self.recorder = McapRecorder(r.path, context, rotate_bytes, r.rotate_s, self._state)
+        # Its own thread, 20 s at 1 kHz queued at most: a slow disk drops (counted), the loop never waits.
+        runner = SinkRunner(self.recorder, capacity=20_000)
+        self.recorder.runner = runner
+        self.pipeline.sinks.append(runner)
+
+    def _add_ros2(self, domain: int) -> None:
         from daq_service.ros2.rmw_zenoh import Ros2Node
 
         assert self.session is not None  # after zenoh's
         s = self.settings
-        domain = s.ros2.domain_id if s.ros2.domain_id is not None else _ros_domain_id()
         self.ros2_node = Ros2Node(
             self.session,
             s.device_id,
@@ -312,3 +353,7 @@ class Service:
             f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)",
             file=sys.stderr,
         )
+        if (rec := self.recorder) is not None:
+            files = str(rec.files[0]) if len(rec.files) == 1 else f"{len(rec.files)} files, {rec.files[0]} ..."
+            dropped = c["dropped_by_sinks"].get(rec.name, 0)
+            print(f"recorded: {rec.samples} samples in {files}; {dropped} dropped by the recorder", file=sys.stderr)

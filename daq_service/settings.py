@@ -118,6 +118,23 @@ class LimitSettings(_Section):
     )
 
 
+class RecordSettings(_Section):
+    path: Path | None = Field(
+        default=None,
+        description="record to this MCAP file (--record); with rotation, PATH-0001.mcap, PATH-0002.mcap, ...",
+    )
+    rotate_mb: float | None = Field(default=None, gt=0, description="start a new file after this many MB (1e6 bytes)")
+    rotate_s: float | None = Field(default=None, gt=0, description="start a new file after this many seconds")
+
+    @model_validator(mode="after")
+    def _mcap(self) -> RecordSettings:
+        if self.path is not None and self.path.suffix.lower() != ".mcap":
+            raise ValueError(f"{self.path}: a recording's file name ends in .mcap (the format is MCAP)")
+        if (self.rotate_mb or self.rotate_s) and self.path is None:
+            raise ValueError("rotate_mb and rotate_s need a path to record to (--record PATH.mcap)")
+        return self
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DAQ_", env_nested_delimiter="__", extra="forbid", allow_inf_nan=False)
 
@@ -140,6 +157,7 @@ class Settings(BaseSettings):
     ros2: Ros2Settings = Ros2Settings()
     limits: LimitSettings = LimitSettings()
     validity: ValiditySettings = ValiditySettings()
+    record: RecordSettings = RecordSettings()
     rerun: str | None = Field(default=None, description="save:FILE, spawn, connect:URL or serve")
     channel: list[ChannelConfig] = Field(default_factory=list, description="CAN channels -> cables ([[channel]])")
 

@@ -44,10 +44,13 @@ def soak(
     rest_rps: float = 0.0,
     encoding: str = "json",
     serial_link: bool = False,
+    ros2: bool = False,
 ) -> dict[str, Any]:
     """The service at ``rate_hz`` for ``duration_s`` after WARMUP_S, under an outside zenoh console
     (``tools.probe``, a process of its own on ``measured_cf``) and the load asked. With
-    ``serial_link`` the simulator is a device in its own process, over a pseudo-terminal."""
+    ``serial_link`` the simulator is a device in its own process, over a pseudo-terminal. With
+    ``ros2`` the service is also a ROS 2 node, and the console listens to its WrenchStamped on
+    rmw_zenoh's key instead of the JSON stream."""
     api, zp = _port(), _port()
     base, ep = f"http://127.0.0.1:{api}/api/v1", f"tcp/127.0.0.1:{zp}"
     device: subprocess.Popen[str] | None = None
@@ -79,6 +82,7 @@ def soak(
             "--zenoh-encoding",
             encoding,
             "--quiet",
+            *(["--ros2"] if ros2 else []),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -130,7 +134,8 @@ def soak(
         time.sleep(WARMUP_S)
         # The console listens from before the first count to after the last: it may receive more
         # than the window produced, never fewer unless some were lost.
-        console = probe.start(ep, "miri/bench/measured_cf", duration_s + 600)
+        key = "0/miri/bench/measured_cf/**" if ros2 else "miri/bench/measured_cf"
+        console = probe.start(ep, key, duration_s + 600)
         h0 = httpx.get(f"{base}/health", timeout=5).json()
         rss0, t0 = _rss_mib(proc.pid), time.monotonic()
         rates = []
@@ -153,7 +158,7 @@ def soak(
     return {
         "duration_s": duration_s,
         "rate_hz": rate_hz,
-        "encoding": encoding,
+        "encoding": "ROS 2 (CDR on rmw_zenoh)" if ros2 else encoding,
         "source": "serial link (pseudo-terminal)" if serial_link else "simulator in-process",
         "sse_clients": sse_clients,
         "rest_rps": rest_rps * (2 if rest_rps else 1),

@@ -9,6 +9,7 @@ from drivers.base import Driver, DriverError
 
 DRIVERS: dict[str, tuple[str, str]] = {
     "can": ("drivers.can.driver", "CanDriver"),
+    "mcap_replay": ("drivers.mcap_replay", "McapReplayDriver"),
     "replay": ("drivers.can.replay", "ReplayDriver"),
     "serial": ("drivers.serial.driver", "SerialDriver"),
     "sim": ("drivers.sim", "SimDriver"),

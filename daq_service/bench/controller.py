@@ -319,8 +319,9 @@ class BenchController:
     # tare
     def _use_tare(self, tare: Tare) -> None:
         self.tare = tare
-        self.pipeline.offsets = np.array(tare.offsets_m)  # one reference swap: between two samples
-        self.pipeline.estimator.reset()
+        # One reference swap, between two samples; the pipeline resets the estimator's warm start at
+        # the first sample it sees the new offsets (a reset from this thread would land at any sample).
+        self.pipeline.offsets = np.array(tare.offsets_m)
 
     def take_tare(
         self,

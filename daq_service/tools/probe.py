@@ -7,7 +7,9 @@ prints ``ready`` once subscribed, then after SECONDS (or at SIGTERM or SIGINT) o
 gaps in their ``seq`` (samples that never came), and the latency of each (its arrival on this
 host's clock minus the message's ``t``, the host time at which the service received the frame;
 one host, one clock). JSON and the binary layout (``measured_cf``'s or a raw baseline's) are told
-apart by the sample's encoding. The callback does as little as it can: a console that keeps up.
+apart by the sample's encoding; a ROS 2 WrenchStamped on rmw_zenoh's key (``0/miri/bench/measured_cf/**``)
+by its 33-byte attachment, whose sequence number it counts (the latency from its header's stamp,
+for valid readings: an invalid one's stamp is zero). The callback does as little as it can: a console that keeps up.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import numpy as np
 import orjson
 import zenoh
 
+from daq_service.ros2.interfaces import deserialize
+from daq_service.ros2.rmw_zenoh import read_attachment
 from daq_service.sinks.zenoh_sink import CF, zenoh_config
 
 READY = "ready"
@@ -35,7 +39,7 @@ def summary(seqs: np.ndarray, latencies_s: np.ndarray) -> dict[str, Any]:
     if len(seqs) == 0:
         return {"n": 0, "gaps": 0, "out_of_order": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
     steps = np.diff(seqs)
-    ms = latencies_s * 1e3
+    ms = latencies_s * 1e3 if len(latencies_s) else np.full(1, np.nan)
     return {
         "n": len(seqs),
         "first_seq": int(seqs[0]),
@@ -56,7 +60,12 @@ def probe(endpoint: str, key: str, seconds: float) -> dict[str, Any]:
     def on(s: zenoh.Sample) -> None:
         raw = s.payload.to_bytes()
         t = now()
-        if not str(s.encoding).startswith("application/octet-stream"):
+        if s.attachment is not None:  # ROS 2 on rmw_zenoh: CDR, the sequence number in the attachment
+            seqs.append(read_attachment(s.attachment)[0])
+            stamp = deserialize(raw, "geometry_msgs/msg/WrenchStamped").header.stamp
+            if stamp.sec:
+                lat.append(t - (stamp.sec + stamp.nanosec * 1e-9))
+        elif not str(s.encoding).startswith("application/octet-stream"):
             m = loads(raw)
             if "seq" not in m:  # a state or an event, under a key expression with wildcards
                 return

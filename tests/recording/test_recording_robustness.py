@@ -1,0 +1,189 @@
+"""A tare during a recording, kills at any moment, rotation, and bad input."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from daq_service.cli import main
+from daq_service.pipeline import wait_for_samples
+from daq_service.replay import replay_recording
+from daq_service.service import Service
+from daq_service.settings import load_settings
+from tests.conftest import Processes, daq_command, wait_until
+from tests.recording.helpers import NS, forces, linear_messages, raw_seqs, stopped_samples
+
+
+def _context(path: Path, topic: str) -> list[dict]:
+    msgs, _ = linear_messages(path)
+    return [json.loads(m.data) for _, c, m in msgs if c.topic == f"{NS}/context/{topic}"]
+
+
+def test_a_tare_is_recorded_at_its_seq_and_replays_exactly(tmp_path) -> None:
+    path = tmp_path / "tare.mcap"
+    settings = load_settings(
+        None,
+        data_dir=tmp_path / "data",
+        status_line=False,
+        zenoh={"enabled": False},
+        api={"enabled": False},
+        driver={"schedule": "none"},
+        record={"path": str(path)},
+    )
+    service = Service(settings)
+    service.start()
+    try:
+        assert wait_for_samples(service.pipeline, 1000, timeout=60)
+        service.bench.set_sim_load([1.0, 0.5, -2.0])  # a load: the model's zero and the tare read it differently
+        assert wait_for_samples(service.pipeline, 2000, timeout=60)
+        service.bench.set_sim_load([0.0, 0.0, 0.0])
+        assert wait_for_samples(service.pipeline, 2500, timeout=60)
+        tare = service.bench.take_tare(samples=300)
+        service.bench.set_sim_load([1.0, 0.5, -2.0])
+        done = service.pipeline.counters.samples
+        assert wait_for_samples(service.pipeline, done + 1500, timeout=60)
+    finally:
+        service.stop(summary=False)
+    tares = _context(path, "tare")
+    assert [t["source"] for t in tares] == ["model", "measured"]
+    assert tares[1]["offsets_m"] == tare.offsets_m and tares[1]["tare"]["samples"] == 300
+    seqs = raw_seqs(path)
+    assert seqs[0] < tares[1]["seq"] < seqs[-1] and tares[0]["seq"] == seqs[0]
+    msgs, _ = linear_messages(path)
+    events = [json.loads(m.data) for _, c, m in msgs if c.topic == f"{NS}/events"]
+    assert any(e["type"] == "tare" and e["seq"] == tares[1]["seq"] for e in events)
+    replay_recording(path, tmp_path / "out.mcap")
+    live, again = forces(path), forces(tmp_path / "out.mcap")
+    assert sorted(again) == seqs
+    a, b = np.array([live[s] for s in seqs]), np.array([again[s] for s in seqs])
+    np.testing.assert_allclose(b, a, rtol=0, atol=1e-9, equal_nan=True)
+    # The measured zero is not the model's (by the noise of its average at least): a replay that took it
+    # one sample early or late would be off at that sample by far more than 1e-9 N.
+    assert np.abs(np.subtract(tares[1]["offsets_m"], tares[0]["offsets_m"])).max() > 1e-9
+    at = seqs.index(tares[1]["seq"])
+    assert np.linalg.norm(a[at + 200] - a[at - 1]) > 0.5  # the load hung after the tare is read
+
+
+@pytest.mark.parametrize("after_s", [0.7, 2.3, 4.1])
+def test_a_kill_leaves_a_file_readable_to_its_last_chunk(tmp_path, after_s) -> None:
+    path = tmp_path / "killed.mcap"
+    procs = Processes()
+    try:
+        p = procs.start("run", "--rate", "1000", "--no-api", "--no-zenoh", "--quiet", "--record", str(path))
+        wait_until(lambda: path.exists() and path.stat().st_size > 0, timeout=60)
+        time.sleep(after_s)
+        assert p.poll() is None, p.stderr.read() if p.stderr else ""
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    finally:
+        procs.close()
+    msgs, tail = linear_messages(path)
+    seqs = [json.loads(m.data)["seq"] for _, c, m in msgs if c.topic == f"{NS}/raw"]
+    assert tail, "a killed recording has no summary: the linear read ends in the cut"
+    assert seqs, f"no raw sample before the cut ({tail})"
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    topics = {c.topic for _, c, _ in msgs}
+    assert {f"{NS}/measured_cf", f"{NS}/context/tare"} <= topics
+    result = replay_recording(path, tmp_path / "out.csv")  # the replay takes it as it is
+    assert result.samples == len(seqs)
+
+
+def test_rotation_by_duration_loses_nothing(tmp_path) -> None:
+    path = tmp_path / "rot.mcap"
+    out = subprocess.run(
+        daq_command(
+            "run", "--rate", "1000", "--duration", "7", "--no-api", "--no-zenoh", "--quiet",
+            "--record", str(path), "--record-rotate-s", "2",
+        ),
+        check=False, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    files = sorted(tmp_path.glob("rot-*.mcap"))
+    assert [f.name for f in files][:3] == ["rot-0001.mcap", "rot-0002.mcap", "rot-0003.mcap"]
+    assert len(files) >= 3 and not path.exists()
+    every: list[int] = []
+    for f in files:
+        with open(f, "rb") as fh:
+            reader = make_reader(fh)
+            assert reader.get_summary() is not None  # each finished, each alone
+            names = {a.name for a in reader.iter_attachments()}
+        assert {"mechanism.toml", "settings.json", "tare.json", "calibration.json"} <= names
+        seqs = raw_seqs(f)
+        assert _context(f, "tare")[0]["seq"] == seqs[0] == _context(f, "calibration")[0]["seq"]
+        assert replay_recording(f, f.with_suffix(".csv")).samples == len(seqs)
+        every += seqs
+    assert every == list(range(every[0], every[0] + len(every)))
+    assert len(every) == stopped_samples(out.stderr)
+
+
+def _error(argv: list[str], capsys) -> str:
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and err.startswith("daq-service: error: ")
+    return err
+
+
+def test_replay_of_a_missing_file(tmp_path, capsys) -> None:
+    err = _error(["replay", str(tmp_path / "none.mcap"), "--output", str(tmp_path / "o.csv")], capsys)
+    assert "no such recording" in err and "--record" in err
+
+
+def test_replay_of_a_file_that_is_not_mcap(tmp_path, capsys) -> None:
+    (tmp_path / "text.mcap").write_text("seq,fx\n1,2\n")
+    err = _error(["replay", str(tmp_path / "text.mcap"), "--output", str(tmp_path / "o.csv")], capsys)
+    assert "not an MCAP file" in err
+
+
+def test_replay_of_an_mcap_without_raw_samples(tmp_path, capsys) -> None:
+    with open(tmp_path / "empty.mcap", "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        sid = w.register_schema("other", "jsonschema", b"{}")
+        cid = w.register_channel("/other", "json", sid)
+        w.add_message(cid, 1, b"{}", 1)
+        w.finish()
+    err = _error(["replay", str(tmp_path / "empty.mcap"), "--output", str(tmp_path / "o.csv")], capsys)
+    assert "no raw samples" in err and "--record" in err
+
+
+def test_record_into_a_missing_folder(tmp_path, capsys) -> None:
+    target = tmp_path / "nowhere" / "run.mcap"
+    err = _error(["run", "--no-api", "--no-zenoh", "--quiet", "--duration", "1", "--record", str(target)], capsys)
+    assert "does not exist" in err and "mkdir -p" in err
+    assert not target.parent.exists()
+
+
+def test_record_to_a_file_that_is_not_mcap(tmp_path, capsys) -> None:
+    err = _error(["run", "--no-api", "--no-zenoh", "--quiet", "--record", str(tmp_path / "run.csv")], capsys)
+    assert ".mcap" in err
+
+
+def test_run_replay_streams_a_recording_as_a_device(tmp_path) -> None:
+    """``run --replay FILE.mcap``: the recorded raw samples again, the same seqs and values, new host times."""
+    first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
+    common = ["--no-api", "--no-zenoh", "--quiet"]
+    for args in (
+        ["--rate", "1000", "--duration", "2", "--schedule", "bench_ii", "--record", str(first)],
+        ["--replay", str(first), "--duration", "5", "--record", str(second)],
+    ):
+        out = subprocess.run(
+            daq_command("run", *common, *args), check=False, capture_output=True, text=True, timeout=120
+        )
+        assert out.returncode == 0, out.stderr
+    a, b = linear_messages(first)[0], linear_messages(second)[0]
+    raw_a = [json.loads(m.data) for _, c, m in a if c.topic == f"{NS}/raw"]
+    raw_b = [json.loads(m.data) for _, c, m in b if c.topic == f"{NS}/raw"]
+    assert [r["seq"] for r in raw_b] == [r["seq"] for r in raw_a]
+    assert [r["values_m"] for r in raw_b] == [r["values_m"] for r in raw_a]
+    assert raw_b[0]["t_wall"] > raw_a[-1]["t_wall"]  # streamed anew, after the first run
+    span_a = raw_a[-1]["t_device"] - raw_a[0]["t_device"]
+    span_b = raw_b[-1]["t_wall"] - raw_b[0]["t_wall"]
+    assert span_b >= 0.9 * span_a  # at its own pace, not as fast as it can be read
