@@ -944,7 +944,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
     from daq_service.settings import load_settings
 
     if a.log.suffix.lower() == ".mcap":
-        from daq_service.replay import replay_recording
+        from daq_service.recording.replay import replay_recording
 
         out = replay_recording(a.log, a.output, a.mechanism, a.model, a.calibration)
         print(out.summary(), file=sys.stderr)

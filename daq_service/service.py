@@ -27,7 +27,7 @@ from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
 
 if TYPE_CHECKING:
-    from daq_service.recording import McapRecorder
+    from daq_service.recording.process import RecorderProcess
     from daq_service.ros2.rmw_zenoh import Ros2Node
     from daq_service.sinks.rerun_sink import RerunSink
     from drivers.can.channels import ChannelConfig
@@ -196,7 +196,7 @@ class Service:
             self._add_rerun(settings.rerun)
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
-        self.recorder: McapRecorder | None = None
+        self.recorder: RecorderProcess | None = None
         if settings.record.path is not None:
             try:
                 self._add_recorder()
@@ -241,28 +241,37 @@ class Service:
 
     def _add_recorder(self) -> None:
         from daq_service import __version__
-        from daq_service.recording import Context, McapRecorder, mechanism_source
+        from daq_service.recording.process import RecorderProcess
+        from daq_service.recording.recorder import check_record_path, mechanism_source, rotated_path
 
         s, r = self.settings, self.settings.record
         assert r.path is not None
+        rotating = bool(r.rotate_mb or r.rotate_s)
+        check_record_path(rotated_path(r.path, 1) if rotating else r.path)  # one line, before the child starts
         name, text = mechanism_source(s.mechanism)
-        context = Context(
-            s.device_id,
-            self.mechanism,
-            name,
-            text,
-            s.model_dump(mode="json", exclude={"token"}),
-            __version__,
-            self.pipeline.model_offsets,
+        init = {
+            "path": str(r.path),
+            "rotate_bytes": round(r.rotate_mb * 1e6) if r.rotate_mb else None,
+            "rotate_s": r.rotate_s,
+            "context": {
+                "device_id": s.device_id,
+                "mechanism_file": name,
+                "mechanism_text": text,
+                "settings": s.model_dump(mode="json", exclude={"token"}),
+                "software_version": __version__,
+                "model_offsets": self.pipeline.model_offsets.tolist(),
+            },
+        }
+        # A process of its own: the file's writing never takes the loop's interpreter lock; the
+        # loop packs each reading into a row, and a slow disk drops (counted), never waits.
+        self.recorder = RecorderProcess(
+            init,
+            self.mechanism.n_cables,
+            self._state,
             lambda: self.bench.tare.as_dict(),  # noqa: PLW0108 - the tare in use when asked, not now
             lambda: active.as_dict() if (active := self.bench.active()) is not None else None,
         )
-        rotate_bytes = round(r.rotate_mb * 1e6) if r.rotate_mb else None
-        self.recorder = McapRecorder(r.path, context, rotate_bytes, r.rotate_s, self._state)
-        # Its own thread, 20 s at 1 kHz queued at most: a slow disk drops (counted), the loop never waits.
-        runner = SinkRunner(self.recorder, capacity=20_000)
-        self.recorder.runner = runner
-        self.pipeline.sinks.append(runner)
+        self.pipeline.sinks.append(InlineRunner(self.recorder))
 
     def _add_ros2(self, domain: int) -> None:
         from daq_service.ros2.rmw_zenoh import Ros2Node
@@ -339,6 +348,8 @@ class Service:
         if self.status is not None:
             self.status.stop()
         self.pipeline.stop()
+        if self.recorder is not None:
+            self.recorder.close()  # its file finished (the pipeline's close of it waits 2 s at most)
         sys.setswitchinterval(self._switch_interval_before)
         gc.unfreeze()  # what start froze can be collected again
         if self.session is not None:
@@ -355,5 +366,4 @@ class Service:
         )
         if (rec := self.recorder) is not None:
             files = str(rec.files[0]) if len(rec.files) == 1 else f"{len(rec.files)} files, {rec.files[0]} ..."
-            dropped = c["dropped_by_sinks"].get(rec.name, 0)
-            print(f"recorded: {rec.samples} samples in {files}; {dropped} dropped by the recorder", file=sys.stderr)
+            print(f"recorded: {rec.samples} samples in {files}; {rec.dropped} dropped by the recorder", file=sys.stderr)

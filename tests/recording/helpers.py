@@ -54,10 +54,19 @@ def raw_seqs(path: Path) -> list[int]:
 
 
 def decoded(path: Path, topic: str) -> dict[int, Any]:
-    """A finished recording's messages on ``topic``, decoded, by their MCAP sequence (the sample's seq)."""
+    """A finished recording's messages on ``topic``, decoded, by their sample's seq: a sample's
+    messages share its log time, which its raw message's JSON names the seq of."""
+    msgs, _ = linear_messages(path)
+    seq_at = {m.log_time: json.loads(m.data)["seq"] for _, c, m in msgs if c.topic == f"{NS}/raw"}
+    assert len(seq_at) == len([1 for _, c, _ in msgs if c.topic == f"{NS}/raw"]), "one log time per sample"
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return {m.sequence: d for _, _, m, d in reader.iter_decoded_messages(topics=[topic])}
+        out = {}
+        for _, _, m, d in reader.iter_decoded_messages(topics=[topic]):
+            key = seq_at.get(m.log_time, -m.log_time)  # operating states: no sample of theirs
+            assert key not in out, f"two messages on {topic} for seq {key}"
+            out[key] = d
+        return out
 
 
 def forces(path: Path) -> dict[int, np.ndarray]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -15,7 +16,7 @@ from mcap.writer import Writer
 
 from daq_service.cli import main
 from daq_service.pipeline import wait_for_samples
-from daq_service.replay import replay_recording
+from daq_service.recording.replay import replay_recording
 from daq_service.service import Service
 from daq_service.settings import load_settings
 from tests.conftest import Processes, daq_command, wait_until
@@ -73,15 +74,19 @@ def test_a_tare_is_recorded_at_its_seq_and_replays_exactly(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("after_s", [0.7, 2.3, 4.1])
-def test_a_kill_leaves_a_file_readable_to_its_last_chunk(tmp_path, after_s) -> None:
+def test_a_kill_of_everything_leaves_a_file_readable_to_its_last_chunk(tmp_path, after_s) -> None:
+    """SIGKILL of the service and its recorder's process at once (the process group): no summary,
+    and the file reads, and replays, up to its last complete chunk."""
     path = tmp_path / "killed.mcap"
     procs = Processes()
     try:
-        p = procs.start("run", "--rate", "1000", "--no-api", "--no-zenoh", "--quiet", "--record", str(path))
+        p = procs.start(
+            "run", "--rate", "1000", "--no-api", "--no-zenoh", "--quiet", "--record", str(path), start_new_session=True
+        )
         wait_until(lambda: path.exists() and path.stat().st_size > 0, timeout=60)
         time.sleep(after_s)
         assert p.poll() is None, p.stderr.read() if p.stderr else ""
-        p.send_signal(signal.SIGKILL)
+        os.killpg(p.pid, signal.SIGKILL)
         p.wait(10)
     finally:
         procs.close()
@@ -94,6 +99,34 @@ def test_a_kill_leaves_a_file_readable_to_its_last_chunk(tmp_path, after_s) -> N
     assert {f"{NS}/measured_cf", f"{NS}/context/tare"} <= topics
     result = replay_recording(path, tmp_path / "out.csv")  # the replay takes it as it is
     assert result.samples == len(seqs)
+
+
+def test_a_killed_service_leaves_its_recording_finished(tmp_path) -> None:
+    """SIGKILL of the service alone: its recorder's process sees its pipe close and finishes the
+    file, summary and all, with every sample handed over before the kill."""
+    path = tmp_path / "orphan.mcap"
+    procs = Processes()
+    try:
+        p = procs.start("run", "--rate", "1000", "--no-api", "--no-zenoh", "--quiet", "--record", str(path))
+        wait_until(lambda: path.exists() and path.stat().st_size > 0, timeout=60)
+        time.sleep(2.0)
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    finally:
+        procs.close()
+
+    def finished():
+        try:
+            with open(path, "rb") as f:
+                return make_reader(f).get_summary() is not None
+        except Exception:  # noqa: BLE001 - not finished yet: the summary is written last
+            return False
+
+    wait_until(finished, timeout=30)
+    msgs, tail = linear_messages(path)
+    assert tail == "", tail
+    seqs = [json.loads(m.data)["seq"] for _, c, m in msgs if c.topic == f"{NS}/raw"]
+    assert len(seqs) >= 1000 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
 def test_rotation_by_duration_loses_nothing(tmp_path) -> None:

@@ -1,4 +1,4 @@
-"""Re-processing an MCAP recording (``daq_service.recording``): its raw samples through the live
+"""Re-processing an MCAP recording (``daq_service.recording.recorder``): its raw samples through the live
 pipeline's own ``Pipeline.process`` (a Pipeline without its thread; its driver never opened),
 with the recording's context: the mechanism from the attached file's text, the model, declared
 noise and resolution, validity, stiffness uncertainty and limits from the attached settings, and
@@ -28,7 +28,7 @@ from daq_service.bench.calibration import Fit
 from daq_service.offline import write_table
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
-from daq_service.recording import CALIBRATION_SCHEMA, TARE_SCHEMA, Context, McapRecorder
+from daq_service.recording.recorder import CALIBRATION_SCHEMA, TARE_SCHEMA, Context, McapRecorder
 from daq_service.sinks.filters import Limits
 from drivers.base import DriverCounters, DriverError, Sample
 from drivers.mcap_replay import RAW_SCHEMA, RecordingError, check_recording, raw_samples
@@ -187,7 +187,7 @@ def replayer(
     recorded = rec.settings()
     if mechanism is not None:
         mech = load_mechanism(mechanism)
-        from daq_service.recording import mechanism_source
+        from daq_service.recording.recorder import mechanism_source
 
         text = mechanism_source(mechanism)[1]
     else:

@@ -1,5 +1,5 @@
 """Recording in MCAP: the raw samples, the published readings in ROS 2's profile, events, operating
-states and the whole context, so that a recording is enough to re-process it (``daq_service.replay``).
+states and the whole context, so that a recording is enough to re-process it (``daq_service.recording.replay``).
 
 Channels (``<ns>`` is ``/miri/<device>``):
 
@@ -13,15 +13,18 @@ Channels (``<ns>`` is ``/miri/<device>``):
     <ns>/measured_js            cdr   sensor_msgs/msg/JointState
     <ns>/operating_state        cdr   crtk_msgs/msg/OperatingState (at each change, and once a second)
 
-A sample's messages (raw, the measured ones, a context change that applies from it) carry its seq
-as the MCAP ``sequence`` (modulo 2^32, the field's width; the JSON's ``seq`` is whole) and its
-host receipt time (``t_wall``) as log and publish time. Metadata ``miri_daq`` (version, device,
-mechanism, model, ...) and attachments ``mechanism.toml`` (the file's text), ``settings.json``
-(the service's settings, without the token), ``tare.json`` and ``calibration.json`` (the context
-at the file's first sample) are in every file.
+A sample's messages (raw, the measured ones, a context change that applies from it) carry its
+host receipt time (``t_wall``, ns) as their log time: the raw message's JSON gives that sample's
+seq, and the measured channels hold one message per sample in the raw channel's order. Metadata
+``miri_daq`` (version, device, mechanism, model, ...) and attachments ``mechanism.toml`` (the
+file's text), ``settings.json`` (the service's settings, without the token), ``tare.json`` and
+``calibration.json`` (the context at the file's first sample) are in every file.
 
-The file is written in chunks (zstd) of at most ``CHUNK_BYTES``, and flushed at least every
-``FLUSH_S``: a kill at any moment leaves a file readable up to its last complete chunk. A clean
+The writer is Foxglove's (``foxglove-sdk``, in Rust: about 1 us a message, where the pure-Python
+``mcap`` writer took 10 to 20 and kept a fifth of the samples at 7 kHz); every reader here is the
+``mcap`` library's. The file is written in chunks (zstd) of at most ``CHUNK_BYTES``, and flushed
+at least every ``FLUSH_S``: a kill at any moment leaves a file readable up to its last complete
+chunk. An existing file is never overwritten. A clean
 stop writes the summary (MCAP's index). Rotation by size or duration starts a new file
 (``PATH-0001.mcap``, ``PATH-0002.mcap``, ...), each with its context again.
 """
@@ -38,14 +41,16 @@ import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any
 
+import foxglove
 import numpy as np
-from mcap.writer import CompressionType, Writer
+import orjson
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 
 from daq_service.reading import Reading
-from daq_service.ros2.interfaces import msgdef
-from daq_service.ros2.messages import TYPES, RosEncoder
+from daq_service.ros2.interfaces import msgdef, serialize
+from daq_service.ros2.messages import TYPES, CdrEncoder, RosEncoder
 from daq_service.sinks.filters import LowPass
 from drivers.mcap_replay import RAW_SCHEMA
 
@@ -136,7 +141,8 @@ def rotated_path(path: Path, index: int) -> Path:
 
 
 def check_record_path(path: Path) -> Path:
-    """A path a recording can be written at, or a ValueError saying how to fix it."""
+    """A path a recording can be written at, or a ValueError saying how to fix it (an existing
+    recording is never overwritten)."""
     path = Path(path)
     if path.suffix.lower() != ".mcap":
         raise ValueError(f"record path {path}: give a file name ending in .mcap (the format is MCAP)")
@@ -148,6 +154,8 @@ def check_record_path(path: Path) -> Path:
             f"record path {path}: the folder {folder} does not exist; create it (mkdir -p {folder}) "
             "or give --record a path in an existing folder"
         )
+    if path.exists():
+        raise ValueError(f"record path {path}: the file exists and is kept; give another name, or move it away")
     return path
 
 
@@ -199,7 +207,8 @@ class McapRecorder:
         self.rotate_bytes, self.rotate_s = rotate_bytes, rotate_s
         mech = context.mechanism
         self.ns = f"/miri/{context.device_id}"
-        self.encoder = RosEncoder(mech.frame_id, mech.cable_names)
+        self.encoder = RosEncoder(mech.frame_id, mech.cable_names)  # the operating state's (its own thread)
+        self.cdr = CdrEncoder(mech.frame_id, mech.cable_names)  # the readings' (the sink's thread)
         lowpass_hz = (context.settings.get("zenoh") or {}).get("lowpass_hz")
         self.lowpass = LowPass(lowpass_hz) if lowpass_hz else None
         self.runner: Runner | None = None  # set by whoever runs it, for its drop count
@@ -208,9 +217,9 @@ class McapRecorder:
         self.messages = 0
         self._lock = threading.Lock()  # the writer: the sink's thread and the state thread
         self._dropped_seen = 0
-        self._file: IO[bytes] | None = None
-        self._writer: Writer | None = None
-        self._channels: dict[str, int] = {}
+        self._writer: MCAPWriter | None = None
+        self._ctx: foxglove.Context | None = None
+        self._channels: dict[str, foxglove.Channel] = {}
         self._fresh = True  # the current file has had no sample yet: its context goes first
         self._offsets: np.ndarray | None = None
         self._correction: Fit | None = None
@@ -232,18 +241,16 @@ class McapRecorder:
         return rotated_path(self.path, len(self.files) + 1) if rotating else self.path
 
     def _open(self, path: Path) -> None:
+        if path.exists():  # a rotation's next name, or a file made since the start's check
+            raise ValueError(f"record path {path}: the file exists and is kept; give another --record PATH")
+        ctx = foxglove.Context()  # this file's channels only
+        options = MCAPWriteOptions(profile=PROFILE, chunk_size=CHUNK_BYTES, compression=MCAPCompression.Zstd)
         try:
-            self._file = open(path, "wb")  # noqa: SIM115 - held open for the recording's life
-        except OSError as exc:
-            raise ValueError(
-                f"record path {path}: cannot be written ({exc.strerror}); give another --record PATH"
-            ) from None
+            writer = foxglove.open_mcap(str(path), context=ctx, writer_options=options)
+        except Exception as exc:  # noqa: BLE001 - the SDK's own error type; the path and the reason, in one line
+            raise ValueError(f"record path {path}: cannot be written ({exc}); give another --record PATH") from None
         self.files.append(path)
-        w = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        from daq_service import __version__
-
-        w.start(profile=PROFILE, library=f"miri-daq {__version__}")
-        self._writer, self._channels = w, {}
+        self._writer, self._ctx, self._channels = writer, ctx, {}
         cables = ",".join(self.context.mechanism.cable_names)
         meta = {"cables": cables, "mechanism": self.context.mechanism.name, "units": "m"}
         for topic, schema in (
@@ -252,18 +259,24 @@ class McapRecorder:
             ("context/calibration", CALIBRATION_SCHEMA),
             ("events", EVENT_SCHEMA),
         ):
-            sid = w.register_schema(schema, "jsonschema", _json(SCHEMAS[schema]))
-            channel_meta = meta if topic == "raw" else {}
-            self._channels[topic] = w.register_channel(f"{self.ns}/{topic}", "json", sid, channel_meta)
+            self._channels[topic] = foxglove.Channel(
+                f"{self.ns}/{topic}",
+                schema=foxglove.Schema(name=schema, encoding="jsonschema", data=_json(SCHEMAS[schema])),
+                message_encoding="json",
+                context=ctx,
+                metadata=meta if topic == "raw" else {},
+            )
         ros_topics = ["measured_cf", "measured_cp", "measured_js", "operating_state"]
         if self.lowpass is not None:
             ros_topics.insert(1, "measured_cf_filtered")
-        schema_ids: dict[str, int] = {}
         for topic in ros_topics:
             type_name = TYPES[topic]
-            if type_name not in schema_ids:
-                schema_ids[type_name] = w.register_schema(type_name, "ros2msg", msgdef(type_name).encode())
-            self._channels[topic] = w.register_channel(f"{self.ns}/{topic}", "cdr", schema_ids[type_name])
+            self._channels[topic] = foxglove.Channel(
+                f"{self.ns}/{topic}",
+                schema=foxglove.Schema(name=type_name, encoding="ros2msg", data=msgdef(type_name).encode()),
+                message_encoding="cdr",
+                context=ctx,
+            )
         self._fresh = True
         self._opened_mono = self._flushed_mono = time.monotonic()
 
@@ -272,7 +285,7 @@ class McapRecorder:
         w, c, s = self._writer, self.context, r.sample
         assert w is not None
         t = _ns(s.t_wall)
-        w.add_metadata(
+        w.write_metadata(
             "miri_daq",
             {
                 "layout": LAYOUT,
@@ -290,16 +303,18 @@ class McapRecorder:
                 "host": socket.gethostname(),
             },
         )
-        w.add_attachment(t, t, "mechanism.toml", "application/toml", c.mechanism_text.encode())
-        w.add_attachment(t, t, "settings.json", "application/json", _json(c.settings))
+
+        def attach(name: str, media_type: str, data: bytes) -> None:
+            w.attach(log_time=t, create_time=t, name=name, media_type=media_type, data=data)
+
+        attach("mechanism.toml", "application/toml", c.mechanism_text.encode())
+        attach("settings.json", "application/json", _json(c.settings))
         tare = self._tare_message(r)
-        w.add_attachment(t, t, "tare.json", "application/json", _json(tare))
+        attach("tare.json", "application/json", _json(tare))
         calibration = (c.describe_calibration() if c.describe_calibration is not None else None) or {}
         if calibration.get("fit") != fit_dict(r.correction):
             calibration = {}  # the bench's active one is not what this reading used
-        w.add_attachment(
-            t, t, "calibration.json", "application/json", _json(calibration or {"fit": fit_dict(r.correction)})
-        )
+        attach("calibration.json", "application/json", _json(calibration or {"fit": fit_dict(r.correction)}))
         self._add_json("context/tare", tare, r)
         self._add_json("context/calibration", self._calibration_message(r), r)
         self._offsets, self._correction = r.offsets, r.correction
@@ -327,21 +342,17 @@ class McapRecorder:
     def _rotate_due(self, now: float) -> bool:
         if self.rotate_s is not None and now - self._opened_mono >= self.rotate_s:
             return True
-        return self.rotate_bytes is not None and self._file is not None and self._file.tell() >= self.rotate_bytes
+        return self.rotate_bytes is not None and self.files[-1].stat().st_size >= self.rotate_bytes
 
     def _finish_file(self) -> None:
         if self._writer is not None:
-            self._writer.finish()
-        if self._file is not None:
-            self._file.close()
-        self._writer, self._file = None, None
+            self._writer.close()  # the summary: MCAP's index
+        self._writer = None
 
     # writing
-    def _add(self, topic: str, data: bytes, r: Reading | None, t: float | None = None) -> None:
-        assert self._writer is not None
+    def _add(self, topic: str, data: bytes | bytearray, r: Reading | None, t: float | None = None) -> None:
         ns = _ns(r.sample.t_wall if r is not None else (t or time.time()))
-        seq = (r.seq & 0xFFFFFFFF) if r is not None else 0
-        self._writer.add_message(self._channels[topic], ns, data, ns, seq)
+        self._channels[topic].log(bytes(data), log_time=ns)
         self.messages += 1
 
     def _add_json(self, topic: str, obj: dict[str, Any], r: Reading | None) -> None:
@@ -383,20 +394,23 @@ class McapRecorder:
         if runner is not None and runner.dropped != self._dropped_seen:
             lost, self._dropped_seen = runner.dropped - self._dropped_seen, runner.dropped
             self._event({"type": "dropped", "t": s.t_wall, "seq": r.seq, "readings": lost})
-        host = s.t_device_host
-        raw = (
-            f'{{"seq":{s.seq},"t_mono":{s.t_mono!r},"t_wall":{s.t_wall!r},"t_device":{s.t_device!r},'
-            f'"t_device_host":{repr(host) if math.isfinite(host) else "null"},'
-            f'"values_m":{json.dumps(_finite(s.values))},"status":{int(s.status)}}}'
-        )
-        self._add("raw", raw.encode(), r)
-        enc = self.encoder
-        self._add("measured_cf", enc.cdr(enc.wrench(r)), r)
+        raw = {
+            "seq": s.seq,
+            "t_mono": s.t_mono,
+            "t_wall": s.t_wall,
+            "t_device": s.t_device,
+            "t_device_host": s.t_device_host,  # NaN (no mapping yet) is null
+            "values_m": s.values,
+            "status": int(s.status),
+        }
+        self._add("raw", orjson.dumps(raw, option=orjson.OPT_SERIALIZE_NUMPY), r)  # floats to the last bit
+        cdr = self.cdr
+        self._add("measured_cf", cdr.wrench(r), r)
         if self.lowpass is not None:
             w, valid = self.lowpass.update(np.concatenate([r.force, r.torque]), r.valid, s.t_device, s.t_mono)
-            self._add("measured_cf_filtered", enc.cdr(enc.wrench(r, w[:3], w[3:], valid)), r)
-        self._add("measured_cp", enc.cdr(enc.pose(r)), r)
-        self._add("measured_js", enc.cdr(enc.joint_state(r)), r)
+            self._add("measured_cf_filtered", cdr.wrench(r, w[:3], w[3:], valid), r)
+        self._add("measured_cp", cdr.pose(r), r)
+        self._add("measured_js", cdr.joint_state(r), r)
         if r.valid:
             if r.exceeded and not set(r.exceeded) <= set(self._exceeded):
                 new = [a for a in r.exceeded if a not in self._exceeded]
@@ -416,7 +430,7 @@ class McapRecorder:
                     if self._closed or self._writer is None:
                         return
                     message = self.encoder.operating_state(st["state"], t)
-                    self._add("operating_state", self.encoder.cdr(message), None, t)
+                    self._add("operating_state", serialize(message), None, t)
                     if st["state"] != last:
                         self._event({"type": "operating_state", "t": t, "seq": None, **st})
                 last, last_t = st["state"], now
