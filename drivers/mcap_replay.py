@@ -1,4 +1,4 @@
-"""A recording of the service (MCAP, ``daq_service.recording``) as a live device: its raw samples,
+"""A recording of the service (MCAP, ``daq_service.recording.recorder``) as a live device: its raw samples,
 paced by their device time, with new host times.
 
 The raw samples are the channel whose schema is ``miri_daq/RawSample`` (JSON: seq, t_mono,
