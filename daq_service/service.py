@@ -197,6 +197,8 @@ class Service:
         self.token = settings.token or secrets.token_urlsafe(16)
         self.token_generated = settings.token is None
         self.recorder: RecorderProcess | None = None
+        if settings.record.experiments:
+            self.bench.recorder_for = self._recorder  # each experiment run's run.mcap
         if settings.record.path is not None:
             try:
                 self._add_recorder()
@@ -240,19 +242,29 @@ class Service:
                 self._add_ros2(self.ros_domain_id)
 
     def _add_recorder(self) -> None:
-        from daq_service import __version__
-        from daq_service.recording.process import RecorderProcess
-        from daq_service.recording.recorder import check_record_path, mechanism_source, rotated_path
+        from daq_service.recording.recorder import check_record_path, rotated_path
 
-        s, r = self.settings, self.settings.record
+        r = self.settings.record
         assert r.path is not None
         rotating = bool(r.rotate_mb or r.rotate_s)
         check_record_path(rotated_path(r.path, 1) if rotating else r.path)  # one line, before the child starts
+        self.recorder = self._recorder(r.path, round(r.rotate_mb * 1e6) if r.rotate_mb else None, r.rotate_s)
+        self.pipeline.sinks.append(InlineRunner(self.recorder))
+
+    def _recorder(self, path: Path, rotate_bytes: int | None = None, rotate_s: float | None = None) -> RecorderProcess:
+        """A recorder of this service's readings into ``path`` (MCAP), in a process of its own: the
+        file's writing never takes the loop's interpreter lock; the loop packs each reading into a
+        row, and a slow disk drops (counted), never waits."""
+        from daq_service import __version__
+        from daq_service.recording.process import RecorderProcess
+        from daq_service.recording.recorder import mechanism_source
+
+        s = self.settings
         name, text = mechanism_source(s.mechanism)
         init = {
-            "path": str(r.path),
-            "rotate_bytes": round(r.rotate_mb * 1e6) if r.rotate_mb else None,
-            "rotate_s": r.rotate_s,
+            "path": str(path),
+            "rotate_bytes": rotate_bytes,
+            "rotate_s": rotate_s,
             "context": {
                 "device_id": s.device_id,
                 "mechanism_file": name,
@@ -262,16 +274,13 @@ class Service:
                 "model_offsets": self.pipeline.model_offsets.tolist(),
             },
         }
-        # A process of its own: the file's writing never takes the loop's interpreter lock; the
-        # loop packs each reading into a row, and a slow disk drops (counted), never waits.
-        self.recorder = RecorderProcess(
+        return RecorderProcess(
             init,
             self.mechanism.n_cables,
             self._state,
             lambda: self.bench.tare.as_dict(),  # noqa: PLW0108 - the tare in use when asked, not now
             lambda: active.as_dict() if (active := self.bench.active()) is not None else None,
         )
-        self.pipeline.sinks.append(InlineRunner(self.recorder))
 
     def _add_ros2(self, domain: int) -> None:
         from daq_service.ros2.rmw_zenoh import Ros2Node

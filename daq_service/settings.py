@@ -125,6 +125,7 @@ class RecordSettings(_Section):
     )
     rotate_mb: float | None = Field(default=None, gt=0, description="start a new file after this many MB (1e6 bytes)")
     rotate_s: float | None = Field(default=None, gt=0, description="start a new file after this many seconds")
+    experiments: bool = Field(default=True, description="record each experiment run as run.mcap in its folder")
 
     @model_validator(mode="after")
     def _mcap(self) -> RecordSettings:

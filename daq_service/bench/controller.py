@@ -39,6 +39,7 @@ from daq_service.reading import Reading
 from daq_service.store import write_json
 
 if TYPE_CHECKING:
+    from daq_service.sinks.base import Sink
     from simulated_hw.physics import Balance, BenchPhysics
 
 STALL_S = 5.0  # an average fails when no sample arrives for this long, however many it wants
@@ -148,6 +149,8 @@ class BenchController:
         self.sessions: dict[str, Calibration] = {}
         self.applied: list[str] = []
         self._lockfile = self._lock_folder()
+        # Recordings of experiment runs: a recorder for a path (MCAP), set by whoever runs the service.
+        self.recorder_for: Callable[[Path], Sink] | None = None
         legacy = Path(data_dir) / mech.name
         if (legacy / "tare.json").exists() or (legacy / "calibrations").exists():
             self._warn(

@@ -15,6 +15,8 @@ go through the lease, anyone else's are refused. Each run has a folder,
                     1 sigma, MD and CD per axis, their magnitudes and errors (TABLE_COLUMNS)
     plot.png        CF - MF per step and axis in mN with its 1 sigma, and MD beside CD, drawn at
                     the end (whatever the end)
+    run.mcap        the run's recording, from its start to its end, as ``run --record`` writes
+                    them (raw samples, readings, tare, context): ``daq-service replay`` re-runs it
 
 States: ``ready`` (made, not begun), ``running``, then one of ``completed``, ``failed`` (``error``
 says why), ``cancelled`` (over REST) and ``interrupted`` (Ctrl-C or SIGTERM in the CLI, or the
@@ -407,6 +409,7 @@ class ExperimentRun:
     _stop_as: tuple[RunState, str] = ("cancelled", "")  # the state and reason a stop ends the run with
     _ended: threading.Event = field(default_factory=threading.Event)
     _begun: bool = False  # the operator has the bench: it gives it back at the end
+    _recorder: Any = None  # the run's recording (a sink in the pipeline while the run lasts)
     activity: str = "taking the bench"  # what it is doing now, for whoever watches it live
 
     @property
@@ -454,6 +457,7 @@ class ExperimentRun:
         error, phase = "", "start"
         try:
             self.meta.state = "running"
+            self._record()
             self.operator.begin(self.bench, self.lease, self.check)
             self._begun = True
             self._save()
@@ -497,7 +501,29 @@ class ExperimentRun:
             self._finish(state, error)
         return self.record()
 
+    def _record(self) -> None:
+        """The run's recording: a sink of the pipeline's from here to the run's end."""
+        if (make := self.bench.recorder_for) is None:
+            return
+        from daq_service.sinks.base import InlineRunner
+
+        self._recorder = InlineRunner(make(self.folder / "run.mcap"))
+        pipeline = self.bench.pipeline
+        pipeline.sinks = [*pipeline.sinks, self._recorder]  # a new list: the loop iterates the old one whole
+
+    def _stop_recording(self) -> None:
+        if (runner := self._recorder) is None:
+            return
+        pipeline = self.bench.pipeline
+        pipeline.sinks = [r for r in pipeline.sinks if r is not runner]
+        runner.sink.close()
+        self._recorder = None
+
     def _finish(self, state: RunState, error: str) -> None:
+        try:
+            self._stop_recording()
+        except Exception as exc:  # noqa: BLE001 - the run's other files are still written and the bench released
+            log.error("experiment %s: its recording was not finished: %s", self.id, exc)
         try:
             if self._begun:
                 self.operator.end()

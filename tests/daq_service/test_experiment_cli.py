@@ -45,6 +45,26 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
     assert meta["tare"]["source"] == "measured" and "token" not in meta["configuration"]
     assert meta["state"] == "completed" and meta["error"] == "" and len(meta["rows"]) == 5 and meta["finished_at"]
     assert not (folder / "rows.json").exists()  # metadata.json has the rows
+    # The run's recording: every sample from its start to its end, its own tare at the seq it took
+    # effect, and a replay of it to the recorded forces.
+    from daq_service.recording.replay import replay_recording
+    from tests.recording.helpers import NS, forces, linear_messages, raw_seqs
+
+    seqs = raw_seqs(folder / "run.mcap")
+    assert len(seqs) > 1000 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    msgs, tail = linear_messages(folder / "run.mcap")
+    assert tail == "", "finished, with its summary"
+    tares = [json.loads(m.data) for _, c, m in msgs if c.topic == f"{NS}/context/tare"]
+    assert [t["source"] for t in tares] == ["model", "measured"]  # a fresh data folder: the model's, then the run's
+    assert tares[-1]["offsets_m"] == meta["tare"]["offsets_m"] and seqs[0] < tares[-1]["seq"] <= seqs[-1]
+    replay_recording(folder / "run.mcap", tmp_path / "replayed.csv")
+    with open(tmp_path / "replayed.csv") as f:
+        replayed = {int(r["seq"]): [float(r[k]) for k in ("fx", "fy", "fz")] for r in csv.DictReader(f)}
+    recorded = forces(folder / "run.mcap")
+    assert set(replayed) == set(recorded) == set(seqs)
+    # A run's recording begins mid-stream (the estimator's warm start is the live one's), so to
+    # 1e-9 N, not to the bit.
+    assert max(abs(a - b) for s in seqs for a, b in zip(replayed[s], recorded[s], strict=True)) < 1e-9
 
 
 def test_a_zero_load_step_has_no_error_percentage_and_is_plotted(tmp_path):
