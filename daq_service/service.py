@@ -137,7 +137,7 @@ def _ros_domain_id() -> int:
     value = os.environ.get("ROS_DOMAIN_ID", "").strip()
     if not value:
         return 0
-    if not value.isdigit() or int(value) > 232:
+    if not (value.isascii() and value.isdigit()) or int(value) > 232:
         raise ValueError(f"ROS_DOMAIN_ID={value!r}: give a domain from 0 to 232, or unset it (domain 0)")
     return int(value)
 
@@ -248,6 +248,11 @@ class Service:
         assert r.path is not None
         rotating = bool(r.rotate_mb or r.rotate_s)
         check_record_path(rotated_path(r.path, 1) if rotating else r.path)  # one line, before the child starts
+        if rotating and (taken := sorted(r.path.parent.glob(f"{r.path.stem}-[0-9][0-9][0-9][0-9]{r.path.suffix}"))):
+            raise ValueError(
+                f"record path {r.path}: {taken[0].name} exists, and a rotation would come to it: give another "
+                "name, or move the old files away"
+            )
         self.recorder = self._recorder(r.path, round(r.rotate_mb * 1e6) if r.rotate_mb else None, r.rotate_s)
         self.pipeline.sinks.append(InlineRunner(self.recorder))
 
@@ -375,4 +380,12 @@ class Service:
         )
         if (rec := self.recorder) is not None:
             files = str(rec.files[0]) if len(rec.files) == 1 else f"{len(rec.files)} files, {rec.files[0]} ..."
-            print(f"recorded: {rec.samples} samples in {files}; {rec.dropped} dropped by the recorder", file=sys.stderr)
+            if rec.failed:
+                print(
+                    f"recorded: the recording stopped early ({rec.failed}): {rec.handed_over} samples handed over "
+                    f"to it, {rec.dropped} dropped since; {files} reads up to its last complete chunk",
+                    file=sys.stderr,
+                )
+            else:
+                dropped = rec.dropped
+                print(f"recorded: {rec.samples} samples in {files}; {dropped} dropped by the recorder", file=sys.stderr)

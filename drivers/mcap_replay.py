@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -70,7 +71,7 @@ class McapMessages:
                 item = next(messages)
             except StopIteration:
                 return
-            except (McapError, EOFError, ValueError) as exc:  # a record or chunk cut short
+            except (McapError, EOFError, ValueError, struct.error) as exc:  # a record, chunk or summary cut short
                 self.truncated = f"{type(exc).__name__}: {exc}".rstrip(": ")
                 return
             yield item
@@ -127,8 +128,11 @@ class McapReplayDriver:
     def open(self) -> None:
         if not self.path.is_file():
             raise DeviceNotFound(f"{self.path}: the recording is gone")
-        self._samples = raw_samples(self.path, self.channel_names)
-        self._next, self._device_t0, self._last_seq = None, None, None
+        # Reopened (after a fault), it goes on after the last sample it gave, never from the start again.
+        after = self._last_seq
+        samples = raw_samples(self.path, self.channel_names)
+        self._samples = samples if after is None else (s for s in samples if s.seq > after)
+        self._next, self._device_t0 = None, None
 
     def close(self) -> None:
         self._samples = None
@@ -156,7 +160,8 @@ class McapReplayDriver:
         if self._last_seq is not None and s.seq > self._last_seq + 1:
             self.counters.gaps += s.seq - self._last_seq - 1
         self._last_seq = s.seq
-        return Sample(s.seq, time.monotonic(), time.time(), s.t_device, s.values, s.status, s.t_device_host)
+        # New host times; the recording's device-to-host mapping was that run's, not this one's.
+        return Sample(s.seq, time.monotonic(), time.time(), s.t_device, s.values, s.status)
 
 
 def _is_driver(d: McapReplayDriver) -> Driver:

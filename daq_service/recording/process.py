@@ -83,6 +83,7 @@ class RecorderProcess:
         self.files: list[Path] = [Path(init["path"])]
         self.samples = 0  # counted by the child at its end; until then what was handed over
         self.dropped = 0
+        self.failed = ""  # why the recording stopped before the service did ("" while it goes on)
         self._sent_rows = 0
         self._state_fn, self._describe_tare, self._describe_calibration = state, describe_tare, describe_calibration
         self._queue: deque[np.ndarray | bytes] = deque()  # rows, or control frames in their order
@@ -111,6 +112,8 @@ class RecorderProcess:
     # the loop's side: cheap
     def handle(self, r: Reading) -> None:
         if self._closed:
+            if self.failed:  # the child is gone: every reading from here on is lost, and counted
+                self.dropped += 1
             return
         if r.offsets is not self._offsets:
             self._offsets = r.offsets
@@ -136,6 +139,7 @@ class RecorderProcess:
     # the hand-over thread: batches to the pipe
     def _hand_over(self) -> None:
         queue, last_state, last_dropped, next_poll = self._queue, None, 0, 0.0
+        in_batch = 0  # rows taken from the queue and not yet written to the pipe
         try:
             while True:
                 stopping = self._stop.is_set()
@@ -155,23 +159,32 @@ class RecorderProcess:
                     if isinstance(item, bytes):
                         if rows:
                             out.append(_frame(b"R", np.stack(rows).tobytes()))
-                            self._sent_rows += len(rows)
                             rows = []
                         out.append(item)
                     else:
                         rows.append(item)
+                        in_batch += 1
                 if rows:
                     out.append(_frame(b"R", np.stack(rows).tobytes()))
-                    self._sent_rows += len(rows)
                 if out:
                     self._pipe.write(b"".join(out))  # releases the lock while the pipe is full
                     self._pipe.flush()
+                    self._sent_rows += in_batch
+                    in_batch = 0
                 if stopping:
                     return
                 self._stop.wait(PERIOD_S)
         except (BrokenPipeError, OSError, ValueError) as exc:
+            self.failed = f"the recorder's process is gone ({type(exc).__name__}: {exc})"
             self._closed = True
-            log.error("the recorder's process is gone (%s): recording stopped, acquisition goes on", exc)
+            self.dropped += in_batch + sum(1 for item in queue if not isinstance(item, bytes))
+            queue.clear()
+            log.error("%s: recording stopped, acquisition goes on", self.failed)
+
+    @property
+    def handed_over(self) -> int:
+        """Readings written to the child's pipe (what it records unless it dies first)."""
+        return self._sent_rows
 
     def counters(self) -> dict[str, int]:
         return {"dropped": self.dropped, "handed_over": self._sent_rows}
@@ -200,6 +213,8 @@ class RecorderProcess:
             log.error("the recorder's process did not finish its file within 60 s: killed")
             self.proc.kill()
             out, _ = self.proc.communicate()
+        if self.proc.returncode and not self.failed:
+            self.failed = f"the recorder's process ended with status {self.proc.returncode}"
         lines = out.decode().strip().splitlines()
         if lines:
             try:
@@ -263,6 +278,7 @@ def child_main() -> int:
     offsets: np.ndarray | None = None
     correction: Fit | None = None
     nan3 = np.full(3, np.nan)
+    status = 0
     try:
         while (head := _read_exact(stdin, FRAME.size)) is not None:
             kind, size = FRAME.unpack(head)
@@ -309,10 +325,13 @@ def child_main() -> int:
                 Dropped.dropped = int(json.loads(payload)["dropped"])
             elif kind == b"Q":
                 break
+    except Exception as exc:  # noqa: BLE001 - one line for the operator (a full disk, a file in the way); the service counts the rest
+        print(f"daq-service: the recording stopped: {exc}", file=sys.stderr, flush=True)
+        status = 1
     finally:
         rec.close()
         print(json.dumps({"samples": rec.samples, "files": [str(p) for p in rec.files]}), file=stdout, flush=True)
-    return 0
+    return status
 
 
 if __name__ == "__main__":

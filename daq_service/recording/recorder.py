@@ -65,6 +65,7 @@ PROFILE = "ros2"
 CHUNK_BYTES = 256 * 1024
 FLUSH_S = 1.0
 STATE_PERIOD_S = 1.0
+SIZE_CHECK_S = 0.5  # how often a rotation by size looks at the file's size
 LAYOUT = "1"
 TARE_SCHEMA, CALIBRATION_SCHEMA, EVENT_SCHEMA = "miri_daq/Tare", "miri_daq/Calibration", "miri_daq/Event"
 
@@ -224,7 +225,7 @@ class McapRecorder:
         self._offsets: np.ndarray | None = None
         self._correction: Fit | None = None
         self._exceeded: tuple[str, ...] = ()
-        self._opened_mono = 0.0
+        self._opened_mono = self._size_checked = 0.0
         self._flushed_mono = 0.0
         self._closed = False
         self._open(self._next_path())
@@ -278,7 +279,7 @@ class McapRecorder:
                 context=ctx,
             )
         self._fresh = True
-        self._opened_mono = self._flushed_mono = time.monotonic()
+        self._opened_mono = self._flushed_mono = self._size_checked = time.monotonic()
 
     def _write_context(self, r: Reading) -> None:
         """A file's first sample: the metadata, the attachments, the tare and calibration in use."""
@@ -342,7 +343,10 @@ class McapRecorder:
     def _rotate_due(self, now: float) -> bool:
         if self.rotate_s is not None and now - self._opened_mono >= self.rotate_s:
             return True
-        return self.rotate_bytes is not None and self.files[-1].stat().st_size >= self.rotate_bytes
+        if self.rotate_bytes is None or now - self._size_checked < SIZE_CHECK_S:
+            return False
+        self._size_checked = now  # a stat twice a second, not per sample
+        return self.files[-1].stat().st_size >= self.rotate_bytes
 
     def _finish_file(self) -> None:
         if self._writer is not None:

@@ -13,6 +13,7 @@ or MCAP (the recording's channels, made again from the replayed readings).
 from __future__ import annotations
 
 import json
+import struct
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,12 +21,13 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
 from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from daq_service.bench.calibration import Fit
-from daq_service.offline import write_table
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
 from daq_service.recording.recorder import CALIBRATION_SCHEMA, TARE_SCHEMA, Context, McapRecorder
@@ -77,7 +79,7 @@ def read_recording(path: str | Path) -> Recording:
                 record = next(records)
             except StopIteration:
                 break
-            except (McapError, EOFError, ValueError) as exc:
+            except (McapError, EOFError, ValueError, struct.error) as exc:  # a record, chunk or summary cut short
                 rec.truncated = f"{type(exc).__name__}: {exc}".rstrip(": ")
                 break
             if isinstance(record, Schema):
@@ -275,6 +277,8 @@ def replay_recording(
         raise ValueError(f"--output {output}: give a file ending in .csv, .parquet or .mcap")
     if not output.parent.is_dir():
         raise ValueError(f"--output {output}: the folder {output.parent} does not exist; create it first")
+    if output.exists():
+        raise ValueError(f"--output {output}: the file exists and is kept; give another name, or move it away")
     try:
         rp = replayer(path, mechanism, model, calibration)
     except (tomllib.TOMLDecodeError, MechanismError) as exc:
@@ -302,11 +306,38 @@ def replay_recording(
         finally:
             recorder.close()
     else:
-        readings: list[Reading] = []
-        for r in rp.readings():
-            readings.append(r)
-            gaps += 0 if last is None else max(r.seq - last - 1, 0)
-            last = r.seq
-        n = len(readings)
-        write_table(_table(readings), output)
+        # In parts of PART_ROWS readings, each written as it is made: a long recording needs no
+        # more memory than a short one.
+        parquet = output.suffix.lower() == ".parquet"
+        writer: pq.ParquetWriter | pacsv.CSVWriter | None = None
+        part: list[Reading] = []
+        try:
+            for r in rp.readings():
+                part.append(r)
+                gaps += 0 if last is None else max(r.seq - last - 1, 0)
+                n, last = n + 1, r.seq
+                if len(part) == PART_ROWS:
+                    writer = _write_part(writer, _table(part), output, parquet)
+                    part = []
+            if part or writer is None:
+                writer = _write_part(writer, _table(part), output, parquet)
+        finally:
+            if writer is not None:
+                writer.close()
     return ReplayResult(n, output, rp.recording.truncated, gaps)
+
+
+PART_ROWS = 50_000
+
+
+def _write_part(
+    writer: pq.ParquetWriter | pacsv.CSVWriter | None, table: pa.Table, output: Path, parquet: bool
+) -> pq.ParquetWriter | pacsv.CSVWriter:
+    if writer is None:
+        writer = (
+            pq.ParquetWriter(output, table.schema, use_dictionary=["reason"])
+            if parquet
+            else pacsv.CSVWriter(output, table.schema)
+        )
+    writer.write_table(table)
+    return writer

@@ -6,7 +6,8 @@ What rmw_zenoh_cpp puts on zenoh, and so what this puts (``docs/design.md`` of r
                  e.g. 0/miri/bench/measured_cf/geometry_msgs::msg::dds_::WrenchStamped_/RIHS01_8dc3...
                  payload: CDR little-endian with its 4-byte header; attachment (33 bytes, zenoh-ext's
                  serialisation): int64 sequence number (from 1, per publisher), int64 source timestamp
-                 (ns since the epoch), the 16-byte GID (length-prefixed)
+                 (ns since the epoch), the 16-byte GID (length-prefixed; XXH3-128 of the publisher's
+                 liveliness token, as rmw_zenoh makes it)
     liveliness   @ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/<node>
                  [/<topic>/<type>/<hash>/<qos>], "/" written "%", kind NN (node), MP (publisher),
                  SS (service server); what ``ros2 node list`` and ``ros2 topic list`` read
@@ -16,14 +17,13 @@ What rmw_zenoh_cpp puts on zenoh, and so what this puts (``docs/design.md`` of r
 The node is ``miri_daq`` in the namespace ``/miri/<device>``: topics ``/miri/<device>/measured_cf``
 and so on (``daq_service.ros2.messages``), the service ``/miri/<device>/tare`` (std_srvs/srv/Trigger).
 Publishers use ROS 2's default QoS (reliable, volatile, keep last 10), which ``ros2 topic echo``
-matches. The measured streams' puts use congestion control DROP as the JSON streams' do: a ROS
-subscriber whose link stays full loses samples of its own (gaps in the attachment's sequence
-numbers) and holds up neither the loop nor anyone else.
+matches. Every publisher uses congestion control DROP, as rmw_zenoh's do for a keep-last history
+(and as the JSON measured streams do): a ROS subscriber whose link stays full loses samples of its
+own (gaps in the attachment's sequence numbers) and holds up neither the loop nor anyone else.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import threading
 import time
@@ -31,6 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import xxhash
 import zenoh
 from zenoh.ext import Int64, z_deserialize, z_serialize
 
@@ -65,9 +66,12 @@ def read_attachment(att: zenoh.ZBytes) -> tuple[int, int, bytes]:
     return int(seq), int(t_ns), bytes(gid)
 
 
-def _gid(zid: str, entity_id: int) -> bytes:
-    """A GID stable for this session's entity and unique across sessions (16 bytes)."""
-    return hashlib.blake2b(f"{zid}/{entity_id}".encode(), digest_size=16).digest()
+def gid(token: str) -> bytes:
+    """An entity's GID as rmw_zenoh makes it (``liveliness_utils.cpp``, ``Entity``): XXH3's 128-bit
+    hash of its liveliness token, the low 64 bits then the high 64, each as the host (little-endian)
+    lays it out. What ``ros2 topic info -v`` shows for the publisher, and what its subscribers get."""
+    h = xxhash.xxh3_128_intdigest(token.encode())
+    return (h & (2**64 - 1)).to_bytes(8, "little") + (h >> 64).to_bytes(8, "little")
 
 
 class Ros2Node:
@@ -132,21 +136,23 @@ class Ros2Node:
 
     def _declare_publisher(self, topic: str, type_name: str) -> tuple[Any, bytes, list[int]]:
         entity_id, name = self._entity_id(), self.topic(topic)
-        measured = topic.startswith("measured_")
+        # DROP, as rmw_zenoh's publishers of a keep-last history (``rmw_publisher_data.cpp``)
         pub = self.session.declare_publisher(
             data_key(self.domain_id, name, type_name),
-            congestion_control=zenoh.CongestionControl.DROP if measured else zenoh.CongestionControl.BLOCK,
+            congestion_control=zenoh.CongestionControl.DROP,
             reliability=zenoh.Reliability.RELIABLE,
         )
-        self._tokens.append(self.session.liveliness().declare_token(self._token(entity_id, "MP", name, type_name)))
-        return pub, _gid(self.zid, entity_id), [0]
+        token = self._token(entity_id, "MP", name, type_name)
+        self._tokens.append(self.session.liveliness().declare_token(token))
+        return pub, gid(token), [0]
 
     def _declare_service(self, service: str, type_name: str, handler: Callable[[zenoh.Query], None]) -> Any:
         entity_id, name = self._entity_id(), self.topic(service)
-        self._service_gid = _gid(self.zid, entity_id)
+        token = self._token(entity_id, "SS", name, type_name)
+        self._service_gid = gid(token)
         self._service_key = data_key(self.domain_id, name, type_name)
         queryable = self.session.declare_queryable(self._service_key, handler, complete=True)
-        self._tokens.append(self.session.liveliness().declare_token(self._token(entity_id, "SS", name, type_name)))
+        self._tokens.append(self.session.liveliness().declare_token(token))
         return queryable
 
     def _publish(self, topic: str, payload: bytes | bytearray) -> None:

@@ -62,9 +62,11 @@ def test_bench_i_on_the_simulator_within_one_percent(tmp_path):
         replayed = {int(r["seq"]): [float(r[k]) for k in ("fx", "fy", "fz")] for r in csv.DictReader(f)}
     recorded = forces(folder / "run.mcap")
     assert set(replayed) == set(recorded) == set(seqs)
-    # A run's recording begins mid-stream (the estimator's warm start is the live one's), so to
-    # 1e-9 N, not to the bit.
-    assert max(abs(a - b) for s in seqs for a, b in zip(replayed[s], recorded[s], strict=True)) < 1e-9
+    # A run's recording begins mid-stream: its first samples were solved live from a warm start the
+    # file does not hold (to 1e-6 N); from the run's tare on, which resets it, the same to 1e-9 N.
+    err = {s: max(abs(a - b) for a, b in zip(replayed[s], recorded[s], strict=True)) for s in seqs}
+    assert max(err.values()) < 1e-6
+    assert max(e for s, e in err.items() if s >= tares[-1]["seq"]) < 1e-9
 
 
 def test_a_zero_load_step_has_no_error_percentage_and_is_plotted(tmp_path):

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -28,7 +31,7 @@ def _context(path: Path, topic: str) -> list[dict]:
     return [json.loads(m.data) for _, c, m in msgs if c.topic == f"{NS}/context/{topic}"]
 
 
-def test_a_tare_is_recorded_at_its_seq_and_replays_exactly(tmp_path) -> None:
+def test_a_tare_is_recorded_at_its_seq_and_replays_exactly(tmp_path, monkeypatch) -> None:
     path = tmp_path / "tare.mcap"
     settings = load_settings(
         None,
@@ -71,6 +74,16 @@ def test_a_tare_is_recorded_at_its_seq_and_replays_exactly(tmp_path) -> None:
     assert np.abs(np.subtract(tares[1]["offsets_m"], tares[0]["offsets_m"])).max() > 1e-9
     at = seqs.index(tares[1]["seq"])
     assert np.linalg.norm(a[at + 200] - a[at - 1]) > 0.5  # the load hung after the tare is read
+    # CSV and Parquet are written in parts as the replay goes: in parts of 1,000 the same rows and
+    # values as the recorded forces, every sample once.
+    import daq_service.recording.replay as replay_module
+
+    monkeypatch.setattr(replay_module, "PART_ROWS", 1000)
+    for out in (tmp_path / "parts.csv", tmp_path / "parts.parquet"):
+        replay_recording(path, out)
+        t = (pq.read_table(out) if out.suffix == ".parquet" else pacsv.read_csv(out)).to_pydict()
+        assert t["seq"] == seqs, out
+        np.testing.assert_allclose(np.column_stack([t["fx"], t["fy"], t["fz"]]), a, rtol=0, atol=1e-9, equal_nan=True)
 
 
 @pytest.mark.parametrize("after_s", [0.7, 2.3, 4.1])
@@ -129,12 +142,13 @@ def test_a_killed_service_leaves_its_recording_finished(tmp_path) -> None:
     assert len(seqs) >= 1000 and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def test_rotation_by_duration_loses_nothing(tmp_path) -> None:
+@pytest.mark.parametrize("rotate", [["--record-rotate-s", "2"], ["--record-rotate-mb", "0.3"]], ids=["2 s", "0.3 MB"])
+def test_rotation_loses_nothing(tmp_path, rotate) -> None:
     path = tmp_path / "rot.mcap"
     out = subprocess.run(
         daq_command(
             "run", "--rate", "1000", "--duration", "7", "--no-api", "--no-zenoh", "--quiet",
-            "--record", str(path), "--record-rotate-s", "2",
+            "--record", str(path), *rotate,
         ),
         check=False, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
@@ -149,9 +163,21 @@ def test_rotation_by_duration_loses_nothing(tmp_path) -> None:
             assert reader.get_summary() is not None  # each finished, each alone
             names = {a.name for a in reader.iter_attachments()}
         assert {"mechanism.toml", "settings.json", "tare.json", "calibration.json"} <= names
+        if rotate[0] == "--record-rotate-mb" and f != files[-1]:
+            # the size is looked at twice a second: a file ends within half a second's data past the limit
+            assert 0.3e6 <= f.stat().st_size < 0.3e6 + 0.5 * 400e3, f.stat().st_size
         seqs = raw_seqs(f)
         assert _context(f, "tare")[0]["seq"] == seqs[0] == _context(f, "calibration")[0]["seq"]
-        assert replay_recording(f, f.with_suffix(".csv")).samples == len(seqs)
+        replayed = f.with_suffix(".csv")
+        assert replay_recording(f, replayed).samples == len(seqs)
+        # Each file alone replays to its recorded forces: its first samples from a cold start (the live
+        # estimator had a warm one), to 1e-6 N; from its 50th on, to 1e-9 N.
+        t = pacsv.read_csv(replayed).to_pydict()
+        live = forces(f)
+        err = np.array(
+            [np.abs(np.array([t["fx"][i], t["fy"][i], t["fz"][i]]) - live[q]).max() for i, q in enumerate(t["seq"])]
+        )
+        assert np.nanmax(err) < 1e-6 and np.nanmax(err[50:]) < 1e-9, (f.name, np.nanmax(err), np.nanmax(err[50:]))
         every += seqs
     assert every == list(range(every[0], every[0] + len(every)))
     assert len(every) == stopped_samples(out.stderr)
@@ -192,6 +218,52 @@ def test_record_into_a_missing_folder(tmp_path, capsys) -> None:
     err = _error(["run", "--no-api", "--no-zenoh", "--quiet", "--duration", "1", "--record", str(target)], capsys)
     assert "does not exist" in err and "mkdir -p" in err
     assert not target.parent.exists()
+
+
+def test_record_never_overwrites_a_recording(tmp_path, capsys) -> None:
+    """An existing file, or one a rotation would come to, is refused at the start and kept."""
+    old = tmp_path / "run.mcap"
+    old.write_bytes(b"an earlier recording")
+    err = _error(["run", "--no-api", "--no-zenoh", "--quiet", "--duration", "1", "--record", str(old)], capsys)
+    assert "exists and is kept" in err
+    later = tmp_path / "rot-0002.mcap"
+    later.write_bytes(b"an earlier rotation")
+    argv = ["run", "--no-api", "--no-zenoh", "--quiet", "--duration", "1", "--record", str(tmp_path / "rot.mcap")]
+    err = _error([*argv, "--record-rotate-s", "1"], capsys)
+    assert "rot-0002.mcap exists" in err
+    assert old.read_bytes() == b"an earlier recording" and later.read_bytes() == b"an earlier rotation"
+    assert not (tmp_path / "rot-0001.mcap").exists()
+
+
+def test_a_recorder_that_dies_is_said_and_its_losses_counted(tmp_path) -> None:
+    """The recorder's process killed under a running service: acquisition goes on, and the stop
+    line says the recording stopped early, with every reading it lost counted."""
+    path = tmp_path / "dies.mcap"
+    procs = Processes()
+    try:
+        p = procs.start(
+            "run", "--rate", "1000", "--duration", "6", "--no-api", "--no-zenoh", "--quiet", "--record", str(path)
+        )
+        wait_until(lambda: path.exists() and path.stat().st_size > 0, timeout=60)
+        time.sleep(1.0)
+        child = subprocess.run(
+            ["pgrep", "-P", str(p.pid), "-f", "recording.process"], check=False, capture_output=True, text=True
+        )
+        (pid,) = child.stdout.split()
+        os.kill(int(pid), signal.SIGKILL)
+        _, err = p.communicate(timeout=60)
+    finally:
+        procs.close()
+    assert p.returncode == 0, err
+    stopped = stopped_samples(err)
+    line = next(x for x in err.splitlines() if x.startswith("recorded: "))
+    assert "the recording stopped early" in line, line
+    handed, dropped = (int(x) for x in re.findall(r"(\d+) samples handed over to it, (\d+) dropped", line)[0])
+    assert stopped > 5000 and dropped > 2000, (stopped, line)  # about 4 s of 6 at 1 kHz lost, and counted
+    assert handed + dropped == stopped, line  # every reading either handed over or counted lost
+    seqs = raw_seqs(path)  # what it wrote before it died reads back
+    assert 0 < len(seqs) <= handed and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert "Traceback" not in err
 
 
 def test_record_to_a_file_that_is_not_mcap(tmp_path, capsys) -> None:

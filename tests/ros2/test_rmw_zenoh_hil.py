@@ -17,6 +17,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import xxhash
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from ..conftest import free_port, wait_until, zenoh_session_to
@@ -51,6 +52,17 @@ def dds(name: str) -> str:
 
 def ros_key(domain: int, device: str, topic: str, type_name: str, type_hash: str) -> str:
     return f"{domain}/miri/{device}/{topic}/{dds(type_name)}/{type_hash}"
+
+
+def rmw_gid(token: str) -> bytes:
+    h = xxhash.xxh3_128_intdigest(token.encode())
+    return struct.pack("<QQ", h & (2**64 - 1), h >> 64)
+
+
+def test_the_gid_hash_is_xxh3_128_as_published():
+    # Known answer of XXH3-128 ("hello": low c779cfaa5e523818, high b5e9c1ad071b3e7f), laid out as
+    # rmw_zenoh's memcpy of low64 then high64 does on a little-endian host.
+    assert rmw_gid("hello") == bytes.fromhex("1838525eaacf79c7" + "7f3e1b07adc1e9b5")
 
 
 def decode_attachment(sample) -> tuple[int, int, bytes]:
@@ -108,6 +120,10 @@ def test_every_sample_with_its_attachment_and_the_json_streams_forces(ros_servic
     seqs = np.array([g[0] for g in got])
     assert np.all(np.diff(seqs) == 1), f"gaps in the attachment's sequence at {np.flatnonzero(np.diff(seqs) != 1)[:5]}"
     assert len({g[2] for g in got}) == 1, "one publisher, one GID"
+    # rmw_zenoh's GID: XXH3-128 of the publisher's liveliness token, low 64 bits then high, little-endian
+    tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/7/**", timeout=5.0)]
+    (cf_token,) = [t for t in tokens if "/MP/" in t and "%measured_cf/" in t]
+    assert got[0][2] == rmw_gid(cf_token)
     assert all(g[4] == cf_key for g in got)
     matched = 0
     for _, t_ns, _, msg, _ in got:
@@ -238,7 +254,12 @@ def test_liveliness_lists_the_node_its_publishers_and_the_tare_service(ros_servi
         dds_type, type_hash, qos = publishers[f"%miri%rosbench%{topic}"]
         assert dds_type == dds(type_name)
         assert type_hash == STORE.hash_rihs01(type_name)
-        assert qos.count(":") >= 3
+        assert qos == "::,10:,:,:,,", qos  # ROS 2's default profile, as rmw_zenoh writes it
+        # ... and as rmw_zenoh's keyexpr_to_qos reads it: 6 parts; history, deadline, lifespan and
+        # liveliness with 2, 2, 2 and 3 sub-parts.
+        parts = qos.split(":")
+        assert len(parts) == 6 and [len(p.split(",")) for p in parts[2:]] == [2, 2, 2, 3]
+        assert parts[2].split(",")[1] == "10"
     assert publishers["%miri%rosbench%measured_cf"][1] == WRENCH_HASH
     services = [t.split("/") for t in tokens if t.split("/")[5] == "SS"]
     assert [s[9:12] for s in services] == [["%miri%rosbench%tare", "std_srvs::srv::dds_::Trigger_", TRIGGER_HASH]]
