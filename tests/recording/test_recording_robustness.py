@@ -114,6 +114,32 @@ def test_a_kill_of_everything_leaves_a_file_readable_to_its_last_chunk(tmp_path,
     assert result.samples == len(seqs)
 
 
+def test_a_file_cut_anywhere_replays_to_its_last_chunk_or_says_why(tmp_path, capsys) -> None:
+    """A finished recording cut in its header, in a chunk, in its summary and one byte short: each
+    replays what it holds, or is refused in one line (nothing to replay yet); never a traceback."""
+    path = tmp_path / "whole.mcap"
+    assert (
+        main(["run", "--rate", "1000", "--duration", "3", "--no-api", "--no-zenoh", "--quiet", "--record", str(path)])
+        == 0
+    )
+    capsys.readouterr()
+    data = path.read_bytes()
+    whole = len(raw_seqs(path))
+    for cut in (14, 28, 98, 300, len(data) // 2, len(data) - 5000, len(data) - 100, len(data) - 1):
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(data[:cut])
+        code = main(["replay", str(part), "--output", str(tmp_path / f"cut{cut}.csv")])
+        err = capsys.readouterr().err.strip()
+        assert "Traceback" not in err
+        if code == 0:
+            rows = pacsv.read_csv(tmp_path / f"cut{cut}.csv").num_rows
+            assert 0 < rows <= whole, (cut, rows)
+            if cut >= len(data) - 5000:  # in the summary: every sample is in the data before it
+                assert rows == whole, (cut, rows, whole)
+        else:
+            assert code == 2 and err.count("\n") == 0 and "no raw samples" in err, (cut, err)
+
+
 def test_a_killed_service_leaves_its_recording_finished(tmp_path) -> None:
     """SIGKILL of the service alone: its recorder's process sees its pipe close and finishes the
     file, summary and all, with every sample handed over before the kill."""
