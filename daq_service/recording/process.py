@@ -262,17 +262,19 @@ def child_main() -> int:
         lambda: latest["calibration"],
     )
 
-    class Dropped:
-        dropped = 0
-
+    drops = [0]  # the service's count of readings it could not hand over (D frames)
     try:
         rec = McapRecorder(
-            Path(init["path"]), context, init.get("rotate_bytes"), init.get("rotate_s"), lambda: latest["state"]
+            Path(init["path"]),
+            context,
+            init.get("rotate_bytes"),
+            init.get("rotate_s"),
+            lambda: latest["state"],
+            lambda: drops[0],
         )
     except ValueError as exc:
         print(f"error: {exc}", file=stdout, flush=True)
         return 2
-    rec.runner = Dropped()  # type: ignore[assignment]  # the service's drop count, for the file's events
     print("ready", file=stdout, flush=True)
     n, width = mech.n_cables, row_width(mech.n_cables)
     offsets: np.ndarray | None = None
@@ -322,7 +324,7 @@ def child_main() -> int:
             elif kind == b"S":
                 latest["state"] = json.loads(payload)
             elif kind == b"D":
-                Dropped.dropped = int(json.loads(payload)["dropped"])
+                drops[0] = int(json.loads(payload)["dropped"])
             elif kind == b"Q":
                 break
     except Exception as exc:  # noqa: BLE001 - one line for the operator (a full disk, a file in the way); the service counts the rest

@@ -56,7 +56,6 @@ from drivers.mcap_replay import RAW_SCHEMA
 
 if TYPE_CHECKING:
     from daq_service.bench.calibration import Fit
-    from daq_service.sinks.base import Runner
     from estimators.mechanism import Mechanism
 
 log = logging.getLogger(__name__)
@@ -189,9 +188,11 @@ class Context:
 
 
 class McapRecorder:
-    """A sink writing MCAP (run by a ``SinkRunner``: its own thread). ``state`` gives the
-    operating state (as ``Service._state``), written at each change and once a second from a
-    thread of its own; without it, no operating_state messages."""
+    """A sink writing MCAP: in the recorder's process for a live service (``recording.process``),
+    in the caller's thread for a replay's output. ``state`` gives the operating state (as
+    ``Service._state``), written at each change and once a second from a thread of its own; without
+    it, no operating_state messages. ``dropped`` gives the readings lost before they reached it (the
+    service's count), written as ``dropped`` events."""
 
     name = "recorder"
 
@@ -202,6 +203,7 @@ class McapRecorder:
         rotate_bytes: int | None = None,
         rotate_s: float | None = None,
         state: Callable[[], dict[str, str]] | None = None,
+        dropped: Callable[[], int] | None = None,
     ) -> None:
         self.path = check_record_path(path)
         self.context = context
@@ -212,7 +214,7 @@ class McapRecorder:
         self.cdr = CdrEncoder(mech.frame_id, mech.cable_names)  # the readings' (the sink's thread)
         lowpass_hz = (context.settings.get("zenoh") or {}).get("lowpass_hz")
         self.lowpass = LowPass(lowpass_hz) if lowpass_hz else None
-        self.runner: Runner | None = None  # set by whoever runs it, for its drop count
+        self._dropped_fn = dropped
         self.files: list[Path] = []
         self.samples = 0
         self.messages = 0
@@ -394,9 +396,8 @@ class McapRecorder:
             self._add_json("context/calibration", self._calibration_message(r), r)
             self._event({"type": "calibration", "t": s.t_wall, "seq": r.seq, "applied": r.correction is not None})
             self._correction = r.correction
-        runner = self.runner
-        if runner is not None and runner.dropped != self._dropped_seen:
-            lost, self._dropped_seen = runner.dropped - self._dropped_seen, runner.dropped
+        if self._dropped_fn is not None and (dropped := self._dropped_fn()) != self._dropped_seen:
+            lost, self._dropped_seen = dropped - self._dropped_seen, dropped
             self._event({"type": "dropped", "t": s.t_wall, "seq": r.seq, "readings": lost})
         raw = {
             "seq": s.seq,
