@@ -164,6 +164,16 @@ def _add_run(sub: Subparsers[Parser]) -> None:
         help="the simulated springs are S times as stiff as the mechanism file says",
     )
     p.add_argument(
+        "--sim-mass-scale", type=positive, metavar="S", help="the simulated A is S times as heavy as the file says"
+    )
+    p.add_argument(
+        "--sim-com-offset-mm",
+        type=finite,
+        nargs=3,
+        metavar=("DX", "DY", "DZ"),
+        help="the simulated A's centre of mass this far (mm, A frame) from where the file says",
+    )
+    p.add_argument(
         "--stiffness-uncertainty",
         type=finite,
         metavar="U",
@@ -411,6 +421,10 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["ramp_s"] = a.sim_ramp
     if a.sim_stiffness_scale is not None:
         driver["stiffness_scale"] = a.sim_stiffness_scale
+    if a.sim_mass_scale is not None:
+        driver["mass_scale"] = a.sim_mass_scale
+    if a.sim_com_offset_mm is not None:
+        driver["com_offset_mm"] = a.sim_com_offset_mm
     if a.stiffness_uncertainty is not None:
         driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sensor_noise is not None:

@@ -52,6 +52,8 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
             damping_n_s_per_m=d.damping_n_s_per_m,
             ramp_s=d.ramp_s,
             stiffness_scale=d.stiffness_scale,
+            mass_scale=d.mass_scale,
+            com_offset_m=None if d.com_offset_mm is None else np.asarray(d.com_offset_mm) * 1e-3,
         )
     if d.type == "replay" and str(d.port).lower().endswith(".mcap"):
         return create_driver("mcap_replay", path=d.port, channel_names=mech.cable_names)

@@ -40,6 +40,13 @@ class DriverSettings(_Section):
     )
     ramp_s: float = Field(default=0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
     stiffness_scale: float = Field(default=1.0, gt=0, description="the simulated springs are this many times stiffer")
+    mass_scale: float = Field(default=1.0, gt=0, description="the simulated mobile part A is this many times heavier")
+    com_offset_mm: list[Annotated[float, Field(allow_inf_nan=False)]] | None = Field(
+        default=None,
+        min_length=2,
+        max_length=3,
+        description="the simulated A's centre of mass moved by this, mm, A frame",
+    )
     bus: dict[str, Any] = Field(
         default_factory=lambda: {"interface": "virtual", "channel": "miri"},
         description="CAN: handed to can.Bus as it is (interface, channel, bitrate, ...)",

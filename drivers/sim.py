@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from drivers.base import DriverBase, DriverError, Sample, Status
 from estimators.mechanism import Mechanism
 from simulated_hw.bench import SimulatedBench
@@ -23,6 +25,8 @@ class SimDriver(DriverBase):
         damping_n_s_per_m: float | None = None,
         ramp_s: float = 0.0,
         stiffness_scale: float = 1.0,
+        mass_scale: float = 1.0,
+        com_offset_m: np.ndarray | None = None,
     ) -> None:
         super().__init__(mechanism.cable_names)
         self.bench = SimulatedBench(
@@ -33,6 +37,8 @@ class SimDriver(DriverBase):
             seed=seed,
             damping_n_s_per_m=damping_n_s_per_m,
             stiffness_scale=stiffness_scale,
+            mass_scale=mass_scale,
+            com_offset_m=com_offset_m,
         )
         self._t0: float | None = None
 

@@ -36,10 +36,19 @@ class SimulatedBench:
         seed: int | None = 0,
         damping_n_s_per_m: float | None = None,
         stiffness_scale: float = 1.0,
+        mass_scale: float = 1.0,
+        com_offset_m: np.ndarray | None = None,
     ) -> None:
-        # The bench's springs may differ from the file: a model error that calibration must find.
+        # The bench may differ from the file: model errors that calibration must find. Springs S
+        # times stiffer; A's mass S times the file's; its centre of mass moved (m, A frame).
         if stiffness_scale != 1.0:
             mech = dataclasses.replace(mech, k_spring=mech.k_spring * stiffness_scale)
+        if mass_scale != 1.0:
+            mech = dataclasses.replace(mech, mass_kg=mech.mass_kg * mass_scale)
+        if com_offset_m is not None and np.any(com_offset_m):
+            xyz = mech.vector3(np.asarray(com_offset_m, float).tolist(), "the simulated centre of mass's offset (m)")
+            offset = np.asarray(xyz, dtype=np.float64)
+            mech = dataclasses.replace(mech, com=mech.com + offset[: mech.dim])
         self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
         self.noise_m, self.scale = noise_m, scale or ChannelScale()
         self.physics = BenchPhysics(mech)
