@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 from pathlib import Path
@@ -55,8 +56,15 @@ def raw_seqs(path: Path) -> list[int]:
 
 def decoded(path: Path, topic: str) -> dict[int, Any]:
     """A finished recording's messages on ``topic``, decoded, by their sample's seq: a sample's
-    messages share its log time, which its raw message's JSON names the seq of."""
-    msgs, _ = linear_messages(path)
+    messages share its log time, which its raw message's JSON names the seq of. Decoded once per
+    file (its size and time say which) and topic: the module's tests share one recording."""
+    st = Path(path).stat()
+    return _decoded(str(path), topic, st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=32)
+def _decoded(path: str, topic: str, _size: int, _mtime: int) -> dict[int, Any]:
+    msgs, _ = linear_messages(Path(path))
     seq_at = {m.log_time: json.loads(m.data)["seq"] for _, c, m in msgs if c.topic == f"{NS}/raw"}
     assert len(seq_at) == len([1 for _, c, _ in msgs if c.topic == f"{NS}/raw"]), "one log time per sample"
     with open(path, "rb") as f:
