@@ -50,6 +50,7 @@ class SimulatedBench:
             offset = np.asarray(xyz, dtype=np.float64)
             mech = dataclasses.replace(mech, com=mech.com + offset[: mech.dim])
         self.mech, self.schedule, self.rate_hz = mech, schedule, rate_hz
+        self._file_gravity = np.asarray(mech.gravity, float).copy()
         self.noise_m, self.scale = noise_m, scale or ChannelScale()
         self.physics = BenchPhysics(mech)
         self._rng = np.random.default_rng(seed)
@@ -62,6 +63,28 @@ class SimulatedBench:
         self.seq = 0
         self._override: tuple[np.ndarray, Balance] | None = None  # one reference: swapped atomically
         self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
+
+    @property
+    def gravity(self) -> np.ndarray:
+        """Gravity as the bench has it now, m/s^2, B frame (the file's until turned)."""
+        return np.asarray(self.mech.gravity, float).copy()
+
+    def set_gravity(self, gravity: np.ndarray | None) -> None:
+        """Turn the bench: gravity in B (m/s^2) in place of the file's, or None to go back to it. The
+        static bench finds its balances under the new gravity (the schedule's, and a load set by
+        hand), and goes to them at the next tick; the bench with dynamics cannot be turned yet."""
+        if self.dynamics is not None:
+            raise ValueError("the simulated bench with dynamics cannot be turned yet: run it without --sim-damping")
+        g = self._file_gravity if gravity is None else np.asarray(gravity, float)
+        xyz = np.asarray(self.mech.vector3(g.tolist(), "gravity (m/s^2, B frame)"), dtype=np.float64)
+        mech = dataclasses.replace(self.mech, gravity=xyz[: self.mech.dim])
+        physics = BenchPhysics(mech)
+        balances = {i: physics.balance(step.force) for i, step in enumerate(self.schedule.steps)}
+        held = self._override
+        # Each reference swapped whole: a tick sees the old bench or the new one (at most one tick a mix
+        # of the schedule's new balances and an old load set by hand).
+        self._balances, self.physics, self.mech = balances, physics, mech
+        self._override = None if held is None else (held[0], physics.balance(held[0]))
 
     def set_load(self, force: np.ndarray | None) -> None:
         """Hang a load at P (N, B frame; 3 numbers) in place of the schedule's, or None to go back to it."""

@@ -50,3 +50,30 @@ def test_a_moved_centre_of_mass_reads_as_the_weights_moment():
 def test_an_offset_of_the_wrong_size_is_refused():
     with pytest.raises(VectorError, match="spatial, give 3 numbers"):
         SimDriver(MECH, schedule="none", com_offset_m=np.array([1e-3, 0.0]))
+
+
+def test_a_turned_bench_reads_the_weights_change_when_gravity_is_not_compensated():
+    """The bench turned 90 degrees about x (gravity along +y in B): an estimator that keeps the
+    file's gravity (-z) reads m (g_B - g_file) at A's centre of mass as an external wrench at P.
+    Issue 18's starting point: what compensating gravity in every pose must remove."""
+    driver = SimDriver(MECH, schedule="none")
+    g_file = MECH.gravity.copy()
+    g_b = np.array([0.0, 9.80665, 0.0])
+    driver.bench.set_gravity(g_b)
+    np.testing.assert_array_equal(driver.bench.gravity, g_b)
+    f, m = mean_wrench(driver)
+    error = MECH.mass_kg * (g_b - g_file)  # (0, 0.196, 0.196) N
+    np.testing.assert_allclose(f, error, atol=2e-4)
+    # Applied at the centre of mass (A's origin), 15 mm below P: (com - P) x F
+    np.testing.assert_allclose(m, np.cross(MECH.com - MECH.point_p, error), atol=1e-5)
+    assert abs(m[0]) > 2e-3
+    driver.bench.set_gravity(None)  # back to the file's: nothing read
+    f, m = mean_wrench(driver)
+    np.testing.assert_allclose(f, 0.0, atol=2e-4)
+    np.testing.assert_allclose(driver.bench.gravity, g_file)
+
+
+def test_a_bench_with_dynamics_is_not_turned():
+    driver = SimDriver(MECH, schedule="none", damping_n_s_per_m=5.0)
+    with pytest.raises(ValueError, match="cannot be turned yet"):
+        driver.bench.set_gravity(np.array([0.0, 9.8, 0.0]))
