@@ -59,7 +59,10 @@ def test_every_sample_of_5_s_at_1khz_arrives_in_order(procs):
     first, encoding = got_cf[0]
     assert encoding.startswith("application/json")
     assert set(first) == {"t", "seq", "force", "torque", "frame", "valid"} and first["frame"] == "B"
-    assert len(first["force"]) == 3 and len(first["torque"]) == 3 and first["valid"] is True
+    assert len(first["force"]) == 3 and len(first["torque"]) == 3 and isinstance(first["valid"], bool)
+    # The first samples may be the validity windows' start (invalid until they fill), and a load step
+    # of bench_ii's a few more: most of 5 s are valid all the same.
+    assert sum(m["valid"] for m, _ in got_cf) >= 0.9 * len(got_cf)
     assert abs(first["t"] - time.time()) < 30
     cp_seqs = np.array([m["seq"] for m in got_cp])
     assert np.all(np.diff(cp_seqs) == 1)
