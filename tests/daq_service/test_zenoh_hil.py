@@ -48,10 +48,12 @@ def test_every_sample_of_5_s_at_1khz_arrives_in_order(procs):
         session.declare_subscriber("miri/bench7/measured_cf", on_cf)
         session.declare_subscriber("miri/*/measured_cp", on_cp)
         wait_until(lambda: len(cf) > 0, timeout=20)
-        # 5 s of the device's clock: 5000 samples, however busy this machine is.
-        wait_until(lambda: len(cf) >= 5000 and len(cp) >= 5000, timeout=20)
+        # 5 s of the device's clock: 5000 samples, however busy this machine is, after the first 100
+        # (while a new subscription spreads through zenoh's routing, its first sample may come ahead
+        # of a few it never gets: seen once in a fresh clone's run).
+        wait_until(lambda: len(cf) >= 5100 and len(cp) >= 5100, timeout=30)
         with lock:
-            got_cf, got_cp = cf[:5000], cp[:5000]
+            got_cf, got_cp = cf[100:5100], cp[100:5100]
     finally:
         session.close()
     seqs = np.array([m["seq"] for m, _ in got_cf])
