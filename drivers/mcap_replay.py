@@ -35,6 +35,11 @@ class RecordingError(DriverError):
     code = "recording_error"
 
 
+# What the mcap library raises for a file that ends mid-record (a kill, a full disk): in a chunk, in
+# the header or in the summary. Every linear reader here stops on these and says the file was cut.
+CUT_SHORT = (McapError, EOFError, ValueError, struct.error)
+
+
 def check_recording(path: str | Path) -> Path:
     """The path, if it names an MCAP file; else a RecordingError saying what to give instead."""
     path = Path(path)
@@ -71,7 +76,7 @@ class McapMessages:
                 item = next(messages)
             except StopIteration:
                 return
-            except (McapError, EOFError, ValueError, struct.error) as exc:  # a record, chunk or summary cut short
+            except CUT_SHORT as exc:
                 self.truncated = f"{type(exc).__name__}: {exc}".rstrip(": ")
                 return
             yield item

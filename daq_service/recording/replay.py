@@ -13,7 +13,6 @@ or MCAP (the recording's channels, made again from the replayed readings).
 from __future__ import annotations
 
 import json
-import struct
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +22,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -33,7 +31,7 @@ from daq_service.reading import Reading
 from daq_service.recording.recorder import CALIBRATION_SCHEMA, TARE_SCHEMA, Context, McapRecorder
 from daq_service.sinks.filters import Limits
 from drivers.base import DriverCounters, DriverError, Sample
-from drivers.mcap_replay import RAW_SCHEMA, RecordingError, check_recording, raw_samples
+from drivers.mcap_replay import CUT_SHORT, RAW_SCHEMA, RecordingError, check_recording, raw_samples
 from estimators.estimator import Estimator
 from estimators.mechanism import Mechanism, MechanismError, load_mechanism, parse_mechanism
 
@@ -79,7 +77,7 @@ def read_recording(path: str | Path) -> Recording:
                 record = next(records)
             except StopIteration:
                 break
-            except (McapError, EOFError, ValueError, struct.error) as exc:  # a record, chunk or summary cut short
+            except CUT_SHORT as exc:
                 rec.truncated = f"{type(exc).__name__}: {exc}".rstrip(": ")
                 break
             if isinstance(record, Schema):
