@@ -20,6 +20,7 @@ The arithmetic is in ``kernels``; this module holds the state and the shapes.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
@@ -29,7 +30,7 @@ from estimators import kernels as K
 from estimators.mechanism import Mechanism, validate_tare
 from estimators.mm1 import MM1ClosedForm
 from estimators.mm3 import mm3_from_moment, mm3_reason
-from estimators.statics import Model
+from estimators.statics import Model, to3
 from estimators.validity import DEFAULT_VALIDITY, ConsistencyTest, ValidityConfig, redundancy_note
 
 WrenchModel = Literal["exact", "paper"]
@@ -90,8 +91,37 @@ def per_cable(value: float | np.ndarray, name: str, mech: Mechanism) -> np.ndarr
     return np.broadcast_to(v, (mech.n_cables,)).copy()
 
 
+GRAVITY_ROW, REFERENCE_WEIGHT_ROW = 2, 6  # rows of the kernels' ``vectors``: A's weight now, and at the reference
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What elongations are measured from: A's unloaded balance under ``gravity`` (m/s^2, B frame)
+    with the body the estimator assumes (``mass_kg``, ``com`` in m, A frame). A tare taken at one
+    orientation of the base is its reference; at another, the exact model carries the difference
+    between the two unloaded balances (``Estimator.set_gravity``). Built off the loop (a solve, a few
+    ms), swapped in whole at a sample boundary (``Estimator.use``)."""
+
+    gravity: np.ndarray  # 3, m/s^2, B frame
+    mass_kg: float
+    com: np.ndarray  # 3, m, A frame
+    p0: np.ndarray
+    S0: np.ndarray
+    Q0: np.ndarray
+    l0: np.ndarray
+    T0: np.ndarray
+    tip0: np.ndarray
+    vectors: np.ndarray  # the kernels' rows: com, point_p, m g now, tip0, p0, (L, 0, 0), m g at the reference
+    args: tuple  # the kernels' leading arguments
+    closed_form: MM1ClosedForm | None
+
+
 class Estimator:
-    """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample."""
+    """The estimator of one mechanism; ``update`` warm-starts from the previous valid sample.
+
+    Gravity: ``set_gravity`` gives the current gravity in B (the base turned with an arm); the
+    tare's balance is ``ref`` (``reference`` makes one for another gravity or body, ``use`` swaps it).
+    """
 
     def __init__(
         self,
@@ -106,12 +136,6 @@ class Estimator:
             raise ValueError(f"model must be one of {WRENCH_MODELS}, got {model!r}")
         self.mech, self.model = mech, model
         self.m = Model(mech)
-        self.p0, self.S0 = validate_tare(mech)  # refuses a geometry that is singular at its tare
-        self.Q0, self.l0 = self.m.cables(self.p0, self.S0)
-        self.T0 = self.m.tensions(self.l0)
-        self.tip0 = self.m.tip(self.p0, self.S0)
-        size = float(np.sqrt(np.mean(np.sum(self.m.mobile**2, axis=1)))) or 1.0
-        self._vectors = np.stack([self.m.com, self.m.point_p, self.m.weight, self.tip0, self.p0, [size, 0.0, 0.0]])
         if mech.n_cables > K.MAX_CABLES:
             raise ValueError(f"{mech.name}: {mech.n_cables} cables, the estimator handles at most {K.MAX_CABLES}")
         # Quantisation adds the variance of a uniform error over one count.
@@ -123,29 +147,94 @@ class Estimator:
         self.redundancy = mech.n_cables - mech.dof
         self.redundancy_note = redundancy_note(self.redundancy)
         self.consistency = ConsistencyTest(self.redundancy, mech.cable_names, validity)
-        self._springs = np.stack(
-            [mech.k_spring, self.m.k_eq, self.T0, self.l0, self.noise_m, self.stiffness_uncertainty]
-        )
-        self._args = (
-            self.m.fixed,
-            self.m.mobile,
-            self._vectors,
-            self._springs,
-            self.Q0,
-            self.S0,
-            self.m.dofs,
-            model == "paper",
-        )
         self._names = np.array(mech.cable_names)
-        self._closed_form = (
-            MM1ClosedForm(mech, self.l0, (self.p0, self.S0)) if mech.model == "MM1" and model == "paper" else None
-        )
+        self.ref = self.reference(mech.gravity)  # refuses a geometry that is singular at its tare
+        self._gravity = self.ref.gravity.copy()
+        self._args = self.ref.args
+        self._vectors = self.ref.vectors
+        self._closed_form = self.ref.closed_form
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self._all_ok = np.ones(1, dtype=bool)
         self._all_ok.flags.writeable = False  # shared by every one-row _finish
         self.update(np.zeros(mech.n_cables))  # compiles the kernel now (or loads it from the cache)
         self.consistency.reset()
+
+    # The reference's balance, as the rest of the service reads it.
+    @property
+    def p0(self) -> np.ndarray:
+        return self.ref.p0
+
+    @property
+    def S0(self) -> np.ndarray:
+        return self.ref.S0
+
+    @property
+    def Q0(self) -> np.ndarray:
+        return self.ref.Q0
+
+    @property
+    def l0(self) -> np.ndarray:
+        return self.ref.l0
+
+    @property
+    def T0(self) -> np.ndarray:
+        return self.ref.T0
+
+    @property
+    def tip0(self) -> np.ndarray:
+        return self.ref.tip0
+
+    @property
+    def gravity(self) -> np.ndarray:
+        """The gravity the next sample is estimated under, m/s^2, B frame (3)."""
+        return self._gravity.copy()
+
+    def reference(
+        self, gravity: np.ndarray, mass_kg: float | None = None, com_m: np.ndarray | None = None
+    ) -> Reference:
+        """The unloaded balance under ``gravity`` (m/s^2, B frame; a planar mechanism takes its
+        in-plane part: the plane's guide carries the rest), with A's mass and centre of mass (m, A
+        frame) if given, else the mechanism file's. A MechanismError when the geometry is singular
+        there; a ValueError when there is no balance."""
+        mech = self.mech
+        g = np.asarray(gravity, dtype=float).reshape(-1)
+        if g.shape != (3,) and g.shape != (mech.dim,):
+            raise ValueError(f"gravity has {g.size} components: give 3 (x, y, z), m/s^2, B frame")
+        g = to3(g)
+        if mech.planar:
+            g[2] = 0.0
+        com = to3(mech.com) if com_m is None else to3(np.asarray(com_m, float).reshape(-1))
+        if mech.planar:
+            com[2] = 0.0
+        mass = mech.mass_kg if mass_kg is None else float(mass_kg)
+        body = dataclasses.replace(mech, gravity=g[: mech.dim], mass_kg=mass, com=com[: mech.dim])
+        model = Model(body)
+        p0, S0 = validate_tare(body)
+        Q0, l0 = model.cables(p0, S0)
+        T0 = model.tensions(l0)
+        tip0 = model.tip(p0, S0)
+        size = float(np.sqrt(np.mean(np.sum(model.mobile**2, axis=1)))) or 1.0
+        vectors = np.stack([model.com, model.point_p, model.weight, tip0, p0, [size, 0.0, 0.0], model.weight])
+        springs = np.stack([mech.k_spring, model.k_eq, T0, l0, self.noise_m, self.stiffness_uncertainty])
+        args = (model.fixed, model.mobile, vectors, springs, Q0, S0, model.dofs, self.model == "paper")
+        closed = MM1ClosedForm(body, l0, (p0, S0)) if mech.model == "MM1" and self.model == "paper" else None
+        return Reference(g, mass, com, p0, S0, Q0, l0, T0, tip0, vectors, args, closed)
+
+    def use(self, ref: Reference) -> None:
+        """Estimate from ``ref`` on (on the loop's thread, between two samples); the gravity now stays."""
+        self.ref, self._args, self._vectors, self._closed_form = ref, ref.args, ref.vectors, ref.closed_form
+        self.set_gravity(self._gravity)
+        self.reset()
+        self.consistency.reset()
+
+    def set_gravity(self, gravity: np.ndarray) -> None:
+        """The gravity the next samples are estimated under (m/s^2, B frame, 3): three numbers written."""
+        g = self._gravity
+        g[:] = gravity
+        if self.mech.planar:
+            g[2] = 0.0
+        np.multiply(g, self.ref.mass_kg, out=self._vectors[GRAVITY_ROW])
 
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""
@@ -168,8 +257,25 @@ class Estimator:
         if fk_ok and inconsistent:
             self.reset()  # a sensor that disagrees must not steer the next sample's start
         out, model_ok = self._finish(row[None, :], elongation[None, :])
-        reason = self._reason(out[0], tensions, elongation, inconsistent, model_ok[0])
+        reason = self._reason(out[0], tensions, elongation, inconsistent, model_ok[0]) or self._turned(out[0])
         return self._estimate(out, row, elongation, tensions, reason)
+
+    def _turned(self, row: np.ndarray) -> str:
+        """The paper's model (eq. 5) has no gravity term: it holds A's weight where it was at the
+        tare. Once the base has turned so far that the weight's change would show above the
+        reading's noise (3 of its sigma), its reading cannot be stood behind; "" until then."""
+        if self.model != "paper":
+            return ""
+        change = float(np.linalg.norm(self._vectors[GRAVITY_ROW] - self._vectors[REFERENCE_WEIGHT_ROW]))
+        allowed = 3.0 * float(np.linalg.norm(row[K.SIGMA_FORCE]))
+        if not change > allowed:
+            return ""
+        g0, g1 = self.ref.gravity, self._gravity
+        angle = np.degrees(np.arccos(np.clip(g0 @ g1 / (np.linalg.norm(g0) * np.linalg.norm(g1) or 1.0), -1, 1)))
+        return (
+            f"the base has turned {angle:.1f} deg since the tare: the paper's model (eq. 5) holds A's weight "
+            f"constant, and its change ({change:.3g} N) exceeds 3 sigma; tare again here or use the exact model"
+        )
 
     def _reason(
         self, row: np.ndarray, tensions: np.ndarray, elongation: np.ndarray, inconsistent: str, model_ok: bool
@@ -274,6 +380,9 @@ class Estimator:
         other = converged & ~slack & (~(out[:, K.COND] <= limit) | ~model_ok)
         for i in np.flatnonzero(other).tolist():
             reasons[i] = self._reason(out[i], tensions[i], elongation[i], reasons[i], model_ok[i])
+        if self.model == "paper" and np.any(self._vectors[GRAVITY_ROW] != self._vectors[REFERENCE_WEIGHT_ROW]):
+            for i in range(len(reasons)):
+                reasons[i] = reasons[i] or self._turned(out[i])
         consistent = np.fromiter(map(len, reasons), np.int64, len(reasons)) == 0
         return BatchEstimate(
             force=out[:, K.FORCE],
