@@ -53,7 +53,7 @@ def test_an_offset_of_the_wrong_size_is_refused():
 
 
 def test_a_turned_bench_reads_the_weights_change_when_gravity_is_not_compensated():
-    """The bench turned 90 degrees about x (gravity along +y in B): an estimator that keeps the
+    """The bench turned -90 degrees about x (gravity along +y in B): an estimator that keeps the
     file's gravity (-z) reads m (g_B - g_file) at A's centre of mass as an external wrench at P.
     Issue 18's starting point: what compensating gravity in every pose must remove."""
     driver = SimDriver(MECH, schedule="none")
