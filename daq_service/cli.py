@@ -174,6 +174,22 @@ def _add_run(sub: Subparsers[Parser]) -> None:
         help="the simulated A's centre of mass this far (mm, A frame) from where the file says",
     )
     p.add_argument(
+        "--sim-orientations",
+        metavar="SPEC",
+        help="the simulated bench turns through poses: tilt (upright, +-90 deg about x and y) or e.g. '0,x:90,y:-45'",
+    )
+    p.add_argument(
+        "--sim-orientation-hold", type=positive, metavar="S", help="with --sim-orientations: each pose held S seconds"
+    )
+    p.add_argument(
+        "--arm-pose",
+        metavar="KEY",
+        help="gravity from a robot arm's pose on this zenoh key (CRTK measured_cp JSON, or ROS 2 PoseStamped)",
+    )
+    p.add_argument(
+        "--arm-max-age", type=positive, metavar="S", help="with --arm-pose: an older pose makes readings invalid"
+    )
+    p.add_argument(
         "--stiffness-uncertainty",
         type=finite,
         metavar="U",
@@ -425,6 +441,19 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["mass_scale"] = a.sim_mass_scale
     if a.sim_com_offset_mm is not None:
         driver["com_offset_mm"] = a.sim_com_offset_mm
+    if a.sim_orientations is not None:
+        driver["orientations"] = a.sim_orientations
+    if a.sim_orientation_hold is not None:
+        driver["orientation_hold_s"] = a.sim_orientation_hold
+    gravity: dict = {}
+    if a.arm_pose:
+        gravity.update(source="arm", arm_key=a.arm_pose)
+    if a.arm_max_age is not None:
+        if not a.arm_pose:
+            raise CliError("--arm-max-age goes with --arm-pose")
+        gravity["max_age_s"] = a.arm_max_age
+    if gravity:
+        o["gravity"] = gravity
     if a.stiffness_uncertainty is not None:
         driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sensor_noise is not None:

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
+from daq_service.gravity.sources import FixedGravity, GravitySource
 from daq_service.reading import Reading
 from daq_service.sinks.base import InlineRunner, LatestValue, Runner
 from drivers.base import GAP_BEFORE, Driver, DriverBase, DriverError, EndOfStream, Sample
@@ -51,6 +52,7 @@ class Counters:
     samples: int = 0
     invalid_estimates: int = 0
     unusable_samples: int = 0  # saturated or faulty channels reported by the device
+    unknown_gravity: int = 0  # readings invalid because the base's orientation was unknown (a stale arm pose)
     loop_errors: int = 0  # exceptions in a sample's path, each a FAULT (the loop goes on)
     faults: int = 0  # times the state entered FAULT
 
@@ -118,8 +120,17 @@ class RateMeter:
 class Pipeline:
     """Owns the driver and the estimator; hands every reading to the latest value and the sinks."""
 
-    def __init__(self, driver: Driver, estimator: Estimator, sinks: list[Runner] | None = None) -> None:
+    def __init__(
+        self,
+        driver: Driver,
+        estimator: Estimator,
+        sinks: list[Runner] | None = None,
+        gravity: GravitySource | None = None,
+    ) -> None:
         self.driver, self.estimator = driver, estimator
+        # Gravity in B at each sample (the base turned with an arm, tilted by hand, or the file's).
+        self.gravity: GravitySource = gravity or FixedGravity(estimator.ref.gravity)
+        self._gravity_seen: np.ndarray | None = None
         self.sinks: list[Runner] = sinks or []
         self.latest = LatestValue()
         self.counters = Counters()
@@ -131,6 +142,9 @@ class Pipeline:
         # (one reference) by a tare, so that no sample sees half of one.
         self.model_offsets: npt.NDArray[np.float64] = estimator.T0 / mech.k_spring
         self.offsets: npt.NDArray[np.float64] = self.model_offsets.copy()  # m, one per channel
+        # The estimator's reference (the tare's unloaded balance: its gravity, A's mass and centre of
+        # mass), set before the offsets it goes with and taken up with them, at a sample boundary.
+        self.reference = estimator.ref
         self.correction: Fit | None = None  # swapped whole too
         self.limits: Limits | None = None
         self._collectors: list[tuple[list[Reading], int, threading.Event]] = []
@@ -160,6 +174,7 @@ class Pipeline:
         for runner in self.sinks:
             runner.close()
         self.driver.close()
+        self.gravity.close()
         self.state = OperatingState.DISABLED
 
     def process(self, sample: Sample) -> Reading:
@@ -173,18 +188,28 @@ class Pipeline:
             # A new tare: the warm start and the residuals before it say nothing of after. Here, at
             # the first sample it applies to, not on the thread that swapped it: a replay of the
             # recorded samples with the recorded tares makes the same estimates, to the last bit.
+            if self.reference is not self.estimator.ref:
+                self.estimator.use(self.reference)  # resets the warm start and the windows too
             self.estimator.reset()
             self.estimator.consistency.reset()
             self._offsets_seen = offsets
         elongation = sample.values - offsets
         if elongation.shape != sample.values.shape:
             raise ValueError(f"the tare has {self.offsets.shape} offsets for {sample.values.shape} channels")
+        self._stage = "gravity"
+        gravity = self.gravity.at(sample)
+        if gravity.gravity is not self._gravity_seen:
+            self.estimator.set_gravity(gravity.gravity)
+            self._gravity_seen = gravity.gravity
         self._stage = "estimator"
         estimate = self.estimator.update(elongation, usable=not sample.status.unusable)
         valid, reason = estimate.valid, estimate.reason
         if sample.status.unusable:
             self.counters.unusable_samples += 1
             valid, reason = False, f"device status {sample.status!r}"
+        elif gravity.reason:
+            self.counters.unknown_gravity += 1
+            valid, reason = False, gravity.reason
         elif not valid:
             self.counters.invalid_estimates += 1
         self._stage = "calibration"
@@ -211,6 +236,7 @@ class Pipeline:
             sigma_torque,
             offsets,
             fit,
+            gravity.gravity,
         )
         self.counters.samples += 1
         for collector in self._collectors:

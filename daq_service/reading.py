@@ -40,7 +40,8 @@ class Reading:
     ``offsets`` and ``correction`` are the tare (m, one per channel) and the calibration the reading
     was computed with: the pipeline's own objects, by reference (each swapped whole, never changed in
     place), so a recorder behind the loop writes a change of either at exactly the sample it first
-    applied to. None when the reading was made elsewhere (a test's, an offline estimate's)."""
+    applied to. None when the reading was made elsewhere (a test's, an offline estimate's). So is
+    ``gravity``, the gravity in B the reading was estimated under (never changed in place either)."""
 
     sample: Sample
     estimate: Estimate
@@ -54,6 +55,7 @@ class Reading:
     sigma_torque: Vector | None  # N m
     offsets: Vector | None  # m, the tare subtracted from the sample's values; None: not said
     correction: Fit | None  # the calibration applied; None: none (or not said)
+    gravity: Vector | None  # m/s^2, B frame: the gravity it was estimated under; None: not said
 
     def __init__(
         self,
@@ -69,6 +71,7 @@ class Reading:
         sigma_torque: Vector | None = None,
         offsets: Vector | None = None,
         correction: Fit | None = None,
+        gravity: Vector | None = None,
     ) -> None:
         init = object.__setattr__  # frozen
         init(self, "sample", sample)
@@ -83,6 +86,7 @@ class Reading:
         init(self, "sigma_torque", estimate.sigma_torque if sigma_torque is None else sigma_torque)
         init(self, "offsets", offsets)
         init(self, "correction", correction)
+        init(self, "gravity", gravity)
 
     @property
     def seq(self) -> int:
@@ -147,6 +151,7 @@ class Reading:
             "displacement_uncalibrated": e.displacement.tolist(),
             "spring_stretch": s.values.tolist(),
             "orientation": e.orientation.tolist(),
+            "gravity": _tolist(self.gravity),
             "tensions": e.tensions.tolist(),
             "elongations": e.elongations.tolist(),
             "sigma_force": _tolist(self.sigma_force),

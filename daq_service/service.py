@@ -15,6 +15,7 @@ import zenoh
 
 from daq_service.bench.controller import BenchController
 from daq_service.bench.jobs import Jobs
+from daq_service.gravity.sources import ArmPose, DriverGravity, FixedGravity, check_rotation
 from daq_service.pipeline import Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import InlineRunner, SinkRunner
@@ -54,6 +55,8 @@ def build_driver(settings: Settings, mech: Mechanism) -> Driver:
             stiffness_scale=d.stiffness_scale,
             mass_scale=d.mass_scale,
             com_offset_m=None if d.com_offset_mm is None else np.asarray(d.com_offset_mm) * 1e-3,
+            orientations=d.orientations,
+            orientation_hold_s=d.orientation_hold_s,
         )
     if d.type == "replay" and str(d.port).lower().endswith(".mcap"):
         return create_driver("mcap_replay", path=d.port, channel_names=mech.cable_names)
@@ -128,6 +131,16 @@ def simulated_can_device(settings: Settings, mech: Mechanism, driver: CanDriver)
     return VirtualCanDevice(CanFrameSource(bench, driver.channels, fd=driver.fd), d.bus.get("channel", "miri"))
 
 
+def gravity_source_name(settings: Settings) -> str:
+    """Where the base's orientation comes from: ``gravity.source``, with 'auto' the driver's for the
+    simulator and an MCAP replay (each sample carries its gravity), else the fixed one."""
+    source = settings.gravity.source
+    if source != "auto":
+        return source
+    d = settings.driver
+    return "driver" if d.type == "sim" or (d.type == "replay" and str(d.port).lower().endswith(".mcap")) else "fixed"
+
+
 def _env_config() -> Path | None:
     """The zenoh configuration file named by ZENOH_CONFIG, zenoh's own convention."""
     path = os.environ.get("ZENOH_CONFIG")
@@ -163,6 +176,13 @@ class Service:
         )
         if settings.ros2.enabled and not settings.zenoh.enabled:
             raise ValueError("ros2 (--ros2) needs zenoh: rmw_zenoh is zenoh; drop --no-zenoh (zenoh.enabled = false)")
+        self.gravity_source = gravity_source_name(settings)
+        if self.gravity_source == "arm" and not settings.zenoh.enabled:
+            raise ValueError("gravity from an arm's pose (--arm-pose) needs zenoh: drop --no-zenoh")
+        arm_mount = check_rotation(settings.gravity.mount_rotation, "gravity.mount_rotation")
+        arm_world = check_rotation(settings.gravity.world_rotation, "gravity.world_rotation")
+        if settings.driver.orientations and settings.driver.type != "sim":
+            raise ValueError("driver.orientations (--sim-orientations) turns the simulated bench: use it with --sim")
         self.mechanism = load_mechanism(settings.mechanism)
         noise, resolution = declared_noise(settings, self.mechanism)
         self.estimator = Estimator(
@@ -180,7 +200,10 @@ class Service:
         self.running = False
         self._switch_interval_before = sys.getswitchinterval()
         driver = build_driver(settings, self.mechanism)
-        self.pipeline = Pipeline(driver, self.estimator)
+        fixed = FixedGravity(np.asarray(self.mechanism.gravity, float))
+        self.pipeline = Pipeline(
+            driver, self.estimator, gravity=DriverGravity(fixed) if self.gravity_source == "driver" else fixed
+        )
         if settings.limits.force_n or settings.limits.torque_nm:
             self.pipeline.limits = Limits(_per_axis(settings.limits.force_n), _per_axis(settings.limits.torque_nm))
         self.bench = BenchController(
@@ -242,6 +265,19 @@ class Service:
             )
             if self.ros_domain_id is not None:
                 self._add_ros2(self.ros_domain_id)
+            if self.gravity_source == "arm":
+                g = settings.gravity
+                assert g.arm_key is not None  # the settings refuse an arm without its key
+                try:
+                    self.pipeline.gravity = ArmPose(
+                        self.session, g.arm_key, g.max_age_s, arm_mount, arm_world, g.clock, fixed.gravity
+                    )
+                except zenoh.ZError as exc:  # a key expression zenoh refuses
+                    self.session.close()
+                    self.bench.close()
+                    if self.recorder is not None:
+                        self.recorder.close()
+                    raise ValueError(f"gravity.arm_key {g.arm_key!r}: not a zenoh key expression ({exc})") from None
 
     def _add_recorder(self) -> None:
         from daq_service.recording.recorder import check_record_path, rotated_path

@@ -41,6 +41,12 @@ class DriverSettings(_Section):
     ramp_s: float = Field(default=0.0, ge=0, description="the simulated loads ramp over this time (with dynamics)")
     stiffness_scale: float = Field(default=1.0, gt=0, description="the simulated springs are this many times stiffer")
     mass_scale: float = Field(default=1.0, gt=0, description="the simulated mobile part A is this many times heavier")
+    orientations: str | None = Field(
+        default=None,
+        description="the simulated bench turns through these poses: 'tilt' (upright, +-90 deg about x and y), "
+        "or a list such as '0,x:90,y:-45' (axis and degrees, B in the world)",
+    )
+    orientation_hold_s: float = Field(default=3.0, gt=0, description="each simulated pose is held this long, s")
     com_offset_mm: list[Annotated[float, Field(allow_inf_nan=False)]] | None = Field(
         default=None,
         min_length=2,
@@ -118,6 +124,45 @@ class Ros2Settings(_Section):
     tare_service: bool = Field(default=True, description="serve /miri/<device>/tare (std_srvs/srv/Trigger)")
 
 
+Quaternion = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=4, max_length=4)]
+
+
+class GravitySettings(_Section):
+    source: Literal["auto", "fixed", "driver", "arm"] = Field(
+        default="auto",
+        description="where the base's orientation comes from: 'fixed' (the file's, or PUT /api/v1/gravity), "
+        "'driver' (the simulator's, a recording's), 'arm' (a robot arm's pose on zenoh, arm_key); 'auto': "
+        "the driver's for the simulator and an MCAP replay, else fixed",
+    )
+    arm_key: str | None = Field(
+        default=None,
+        description="zenoh key of the arm's pose: CRTK measured_cp as JSON, or PoseStamped in CDR (a ROS 2 "
+        "topic on rmw_zenoh: <domain>/<topic>/**)",
+    )
+    max_age_s: float = Field(
+        default=0.1, gt=0, le=60, description="an arm pose older than this makes the reading invalid, s"
+    )
+    mount_rotation: Quaternion = Field(
+        default=[0.0, 0.0, 0.0, 1.0], description="B in the arm's measured frame (the instrument's mount), x y z w"
+    )
+    world_rotation: Quaternion = Field(
+        default=[0.0, 0.0, 0.0, 1.0], description="the arm's base frame in the world (whose gravity is -z), x y z w"
+    )
+    clock: Literal["arrival", "stamp"] = Field(
+        default="arrival",
+        description="pair samples and poses by the host's arrival time, or by the poses' own stamps "
+        "(synchronised clocks)",
+    )
+
+    @model_validator(mode="after")
+    def _arm_needs_key(self) -> GravitySettings:
+        if self.source == "arm" and not self.arm_key:
+            raise ValueError(
+                "gravity.source 'arm' needs gravity.arm_key, the zenoh key of the arm's pose (--arm-pose KEY)"
+            )
+        return self
+
+
 class LimitSettings(_Section):
     force_n: list[float] | None = Field(default=None, min_length=3, max_length=3, description="|F| limit per axis, N")
     torque_nm: list[float] | None = Field(
@@ -164,6 +209,7 @@ class Settings(BaseSettings):
     zenoh: ZenohSettings = ZenohSettings()
     ros2: Ros2Settings = Ros2Settings()
     limits: LimitSettings = LimitSettings()
+    gravity: GravitySettings = GravitySettings()
     validity: ValiditySettings = ValiditySettings()
     record: RecordSettings = RecordSettings()
     rerun: str | None = Field(default=None, description="save:FILE, spawn, connect:URL or serve")

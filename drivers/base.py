@@ -65,6 +65,8 @@ class Sample:
     up without wrapping, across device restarts too, and ``t_device`` (s) is unwrapped and
     continuous; ``t_device_host`` is the device's time mapped onto the host's unix clock (offset
     and drift estimated online, ``drivers.clock``), NaN until the mapping has enough samples.
+    ``gravity`` (m/s^2, B frame, 3) is set by a driver that knows the base's orientation at the
+    sample (the simulator, which turns its bench; a recording's replay); None for the rest.
     """
 
     seq: int
@@ -74,6 +76,7 @@ class Sample:
     values: np.ndarray
     status: Status
     t_device_host: float = math.nan
+    gravity: np.ndarray | None = None
 
 
 @dataclass

@@ -154,6 +154,7 @@ class DeviceClock:
             raw.values,
             raw.status if status == raw.status else Status.of(status),
             self.host.to_host(t_device),
+            raw.gravity,
         )
 
     def _new_epoch_offset(self, raw: Sample) -> float:

@@ -9,7 +9,13 @@ import numpy as np
 from drivers.base import DriverBase, DriverError, Sample, Status
 from estimators.mechanism import Mechanism
 from simulated_hw.bench import SimulatedBench
-from simulated_hw.schedule import make_schedule
+from simulated_hw.schedule import (
+    ORIENTATIONS,
+    OrientationSchedule,
+    make_orientations,
+    make_schedule,
+    parse_orientations,
+)
 
 USB_FRAME_S = 0.5e-3  # samples come at most this often, in bursts, as a USB device sends them
 
@@ -27,6 +33,8 @@ class SimDriver(DriverBase):
         stiffness_scale: float = 1.0,
         mass_scale: float = 1.0,
         com_offset_m: np.ndarray | None = None,
+        orientations: str | None = None,
+        orientation_hold_s: float = 3.0,
     ) -> None:
         super().__init__(mechanism.cable_names)
         self.bench = SimulatedBench(
@@ -39,6 +47,7 @@ class SimDriver(DriverBase):
             stiffness_scale=stiffness_scale,
             mass_scale=mass_scale,
             com_offset_m=com_offset_m,
+            orientations=orientation_schedule(orientations, orientation_hold_s),
         )
         self._t0: float | None = None
 
@@ -64,5 +73,20 @@ class SimDriver(DriverBase):
         scale = self.bench.scale
         values = frame.counts * scale.scale + scale.offset
         return Sample(
-            frame.seq, time.monotonic(), time.time(), frame.t_device_us * 1e-6, values, Status.of(frame.status)
+            frame.seq,
+            time.monotonic(),
+            time.time(),
+            frame.t_device_us * 1e-6,
+            values,
+            Status.of(frame.status),
+            gravity=self.bench.gravity_at(frame.seq / self.bench.rate_hz),  # the truth: the bench's pose at the tick
         )
+
+
+def orientation_schedule(spec: str | None, hold_s: float) -> OrientationSchedule | None:
+    """The simulated bench's poses: a preset's name ("tilt", "none") or a list ("0,x:90,y:-45")."""
+    if spec is None or spec == "none":
+        return None
+    if spec in ORIENTATIONS:
+        return make_orientations(spec, hold_s)
+    return OrientationSchedule.held(parse_orientations(spec), hold_s)

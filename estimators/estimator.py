@@ -91,6 +91,8 @@ def per_cable(value: float | np.ndarray, name: str, mech: Mechanism) -> np.ndarr
     return np.broadcast_to(v, (mech.n_cables,)).copy()
 
 
+# The kernels' leading arguments: fixed, mobile, vectors, springs, Q0, S0, dofs, paper.
+KernelArgs = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]
 GRAVITY_ROW, REFERENCE_WEIGHT_ROW = 2, 6  # rows of the kernels' ``vectors``: A's weight now, and at the reference
 
 
@@ -112,7 +114,7 @@ class Reference:
     T0: np.ndarray
     tip0: np.ndarray
     vectors: np.ndarray  # the kernels' rows: com, point_p, m g now, tip0, p0, (L, 0, 0), m g at the reference
-    args: tuple  # the kernels' leading arguments
+    args: KernelArgs
     closed_form: MM1ClosedForm | None
 
 

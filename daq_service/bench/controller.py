@@ -26,20 +26,39 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol, TextIO
+from typing import TYPE_CHECKING, Any, Protocol, TextIO
 
 import numpy as np
 
 from daq_service import __version__
 from daq_service.bench import records
 from daq_service.bench.calibration import Calibration, CalibrationError, Fit, Point, fit_points, new_calibration
-from daq_service.bench.tare import DEFAULT_SAMPLES, MAX_SPREAD_M, Tare, TareRefused, model_tare, tare_from
+from daq_service.bench.tare import (
+    DEFAULT_SAMPLES,
+    MAX_SPREAD_M,
+    MAX_TURN_DEG,
+    Tare,
+    TareRefused,
+    model_tare,
+    tare_from,
+)
+from daq_service.gravity.sources import (
+    ArmPose,
+    DriverGravity,
+    FixedGravity,
+    GravityError,
+    angle_deg,
+    check_gravity,
+    check_rotation,
+    gravity_in_b,
+)
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
 from daq_service.store import write_json
 
 if TYPE_CHECKING:
     from daq_service.sinks.base import Sink
+    from estimators.estimator import Reference
     from simulated_hw.physics import Balance, BenchPhysics
 
 STALL_S = 5.0  # an average fails when no sample arrives for this long, however many it wants
@@ -106,6 +125,20 @@ class SimControl(Protocol):
         """The simulated bench's own physics (its unloaded balance among them)."""
         ...
 
+    def set_gravity(self, gravity: np.ndarray | None) -> None:
+        """Turn the simulated bench: gravity in B (m/s^2), or None for the file's; a ValueError
+        when it cannot be turned (it follows an orientation schedule, or has dynamics)."""
+        ...
+
+
+@dataclass
+class GravitySetting:
+    """A bench tilted by hand (PUT /api/v1/gravity), kept in ``gravity.json`` across restarts."""
+
+    gravity: list[float]  # m/s^2, B frame
+    rotation: list[float] | None = None  # x y z w, B in the world, when given so
+    set_at: str = ""
+
 
 @dataclass
 class TareHistory:
@@ -158,6 +191,7 @@ class BenchController:
                 f"its files into {self.dir} to use them"
             )
         self._load()
+        self._load_gravity()
         from daq_service.bench.experiments import Experiments
 
         self.experiments = Experiments(self)
@@ -235,7 +269,10 @@ class BenchController:
         if tare is None and warnings:
             self._warn(f"{self.dir / 'tare.json'}: the model's zero is used (take a new tare)")
         elif tare is not None and tare.source == "measured":
-            self._use_tare(tare)
+            try:
+                self._use_tare(tare)
+            except Conflict as exc:
+                self._warn(f"{self.dir / 'tare.json'}: not used, the model's zero is ({exc}); take a new tare")
         history, warnings = records.load(self.dir / "tare_history.json", TareHistory)
         self.warnings += warnings
         self.tare_history = [t for t in (history.tares if history else []) if not self._unusable(t)]
@@ -259,6 +296,11 @@ class BenchController:
             return f"it is for cables {tare.cables}, this mechanism has {list(self.cables)}"
         if len(tare.offsets_m) != len(self.cables) or not np.all(np.isfinite(tare.offsets_m)):
             return f"offsets_m must be {len(self.cables)} finite numbers, one per cable"
+        if tare.gravity is not None:
+            try:
+                check_gravity(tare.gravity, "key 'gravity'")
+            except GravityError as exc:
+                return str(exc)
         return ""
 
     @staticmethod
@@ -320,10 +362,24 @@ class BenchController:
         return samples / rate if rate > 0 else float("inf")
 
     # tare
-    def _use_tare(self, tare: Tare) -> None:
+    def _reference_for(self, tare: Tare) -> Reference:
+        """The estimator's reference for ``tare``: its balance under the gravity it was taken at (a
+        solve, a few ms, off the loop); Conflict when the mechanism has none there."""
+        estimator = self.pipeline.estimator
+        gravity = np.asarray(tare.gravity if tare.gravity is not None else estimator.mech.gravity, float)
+        try:
+            return estimator.reference(gravity)
+        except ValueError as exc:  # MechanismError too: singular there
+            raise Conflict(f"no zero can be taken at this orientation: {exc}") from exc
+
+    def _use_tare(self, tare: Tare, reference: Reference | None = None) -> None:
+        """Make ``tare`` the zero: its offsets, and its reference (``_reference_for``)."""
+        reference = reference or self._reference_for(tare)
         self.tare = tare
-        # One reference swap, between two samples; the pipeline resets the estimator's warm start at
-        # the first sample it sees the new offsets (a reset from this thread would land at any sample).
+        # One reference swap each, reference first, between two samples; the pipeline takes up the
+        # reference and resets the estimator's warm start at the first sample it sees the new offsets
+        # (a reset from this thread would land at any sample).
+        self.pipeline.reference = reference
         self.pipeline.offsets = np.array(tare.offsets_m)
 
     def take_tare(
@@ -339,15 +395,22 @@ class BenchController:
         under the zero in use (a measured one) show a force beyond their own sigma."""
         with self.hold(f"a tare ({samples} samples)", lease) as held:
             self.check_tare(allow_loaded)
+            unknown = self.pipeline.counters.unknown_gravity
             readings = self.collect(samples, held, progress)
+            if self.pipeline.counters.unknown_gravity != unknown:
+                why = next((r.reason for r in readings if not r.valid), "")
+                raise Conflict(
+                    f"the base's orientation was unknown during the tare ({why}): restore the arm's pose stream"
+                )
             tare = tare_from(readings, self.cables, max_spread_m)
             # On the simulator the load hung is known (checked above); on hardware, judged from the readings.
             if not allow_loaded and self.sim is None and (why := self._loaded(readings)):
                 raise Conflict(f"{why}; take the load off, or ask with allow_loaded if the zero really moved")
+            reference = self._reference_for(tare)
             with self._lock:
                 self._push_history()
                 write_json(self.dir / "tare.json", tare.as_dict())
-                self._use_tare(tare)
+                self._use_tare(tare, reference)
             return tare
 
     def check_tare(self, allow_loaded: bool = False) -> None:
@@ -366,6 +429,11 @@ class BenchController:
         there is no measured zero to judge by."""
         if self.tare.source != "measured":
             return ""
+        estimator = self.pipeline.estimator
+        if estimator.model == "paper" and self.tare.gravity is not None:
+            now = next((r.gravity for r in readings if r.gravity is not None), None)
+            if now is not None and angle_deg(np.asarray(self.tare.gravity), now) > MAX_TURN_DEG:
+                return ""  # the paper's model cannot judge a load across poses: it has no gravity term
         valid = [r for r in readings if r.valid]
         if len(valid) < len(readings) / 2:
             reason = next(r.reason for r in readings if not r.valid)
@@ -408,6 +476,88 @@ class BenchController:
 
     def describe_tare(self) -> dict:
         return {**asdict(self.tare), "warnings": self.warnings}
+
+    # gravity
+    def _fixed_gravity(self, what: str) -> FixedGravity:
+        """The fixed gravity a bench tilted by hand sets, or Conflict naming where gravity comes from."""
+        source = self.pipeline.gravity
+        if isinstance(source, FixedGravity):
+            return source
+        if isinstance(source, DriverGravity) and self.sim is not None:
+            return source.fallback
+        if isinstance(source, ArmPose):
+            raise Conflict(
+                f"{what}: the base's orientation comes from the arm's pose on {source.key}; a gravity set by hand "
+                "is for a bench tilted by hand (gravity.source = 'fixed')"
+            )
+        raise Conflict(f"{what}: the gravity comes with each sample from the driver (a recording's own)")
+
+    def set_gravity(self, gravity: list[float] | None, rotation: list[float] | None = None) -> dict[str, Any]:
+        """Say the bench is tilted: gravity in B (m/s^2), or B's rotation in the world (x y z w, the
+        world's gravity -z), or neither for the mechanism file's. Kept in gravity.json; on the
+        simulator, its bench turns too, so that physics and estimator see the same pose."""
+        fixed = self._fixed_gravity("gravity cannot be set")
+        if rotation is not None:
+            g = gravity_in_b(check_rotation(rotation))
+        elif gravity is not None:
+            g = check_gravity(gravity)
+        else:
+            g = None
+        with self.hold("setting gravity"), self._lock:
+            if self.sim is not None:
+                try:
+                    self.sim.set_gravity(g)
+                except ValueError as exc:
+                    raise Conflict(str(exc)) from exc
+            if g is None:
+                fixed.set(np.asarray(self.pipeline.estimator.mech.gravity, float), None, "file")
+                (self.dir / "gravity.json").unlink(missing_ok=True)
+            else:
+                rot = None if rotation is None else [float(v) for v in rotation]
+                setting = GravitySetting(g.tolist(), rot, datetime.now(UTC).isoformat())
+                write_json(self.dir / "gravity.json", asdict(setting))
+                fixed.set(g, rot, "set")
+        return self.describe_gravity()
+
+    def _load_gravity(self) -> None:
+        """A gravity set by hand before a restart, where gravity is fixed (it is set again)."""
+        loaded = records.load(self.dir / "gravity.json", GravitySetting, self._bad_gravity)
+        setting, warnings = loaded
+        self.warnings += warnings
+        if setting is None:
+            return
+        try:
+            self._fixed_gravity("gravity.json")
+        except Conflict as exc:
+            self._warn(f"{self.dir / 'gravity.json'} not used: {exc}")
+            return
+        try:
+            self.set_gravity(setting.gravity if setting.rotation is None else None, setting.rotation)
+        except (Conflict, GravityError) as exc:
+            self._warn(f"{self.dir / 'gravity.json'} not used: {exc}")
+
+    @staticmethod
+    def _bad_gravity(setting: GravitySetting) -> str:
+        try:
+            check_gravity(setting.gravity)
+            if setting.rotation is not None:
+                check_rotation(setting.rotation)
+        except GravityError as exc:
+            return str(exc)
+        return ""
+
+    def describe_gravity(self) -> dict[str, Any]:
+        """Where gravity comes from and what it is now (m/s^2, B frame), beside the tare's."""
+        estimator = self.pipeline.estimator
+        now = estimator.gravity
+        tare = np.asarray(self.tare.gravity if self.tare.gravity is not None else estimator.mech.gravity, float)
+        return {
+            **self.pipeline.gravity.describe(),
+            "estimated_under": now.tolist(),
+            "tare_gravity": tare.tolist(),
+            "turned_since_tare_deg": angle_deg(tare, now),
+            "mechanism_gravity": np.asarray(estimator.mech.gravity, float).tolist(),
+        }
 
     # simulated loads
     def set_sim_load(self, force: list[float] | None, lease: Lease | None = None) -> None:

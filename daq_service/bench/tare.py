@@ -5,9 +5,11 @@ tare that zero is the model's (the stretch of the unloaded balance under gravity
 averages N samples and makes their mean the zero: the estimate there becomes the unloaded
 balance, whatever the model's error in preload or free length. It is refused while the reading
 moves (a spread above the threshold) or while the device marks samples unusable (saturated,
-faulty, incomplete). An estimate the model cannot make valid does not refuse a tare: a model far
-from the bench (springs stiffer than the file says) makes the cable lengths disagree until the
-tare re-bases them, which is what the tare is for.
+faulty, incomplete), or while the base turns (a sample's gravity more than ``MAX_TURN_DEG`` from
+the mean). A tare records the gravity it was taken under: its balance there is the estimator's
+reference, so that it holds at any other orientation. An estimate the model cannot make valid
+does not refuse a tare: a model far from the bench (springs stiffer than the file says) makes the
+cable lengths disagree until the tare re-bases them, which is what the tare is for.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from daq_service.reading import Reading
 DEFAULT_SAMPLES = 500
 MAX_SAMPLES = 10_000  # an average the request waits for: 10 s at 1 kHz, 2 s at 5 kHz
 MAX_SPREAD_M = 5e-6  # 1 sigma of any channel over the window: 5 um is a reading that moves
+MAX_TURN_DEG = 0.5  # the base turning more than this during a tare: refused (its zero would be of no pose)
 
 
 class TareRefused(RuntimeError):
@@ -36,6 +39,9 @@ class Tare:
     samples: int
     spread_m: list[float]
     source: str = "measured"  # or "model"
+    # m/s^2, B frame: the gravity it was taken under (its balance is the estimator's reference);
+    # None for the model's zero and for a tare from before gravity was recorded: the file's.
+    gravity: list[float] | None = None
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -57,6 +63,23 @@ def tare_from(readings: list[Reading], cables: tuple[str, ...], max_spread_m: fl
             f"the reading moves: cable {cables[worst]} spreads {spread[worst] * 1e6:.1f} um "
             f"(1 sigma) over {len(readings)} samples, more than {max_spread_m * 1e6:.1f} um"
         )
+    gravity = [r.gravity for r in readings if r.gravity is not None]
+    mean_gravity = None
+    if gravity:
+        g = np.asarray(gravity, dtype=float)
+        mean_gravity = g.mean(axis=0)
+        cos = (g @ mean_gravity) / (np.linalg.norm(g, axis=1) * np.linalg.norm(mean_gravity))
+        turned = float(np.degrees(np.arccos(np.clip(cos.min(), -1.0, 1.0))))  # the farthest sample from the mean
+        if turned > MAX_TURN_DEG:
+            raise TareRefused(
+                f"the base turned during the tare: its gravity moved {turned:.2f} deg (more than {MAX_TURN_DEG} deg) "
+                f"over {len(readings)} samples; hold the instrument still"
+            )
     return Tare(
-        values.mean(axis=0).tolist(), list(cables), datetime.now(UTC).isoformat(), len(readings), spread.tolist()
+        values.mean(axis=0).tolist(),
+        list(cables),
+        datetime.now(UTC).isoformat(),
+        len(readings),
+        spread.tolist(),
+        gravity=None if mean_gravity is None else mean_gravity.tolist(),
     )

@@ -37,6 +37,9 @@ class TareOut(BaseModel):
     samples: int
     spread_m: list[float]
     source: str = Field(description="'measured', or 'model' before any tare")
+    gravity: list[float] | None = Field(
+        default=None, description="the gravity it was taken under, m/s^2, B frame (null: the mechanism file's)"
+    )
     warnings: list[str] = []
 
 
