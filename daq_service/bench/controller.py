@@ -33,6 +33,16 @@ import numpy as np
 from daq_service import __version__
 from daq_service.bench import records
 from daq_service.bench.calibration import Calibration, CalibrationError, Fit, Point, fit_points, new_calibration
+from daq_service.bench.mass import (
+    MassCalibration,
+    MassCalibrationError,
+    MassFit,
+    MassPoint,
+    estimator_for,
+    new_mass_calibration,
+    point_from,
+)
+from daq_service.bench.mass import fit_mass as fit_mass_points
 from daq_service.bench.tare import (
     DEFAULT_SAMPLES,
     MAX_SPREAD_M,
@@ -181,6 +191,8 @@ class BenchController:
         self.tare_history: list[Tare] = []
         self.sessions: dict[str, Calibration] = {}
         self.applied: list[str] = []
+        self.mass_sessions: dict[str, MassCalibration] = {}
+        self.mass_applied: list[str] = []  # mass calibration ids in the order applied; the last is A's body
         self._lockfile = self._lock_folder()
         # Recordings of experiment runs: a recorder for a path (MCAP), set by whoever runs the service.
         self.recorder_for: Callable[[Path], Sink] | None = None
@@ -290,6 +302,7 @@ class BenchController:
         self._evict_sessions()
         if self.applied:
             self.pipeline.correction = self.sessions[self.applied[-1]].fit
+        self._load_mass()
 
     def _unusable(self, tare: Tare) -> str:
         if tare.cables != list(self.cables):
@@ -367,14 +380,19 @@ class BenchController:
         solve, a few ms, off the loop); Conflict when the mechanism has none there."""
         estimator = self.pipeline.estimator
         gravity = np.asarray(tare.gravity if tare.gravity is not None else estimator.mech.gravity, float)
+        body = self.mass_active()
         try:
-            return estimator.reference(gravity)
+            if body is None or body.fit is None:
+                return estimator.reference(gravity)
+            return estimator.reference(gravity, body.fit.mass_kg, body.fit.com_m)
         except ValueError as exc:  # MechanismError too: singular there
             raise Conflict(f"no zero can be taken at this orientation: {exc}") from exc
 
     def _use_tare(self, tare: Tare, reference: Reference | None = None) -> None:
         """Make ``tare`` the zero: its offsets, and its reference (``_reference_for``)."""
         reference = reference or self._reference_for(tare)
+        if tare.source == "model":  # the model's zero is its unloaded balance: A's body moves it
+            tare = model_tare(reference.T0 / self.pipeline.estimator.mech.k_spring, self.cables)
         self.tare = tare
         # One reference swap each, reference first, between two samples; the pipeline takes up the
         # reference and resets the estimator's warm start at the first sample it sees the new offsets
@@ -476,6 +494,137 @@ class BenchController:
 
     def describe_tare(self) -> dict:
         return {**asdict(self.tare), "warnings": self.warnings}
+
+    # A's mass and centre of mass
+    def _load_mass(self) -> None:
+        folder = self.dir / "mass_calibrations"
+        for path in sorted(folder.glob("*.json")):
+            if path.name == "active.json":
+                continue
+            loaded = records.load(path, MassCalibration, None, MassCalibration.from_dict)
+            cal, warnings = loaded
+            self.warnings += warnings
+            if cal is not None:
+                self.mass_sessions[cal.id] = cal
+        active, warnings = records.load(folder / "active.json", Applied)
+        self.warnings += warnings
+        self.mass_applied = [i for i in (active.applied if active else []) if i in self.mass_sessions]
+        if self.mass_applied:
+            try:
+                self._use_tare(self.tare)  # the zero's reference with A's body as calibrated
+            except Conflict as exc:
+                self._warn(f"{folder / 'active.json'}: not used ({exc})")
+                self.mass_applied = []
+
+    def _save_mass(self, cal: MassCalibration | None = None) -> None:
+        folder = self.dir / "mass_calibrations"
+        if cal is not None:
+            write_json(folder / f"{cal.id}.json", cal.as_dict())
+        write_json(folder / "active.json", {"applied": self.mass_applied})
+
+    def mass_active(self) -> MassCalibration | None:
+        """The mass calibration whose body the estimator uses, or None (the mechanism file's)."""
+        return self.mass_sessions[self.mass_applied[-1]] if self.mass_applied else None
+
+    def mass_history(self) -> list[MassCalibration]:
+        return [self.mass_sessions[i] for i in self.mass_applied]
+
+    def new_mass_session(self) -> MassCalibration:
+        cal = new_mass_calibration(self.mechanism, __version__)
+        with self._lock:
+            self.mass_sessions[cal.id] = cal
+        return cal
+
+    def mass_session(self, cal_id: str) -> MassCalibration:
+        if cal_id not in self.mass_sessions:
+            raise NotFound(f"no mass calibration session {cal_id!r}")
+        return self.mass_sessions[cal_id]
+
+    def check_mass_point(self, cal_id: str) -> MassCalibration:
+        """What refuses a mass point before any sample is averaged; the session."""
+        cal = self.mass_session(cal_id)
+        if cal.applied_at is not None:
+            raise Conflict(f"mass calibration {cal_id} has been applied: start a new session to add points")
+        if len(cal.points) >= MAX_POINTS:
+            raise Conflict(f"mass calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it")
+        if cal.tare_offsets_m is not None and cal.tare_offsets_m != self.tare.offsets_m:
+            raise Conflict(
+                f"the zero changed since mass calibration {cal_id}'s first point: every point is relative to one "
+                "tare; start a new session (or roll the tare back)"
+            )
+        if self.sim is not None and np.any(np.abs(self.sim.hung_load()) > 1e-9):
+            raise Conflict("a mass point is taken with nothing hung: the simulator has a load at P, take it off first")
+        return cal
+
+    def add_mass_point(self, cal_id: str, samples: int, progress: Callable[[int], None] | None = None) -> MassPoint:
+        """Average ``samples`` with no external load at the present pose into a point of ``cal_id``."""
+        cal = self.check_mass_point(cal_id)
+        with self.hold(f"a mass calibration point of session {cal_id}") as held:
+            unknown = self.pipeline.counters.unknown_gravity
+            readings = self.collect(samples, held, progress)
+            if self.pipeline.counters.unknown_gravity != unknown:
+                why = next((r.reason for r in readings if not r.valid), "")
+                raise Conflict(f"the base's orientation was unknown during the point ({why})")
+            usable = [r for r in readings if not r.sample.status.unusable and r.gravity is not None]
+            if len(usable) < (1 - MAX_INVALID_FRACTION) * len(readings):
+                raise Conflict(f"{len(readings) - len(usable)} of {len(readings)} samples unusable (device status)")
+            tare_gravity = self.tare.gravity if self.tare.gravity is not None else self.pipeline.estimator.mech.gravity
+            try:
+                point = point_from(
+                    np.array([r.estimate.elongations for r in usable]),
+                    np.array([r.gravity for r in usable]),
+                    np.asarray(tare_gravity, float).tolist(),
+                )
+            except MassCalibrationError as exc:
+                raise Conflict(str(exc)) from exc
+            with self._lock:
+                cal.tare_offsets_m = cal.tare_offsets_m or list(self.tare.offsets_m)
+                cal.points.append(point)
+                cal.fit = None
+                self._save_mass(cal)
+            return point
+
+    def fit_mass(self, cal_id: str) -> MassFit:
+        cal = self.mass_session(cal_id)
+        if cal.applied_at is not None:
+            raise Conflict(f"mass calibration {cal_id} has been applied: start a new session to fit another")
+        try:
+            fit = fit_mass_points(cal.points, self.pipeline.estimator.mech, estimator_for(self.pipeline.estimator))
+        except MassCalibrationError as exc:
+            raise Conflict(str(exc)) from exc
+        with self._lock:
+            cal.fit = fit
+            self._save_mass(cal)
+        return fit
+
+    def apply_mass(self, cal_id: str) -> MassCalibration:
+        """A's body from here on: the zero's reference made again with the fitted mass and centre of mass."""
+        cal = self.mass_session(cal_id)
+        if cal.fit is None:
+            raise Conflict(f"mass calibration {cal_id} has no fit: fit it first")
+        with self.hold(f"applying mass calibration {cal_id}"), self._lock:
+            before = list(self.mass_applied)
+            self.mass_applied.append(cal_id)
+            try:
+                reference = self._reference_for(self.tare)
+            except Conflict:
+                self.mass_applied = before
+                raise
+            cal.applied_at = datetime.now(UTC).isoformat()
+            self._save_mass(cal)
+            self._use_tare(self.tare, reference)
+        return cal
+
+    def rollback_mass(self) -> MassCalibration | None:
+        with self.hold("a mass calibration rollback"), self._lock:
+            if not self.mass_applied:
+                raise Conflict(
+                    "no mass calibration is active: the mechanism file's mass is in use, nothing to roll back"
+                )
+            self.mass_applied.pop()
+            self._save_mass()
+            self._use_tare(self.tare)
+            return self.mass_active()
 
     # gravity
     def _fixed_gravity(self, what: str) -> FixedGravity:

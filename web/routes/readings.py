@@ -23,6 +23,9 @@ class ReadingOut(BaseModel):
     position: list[float | None] = Field(description="tip P in B, m")
     displacement: list[float | None] = Field(description="of P from the tare, m")
     orientation: list[float | None] = Field(description="A in B, quaternion xyzw")
+    gravity: list[float] | None = Field(
+        description="the gravity in B the reading was estimated under, m/s^2 (the base's orientation)"
+    )
     tensions: list[float] = Field(description="per cable, N")
     elongations: list[float] = Field(description="per cable, spring elongation from the tare, m")
     cables: list[str]

@@ -1,0 +1,163 @@
+"""The issue's proof, on a running service over REST: the simulated A 20 % heavier than its file and
+its centre of mass 1 mm off, turned through +-90 degrees about x and y with nothing hung.
+
+Uncompensated, every pose reads the weight's error; after a mass calibration from four poses, every
+pose reads zero within 3 sigma, where sigma is the mean's own (the readings' 1 sigma over the
+square root of their count) beside the tare's (the zero is an average too, the same in every pose),
+and mass and centre of mass come back within 1 % and 0.1 mm. A known weight hung at a tilted pose
+reads within 1 %.
+"""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from estimators.mechanism import load_mechanism
+
+from ..conftest import free_port, wait_until
+
+pytestmark = pytest.mark.hil
+TOKEN = "mass-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+MASS_SCALE = 1.2
+COM_OFFSET_MM = np.array([0.6, -0.6, 0.52])  # 0.99 mm
+TARE_SAMPLES = 2000
+POINT_SAMPLES = 2000
+POSES = {
+    "+90 x": Rotation.from_euler("x", 90, degrees=True),
+    "-90 x": Rotation.from_euler("x", -90, degrees=True),
+    "+90 y": Rotation.from_euler("y", 90, degrees=True),
+    "-90 y": Rotation.from_euler("y", -90, degrees=True),
+}
+G = 9.80665
+
+
+class Service:
+    def __init__(self, procs, data_dir, *flags):
+        port = free_port()
+        self.base = f"http://127.0.0.1:{port}/api/v1"
+        self.proc = procs.start(
+            "run",
+            "--sim",
+            "--schedule",
+            "none",
+            "--api-port",
+            str(port),
+            "--no-zenoh",
+            "--quiet",
+            "--data-dir",
+            str(data_dir),
+            "--token",
+            TOKEN,
+            *flags,
+        )
+        wait_until(self._ready, timeout=60)
+
+    def _ready(self):
+        try:
+            return httpx.get(f"{self.base}/readings/latest", timeout=2).status_code == 200
+        except httpx.TransportError:
+            assert self.proc.poll() is None, self.proc.stderr.read()
+            return False
+
+    def call(self, method, path, body=None, status=200):
+        r = httpx.request(method, self.base + path, json=body, headers=AUTH, timeout=120)
+        if r.status_code == 202:  # a long average: follow its job
+            url = "http://127.0.0.1" + self.base.split("127.0.0.1")[1].split("/")[0] + r.json()["url"]
+            done = wait_until(lambda: (j := httpx.get(url, timeout=30).json())["state"] != "running" and j, 120)
+            assert done["state"] == "done" and done["status"] == status, done
+            return done["result"]
+        assert r.status_code == status, r.text
+        return r.json()
+
+    def turn(self, rotation: Rotation) -> np.ndarray:
+        out = self.call("PUT", "/gravity", {"rotation": rotation.as_quat().tolist()})
+        g = np.asarray(out["gravity"])
+        np.testing.assert_allclose(g, rotation.inv().apply([0, 0, -G]), atol=1e-12)
+        # Readings under the new pose only: wait for one estimated under it.
+        wait_until(lambda: np.allclose(self.call("GET", "/readings/latest")["gravity"], g, atol=1e-9), 20)
+        return g
+
+    def mean_force(self, n=300):
+        """Mean force over n fresh valid readings, the mean's 1 sigma (the readings' own / sqrt n), and theirs."""
+        seen, forces, sigmas = set(), [], []
+        while len(forces) < n:
+            r = self.call("GET", "/readings/latest")
+            if r["seq"] not in seen and r["valid"]:
+                seen.add(r["seq"])
+                forces.append(r["force"])
+                sigmas.append(r["sigma_force"])
+        sigma = np.mean(sigmas, axis=0)
+        return np.mean(forces, axis=0), sigma / np.sqrt(len(forces)), sigma
+
+
+def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_path):
+    mech = load_mechanism("mm2_bench_ii")
+    true_mass = mech.mass_kg * MASS_SCALE
+    true_com_mm = mech.com * 1e3 + COM_OFFSET_MM
+    bench = Service(
+        procs, tmp_path, "--sim-mass-scale", str(MASS_SCALE), "--sim-com-offset-mm", *map(str, COM_OFFSET_MM)
+    )
+    bench.call("POST", "/tare", {"samples": TARE_SAMPLES})
+    weight_error = (MASS_SCALE - 1) * mech.mass_kg * G
+
+    # Uncompensated: each pose reads the weight's error, |(m - m_file) (g_k - g_0)| = 0.2 m g sqrt 2.
+    before = {}
+    for name, rotation in POSES.items():
+        bench.turn(rotation)
+        force, sigma_mean, _ = bench.mean_force()
+        before[name] = force
+        assert np.linalg.norm(force) > 0.8 * weight_error * np.sqrt(2), (name, force)
+        assert np.all(np.abs(force) <= 1.2 * weight_error * np.sqrt(2) + 5 * sigma_mean)
+
+    # The mass calibration: a point per pose, a fit, applied.
+    session = bench.call("POST", "/calibration/sessions", {"kind": "mass"})
+    assert session["kind"] == "mass"
+    path = f"/calibration/sessions/{session['id']}"
+    for rotation in POSES.values():
+        bench.turn(rotation)
+        point = bench.call("POST", path + "/points", {"samples": POINT_SAMPLES})
+        assert point["samples"] >= 0.98 * POINT_SAMPLES
+    fit = bench.call("POST", path + "/fit")
+    print(
+        f"\nmass {fit['mass_kg'] * 1e3:.4f} g (true {true_mass * 1e3:.4f} g, sigma {fit['sigma_mass_kg'] * 1e3:.4f} g); "
+        f"com {np.round(fit['com_mm'], 4)} mm (true {np.round(true_com_mm, 4)}, sigma {np.round(fit['sigma_com_mm'], 4)})"
+    )
+    assert abs(fit["mass_kg"] - true_mass) < 0.01 * true_mass
+    assert np.all(np.abs(np.asarray(fit["com_mm"]) - true_com_mm) < 0.1)
+    assert fit["poses"] == len(POSES)
+    bench.call("POST", path + "/apply")
+    active = bench.call("GET", "/calibration/mass")
+    assert active["active"]["id"] == session["id"] and active["mass_kg"] == fit["mass_kg"]
+
+    # Compensated: every pose within 3 sigma of zero (the mean's and the tare's noise).
+    for name, rotation in POSES.items():
+        bench.turn(rotation)
+        force, sigma_mean, sigma = bench.mean_force()
+        allowed = 3 * np.hypot(sigma_mean, sigma / np.sqrt(TARE_SAMPLES))
+        print(
+            f"{name}: before {np.round(before[name], 4)} N, after {np.round(force, 5)} N (3 sigma {np.round(allowed, 5)})"
+        )
+        assert np.all(np.abs(force) < allowed), (name, force, allowed)
+
+    # A known weight hung at a tilted pose, along the world's -z: within 1 %.
+    g = bench.turn(Rotation.from_euler("xy", [35, -50], degrees=True))
+    load = 0.5 * g  # 0.5 kg
+    bench.call("POST", "/sim/load", {"force": load.tolist()})
+    time.sleep(0.2)
+    force, _, _ = bench.mean_force()
+    error = np.linalg.norm(force - load) / np.linalg.norm(load)
+    print(f"0.5 kg at a tilted pose: {np.round(force, 4)} N for {np.round(load, 4)} N, {error:.2e} off")
+    assert error < 0.01
+
+    # Rolled back, the file's body again: the weight's error comes back.
+    bench.call("POST", "/sim/load", {"force": None})
+    bench.call("POST", "/calibration/mass/rollback")
+    bench.turn(POSES["+90 x"])
+    force, _, _ = bench.mean_force()
+    np.testing.assert_allclose(force, before["+90 x"], atol=0.1 * weight_error)
