@@ -124,10 +124,10 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
         point = bench.call("POST", path + "/points", {"samples": POINT_SAMPLES})
         assert point["samples"] >= 0.98 * POINT_SAMPLES
     fit = bench.call("POST", path + "/fit")
-    print(
-        f"\nmass {fit['mass_kg'] * 1e3:.4f} g (true {true_mass * 1e3:.4f} g, sigma {fit['sigma_mass_kg'] * 1e3:.4f} g); "
-        f"com {np.round(fit['com_mm'], 4)} mm (true {np.round(true_com_mm, 4)}, sigma {np.round(fit['sigma_com_mm'], 4)})"
-    )
+    mass_g, sigma_g = fit["mass_kg"] * 1e3, fit["sigma_mass_kg"] * 1e3
+    com, sigma_com = np.round(fit["com_mm"], 4), np.round(fit["sigma_com_mm"], 4)
+    print(f"\nmass {mass_g:.4f} g (true {true_mass * 1e3:.4f} g, sigma {sigma_g:.4f} g)")
+    print(f"com {com} mm (true {np.round(true_com_mm, 4)}, sigma {sigma_com})")
     assert abs(fit["mass_kg"] - true_mass) < 0.01 * true_mass
     assert np.all(np.abs(np.asarray(fit["com_mm"]) - true_com_mm) < 0.1)
     assert fit["poses"] == len(POSES)
@@ -140,9 +140,8 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
         bench.turn(rotation)
         force, sigma_mean, sigma = bench.mean_force()
         allowed = 3 * np.hypot(sigma_mean, sigma / np.sqrt(TARE_SAMPLES))
-        print(
-            f"{name}: before {np.round(before[name], 4)} N, after {np.round(force, 5)} N (3 sigma {np.round(allowed, 5)})"
-        )
+        print(f"{name}: before {np.round(before[name], 4)} N, after {np.round(force, 5)} N")
+        print(f"    3 sigma {np.round(allowed, 5)} N")
         assert np.all(np.abs(force) < allowed), (name, force, allowed)
 
     # A known weight hung at a tilted pose, along the world's -z: within 1 %.
