@@ -323,10 +323,50 @@ def parser() -> argparse.ArgumentParser:
     )
     sl.add_argument("--schedule", action="store_true", help="give the bench back to its schedule")
     _add_client(sl)
-    ca = sub.add_parser("calibrate", help="calibration on a running service, step by step")
-    ca.add_argument("action", choices=["new", "point", "fit", "apply", "show", "history", "rollback"])
+    gr = sub.add_parser(
+        "gravity",
+        help="gravity in B on a running service: show it, or say the bench is tilted by hand (PUT /api/v1/gravity)",
+    )
+    how = gr.add_mutually_exclusive_group()
+    how.add_argument(
+        "--rotation",
+        type=finite,
+        nargs=4,
+        metavar=("X", "Y", "Z", "W"),
+        help="B's orientation in the world (gravity -z)",
+    )
+    how.add_argument("--gravity", type=finite, nargs=3, metavar=("GX", "GY", "GZ"), help="gravity in B, m/s^2")
+    how.add_argument("--reset", action="store_true", help="back to the mechanism file's gravity (upright)")
+    _add_client(gr)
+    ca = sub.add_parser(
+        "calibrate",
+        help="calibration on a running service, step by step: with known loads, or (new --mass) A's mass and "
+        "centre of mass from unloaded poses",
+    )
+    ca.add_argument(
+        "action",
+        choices=[
+            "new",
+            "point",
+            "fit",
+            "apply",
+            "show",
+            "history",
+            "rollback",
+            "mass",
+            "mass-history",
+            "mass-rollback",
+        ],
+    )
     ca.add_argument("--session", help="session id (point, fit, apply)")
-    ca.add_argument("--force", type=finite, nargs="+", metavar="F", help="point: the applied force at P, N")
+    ca.add_argument(
+        "--mass",
+        action="store_true",
+        help="new: a mass calibration (a point per pose of the base, nothing hung; fit: mass and centre of mass)",
+    )
+    ca.add_argument(
+        "--force", type=finite, nargs="+", metavar="F", help="point: the applied force at P, N (not for --mass)"
+    )
     ca.add_argument("--displacement", type=finite, nargs="+", metavar="D", help="point: measured tip displacement, m")
     ca.add_argument(
         "--torque", type=finite, nargs=3, metavar="T", help="point: the applied torque at P, N m (to correct torque)"
@@ -868,6 +908,23 @@ def cmd_tare(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gravity(a: argparse.Namespace) -> int:
+    import json
+
+    from daq_service.client import call
+
+    if a.rotation:
+        out = call(a.url, "PUT", "/api/v1/gravity", a.token, {"rotation": a.rotation})
+    elif a.gravity:
+        out = call(a.url, "PUT", "/api/v1/gravity", a.token, {"gravity": a.gravity})
+    elif a.reset:
+        out = call(a.url, "DELETE", "/api/v1/gravity", a.token)
+    else:
+        out = call(a.url, "GET", "/api/v1/gravity", a.token)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
 def cmd_runs(a: argparse.Namespace) -> int:
     """Experiments on a running service. ``start`` follows the run to its end (a Ctrl-C cancels it)
     and prints its rows; the run's own folder has the table, plot and metadata."""
@@ -953,21 +1010,31 @@ def cmd_calibrate(a: argparse.Namespace) -> int:
         return f"/api/v1/calibration/sessions/{a.session}"
 
     if a.action == "new":
-        out = call(a.url, "POST", "/api/v1/calibration/sessions", a.token)
+        out = call(a.url, "POST", "/api/v1/calibration/sessions", a.token, {"kind": "mass"} if a.mass else None)
         if a.print_id:
             print(out["id"])
             return 0
     elif a.action == "point":
-        if not a.force:
-            raise CliError("calibrate point needs --force FX FY [FZ] (N)")
-        body = {
-            "applied_force": a.force,
-            "measured_displacement": a.displacement,
-            "samples": a.samples,
-            "applied_torque": a.torque,
-            "force": a.implausible_ok,
+        # A mass session's point has no load; a force session's answers 422 without one (the service knows which).
+        body: dict[str, Any] = {
+            k: v
+            for k, v in (
+                ("applied_force", a.force),
+                ("measured_displacement", a.displacement),
+                ("applied_torque", a.torque),
+            )
+            if v is not None
         }
+        body["samples"] = a.samples
+        if a.implausible_ok:
+            body["force"] = True
         out = call(a.url, "POST", need_session() + "/points", a.token, body)
+    elif a.action == "mass":
+        out = call(a.url, "GET", "/api/v1/calibration/mass", a.token)
+    elif a.action == "mass-history":
+        out = call(a.url, "GET", "/api/v1/calibration/mass/history", a.token)
+    elif a.action == "mass-rollback":
+        out = call(a.url, "POST", "/api/v1/calibration/mass/rollback", a.token)
     elif a.action == "fit":
         out = call(a.url, "POST", need_session() + "/fit", a.token, {"kind": a.kind})
     elif a.action == "apply":
@@ -1091,6 +1158,7 @@ COMMANDS = {
     "sim-load": cmd_sim_load,
     "runs": cmd_runs,
     "calibrate": cmd_calibrate,
+    "gravity": cmd_gravity,
     "mechanisms": cmd_mechanisms,
     "analyze": cmd_analyze,
     "reproduce": cmd_reproduce,

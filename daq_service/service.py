@@ -321,7 +321,8 @@ class Service:
             init,
             self.mechanism.n_cables,
             self._state,
-            lambda: self.bench.tare.as_dict(),  # noqa: PLW0108 - the tare in use when asked, not now
+            # The tare in use when asked, not now, with the reference the estimator takes with it.
+            lambda: {**self.bench.tare.as_dict(), "reference": self.bench.reference_dict()},
             lambda: active.as_dict() if (active := self.bench.active()) is not None else None,
         )
 

@@ -94,6 +94,7 @@ def sample_of(data: bytes | memoryview) -> Sample:
         np.asarray(d["values_m"], dtype=float),
         Status.of(int(d["status"])),
         math.nan if host is None else float(host),
+        None if d.get("gravity") is None else np.asarray(d["gravity"], dtype=float),  # older files: none
     )
 
 
@@ -166,7 +167,7 @@ class McapReplayDriver:
             self.counters.gaps += s.seq - self._last_seq - 1
         self._last_seq = s.seq
         # New host times; the recording's device-to-host mapping was that run's, not this one's.
-        return Sample(s.seq, time.monotonic(), time.time(), s.t_device, s.values, s.status)
+        return Sample(s.seq, time.monotonic(), time.time(), s.t_device, s.values, s.status, gravity=s.gravity)
 
 
 def _is_driver(d: McapReplayDriver) -> Driver:

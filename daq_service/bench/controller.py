@@ -492,6 +492,12 @@ class BenchController:
             self._use_tare(previous)
             return previous
 
+    def reference_dict(self) -> dict[str, Any]:
+        """The estimator's reference with the zero in use (its gravity, A's body), JSON-safe: what a
+        recording needs to make the same estimates again."""
+        ref = self.pipeline.reference
+        return {"gravity": ref.gravity.tolist(), "mass_kg": ref.mass_kg, "com_m": ref.com.tolist()}
+
     def describe_tare(self) -> dict:
         return {**asdict(self.tare), "warnings": self.warnings}
 
@@ -666,7 +672,8 @@ class BenchController:
                 setting = GravitySetting(g.tolist(), rot, datetime.now(UTC).isoformat())
                 write_json(self.dir / "gravity.json", asdict(setting))
                 fixed.set(g, rot, "set")
-        return self.describe_gravity()
+        # The gravity set, not the latest sample's: the loop may not have had a sample since.
+        return {**self.describe_gravity(), "gravity": fixed.gravity.tolist()}
 
     def _load_gravity(self) -> None:
         """A gravity set by hand before a restart, where gravity is fixed (it is set again)."""

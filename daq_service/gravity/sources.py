@@ -165,8 +165,9 @@ class DriverGravity:
         return self._at
 
     def describe(self) -> dict[str, Any]:
+        """The driver's latest gravity; with what was set by hand (the simulator is turned by it)."""
         g = self._at.gravity if self._last is not None else self.fallback.gravity
-        return {"source": self.name, "gravity": np.asarray(g).tolist()}
+        return {**self.fallback.describe(), "source": self.name, "gravity": np.asarray(g).tolist()}
 
     def close(self) -> None:
         pass

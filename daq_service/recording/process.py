@@ -51,11 +51,12 @@ HEAD = 8  # seq, t_mono, t_wall, t_device, t_device_host, status, valid, limits 
 CAPACITY = 70_000  # rows queued for the child at most: 10 s at 7 kHz
 PERIOD_S = 0.005  # the hand-over thread's wake-up
 STATE_POLL_S = 0.05
+_NAN3 = np.full(3, np.nan)  # a reading that says no gravity
 
 
 def row_width(n_cables: int) -> int:
-    # head; force, torque, position (3 each); orientation (4); values, lengths, tensions (n each)
-    return HEAD + 13 + 3 * n_cables
+    # head; force, torque, position (3 each); orientation (4); values, lengths, tensions (n each); gravity (3)
+    return HEAD + 13 + 3 * n_cables + 3
 
 
 def _frame(kind: bytes, payload: bytes) -> bytes:
@@ -132,8 +133,9 @@ class RecorderProcess:
         mask = sum(1 << AXES.index(a) for a in r.exceeded) if r.exceeded else 0
         lengths = e.lengths if e.lengths is not None else np.full(self.n, np.nan)
         head = (s.seq, s.t_mono, s.t_wall, s.t_device, s.t_device_host, int(s.status), r.valid, mask)
+        gravity = r.gravity if r.gravity is not None else _NAN3
         self._queue.append(
-            np.concatenate((head, r.force, r.torque, e.position, e.orientation, s.values, lengths, e.tensions))
+            np.concatenate((head, r.force, r.torque, e.position, e.orientation, s.values, lengths, e.tensions, gravity))
         )
 
     # the hand-over thread: batches to the pipe
@@ -308,9 +310,23 @@ def child_main() -> int:
                     )
                     mask = int(row[7])
                     exceeded = tuple(a for i, a in enumerate(AXES) if mask & (1 << i))
+                    g = row[HEAD + 13 + 3 * n : HEAD + 16 + 3 * n]
+                    gravity = g if np.all(np.isfinite(g)) else None
                     rec.handle(
                         Reading(
-                            sample, estimate, valid, "", force, None, exceeded, torque, None, None, offsets, correction
+                            sample,
+                            estimate,
+                            valid,
+                            "",
+                            force,
+                            None,
+                            exceeded,
+                            torque,
+                            None,
+                            None,
+                            offsets,
+                            correction,
+                            gravity,
                         )
                     )
             elif kind == b"T":

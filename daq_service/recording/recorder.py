@@ -82,6 +82,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "t_device_host": {"type": ["number", "null"], "description": "device time on the host's clock, s"},
             "values_m": {**_NUMBERS, "description": "one value per cable (the channel's cables), m"},
             "status": {"type": "integer", "description": "status bits (drivers.base.Status)"},
+            "gravity": {
+                "type": ["array", "null"],
+                "items": {"type": "number"},
+                "description": "the gravity in B the sample was estimated under, m/s^2 (the base's orientation)",
+            },
         },
         "required": ["seq", "t_mono", "t_wall", "t_device", "t_device_host", "values_m", "status"],
     },
@@ -407,6 +412,7 @@ class McapRecorder:
             "t_device_host": s.t_device_host,  # NaN (no mapping yet) is null
             "values_m": s.values,
             "status": int(s.status),
+            "gravity": r.gravity,
         }
         self._add("raw", orjson.dumps(raw, option=orjson.OPT_SERIALIZE_NUMPY), r)  # floats to the last bit
         cdr = self.cdr

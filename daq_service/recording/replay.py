@@ -26,13 +26,14 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from daq_service.bench.calibration import Fit
+from daq_service.gravity.sources import DriverGravity, FixedGravity
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
 from daq_service.recording.recorder import CALIBRATION_SCHEMA, TARE_SCHEMA, Context, McapRecorder
 from daq_service.sinks.filters import Limits
 from drivers.base import DriverCounters, DriverError, Sample
 from drivers.mcap_replay import CUT_SHORT, RAW_SCHEMA, RecordingError, check_recording, raw_samples
-from estimators.estimator import Estimator
+from estimators.estimator import Estimator, Reference
 from estimators.mechanism import Mechanism, MechanismError, load_mechanism, parse_mechanism
 
 OUTPUTS = (".csv", ".parquet", ".mcap")
@@ -45,7 +46,8 @@ class Recording:
     path: Path
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
-    tares: list[tuple[int, np.ndarray, str]] = field(default_factory=list)  # (seq, offsets m, source)
+    # (seq, offsets m, source, the estimator's reference: gravity, mass_kg, com_m; None in older files)
+    tares: list[tuple[int, np.ndarray, str, dict[str, Any] | None]] = field(default_factory=list)
     calibrations: list[tuple[int, Fit | None]] = field(default_factory=list)
     raw_messages: int = 0
     truncated: str = ""  # why the file ended early (a kill), "" when it was finished
@@ -96,7 +98,8 @@ def read_recording(path: str | Path) -> Recording:
                 elif name == TARE_SCHEMA:
                     d = json.loads(record.data)
                     offsets = np.array([np.nan if x is None else x for x in d["offsets_m"]], dtype=float)
-                    rec.tares.append((int(d["seq"]), offsets, str(d.get("source", "measured"))))
+                    reference = (d.get("tare") or {}).get("reference")
+                    rec.tares.append((int(d["seq"]), offsets, str(d.get("source", "measured")), reference))
                 elif name == CALIBRATION_SCHEMA:
                     d = json.loads(record.data)
                     rec.calibrations.append((int(d["seq"]), None if d["fit"] is None else Fit.from_dict(d["fit"])))
@@ -152,6 +155,15 @@ class Replayer:
     pipeline: Pipeline
     calibration: Fit | None = None  # --calibration: every sample, instead of the recorded ones
     mechanism_text: str = ""
+    _references: dict[str, Reference] = field(default_factory=dict)
+
+    def reference(self, d: dict[str, Any]) -> Reference:
+        """The estimator's reference a tare message names (solved once per distinct one)."""
+        key = json.dumps(d, sort_keys=True)
+        if key not in self._references:
+            est = self.pipeline.estimator
+            self._references[key] = est.reference(np.asarray(d["gravity"], float), d["mass_kg"], np.asarray(d["com_m"]))
+        return self._references[key]
 
     def readings(self) -> Any:
         """Every raw sample's reading, in the recording's order."""
@@ -162,10 +174,14 @@ class Replayer:
             pipe.correction, cals = self.calibration, []
         for sample in raw_samples(rec.path, self.mechanism.cable_names):
             while it < len(tares) and tares[it][0] <= sample.seq:
-                _, offsets, source = tares[it]
+                _, offsets, source, reference = tares[it]
+                if reference is not None:  # the balance the zero was taken at: its gravity, A's body
+                    pipe.reference = self.reference(reference)
                 # The model's zero at the start is the pipeline's own: live, no reset came with it.
                 if not (first and source == "model" and np.array_equal(offsets, pipe.model_offsets)):
                     pipe.offsets = offsets
+                elif pipe.reference is not pipe.estimator.ref:
+                    pipe.estimator.use(pipe.reference)
                 it += 1
             while ic < len(cals) and cals[ic][0] <= sample.seq:
                 pipe.correction = cals[ic][1]
@@ -200,7 +216,8 @@ def replayer(
     est = Estimator(
         mech, s.model, noise, resolution, s.validity.config(), np.asarray(s.driver.stiffness_uncertainty, float)
     )
-    pipe = Pipeline(_NoDriver(mech.cable_names), est)
+    # Each raw sample carries the gravity it was estimated under (the file's for older recordings).
+    pipe = Pipeline(_NoDriver(mech.cable_names), est, gravity=DriverGravity(FixedGravity(est.ref.gravity)))
     lim = s.limits
     if lim.force_n or lim.torque_nm:
         from daq_service.service import _per_axis

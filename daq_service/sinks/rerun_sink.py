@@ -5,6 +5,8 @@
     bench/cables       anchor-to-exit lines, coloured by tension (blue slack .. red at 2x preload)
     bench/force        the force arrow at P (2 mm per newton)
     bench/trail        P's last 300 positions
+    bench/gravity      gravity's direction in B, from B's origin (1 mm per m/s^2): the base's orientation
+    gravity/{x,y,z}    the gravity in B each reading was estimated under, m/s^2
     force/{x,y,z}      CF, N; and force/applied/{x,y,z}, MF, when the simulator knows it
     tip/{x,y,z}        displacement of P from the tare, mm
     tension/<cable>    N;  elongation/<cable>, mm
@@ -33,6 +35,7 @@ GEOMETRY_HZ = 30.0
 SCALAR_BATCH_S = 0.25  # each send_columns is a chunk: few, large chunks keep the SDK's memory flat
 SCALAR_BATCH_MAX = 20_000  # rows: a flush even when the device's time does not move
 ARROW_M_PER_N = 2e-3
+GRAVITY_M_PER_M_S2 = 1e-3  # the gravity arrow: 9.8 mm long
 TRAIL = 300
 
 
@@ -45,6 +48,7 @@ def blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="tip", name="tip displacement, mm"),
                 rrb.TimeSeriesView(origin="tension", name="tensions, N"),
                 rrb.TimeSeriesView(origin="elongation", name="elongations, mm"),
+                rrb.TimeSeriesView(origin="gravity", name="gravity in B, m/s^2"),
             ),
         ),
         collapse_panels=True,
@@ -142,6 +146,9 @@ class RerunSink:
         for i, axis in enumerate("xyz"):
             rec.send_columns(f"force/{axis}", indexes=index, columns=rr.Scalars.columns(scalars=force[:, i]))
             rec.send_columns(f"tip/{axis}", indexes=index, columns=rr.Scalars.columns(scalars=tip[:, i]))
+        gravity = np.array([r.gravity if r.gravity is not None else np.full(3, np.nan) for r in rows])
+        for i, axis in enumerate("xyz"):
+            rec.send_columns(f"gravity/{axis}", indexes=index, columns=rr.Scalars.columns(scalars=gravity[:, i]))
         for j, name in enumerate(self.cables):
             rec.send_columns(f"tension/{name}", indexes=index, columns=rr.Scalars.columns(scalars=tension[:, j]))
             rec.send_columns(f"elongation/{name}", indexes=index, columns=rr.Scalars.columns(scalars=elong[:, j]))
@@ -175,6 +182,11 @@ class RerunSink:
             ),
         )
         rec.log("bench/force", rr.Arrows3D(origins=[tip], vectors=[r.force * ARROW_M_PER_N], colors=[230, 120, 0]))
+        if r.gravity is not None:
+            rec.log(
+                "bench/gravity",
+                rr.Arrows3D(origins=[[0.0, 0.0, 0.0]], vectors=[r.gravity * GRAVITY_M_PER_M_S2], colors=[122, 79, 196]),
+            )
         self._trail.append(tip)
         if len(self._trail) > 1:
             rec.log("bench/trail", rr.LineStrips3D([np.array(self._trail)], radii=0.0001, colors=[200, 200, 0]))

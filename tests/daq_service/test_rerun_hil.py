@@ -6,6 +6,7 @@ import re
 import subprocess
 from collections import Counter
 
+import numpy as np
 import pytest
 import rerun.chunk as rc
 
@@ -31,6 +32,10 @@ def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
             "--quiet",
             "--rerun",
             f"save:{rrd}",
+            "--sim-orientations",
+            "0,x:90",
+            "--sim-orientation-hold",
+            "1",
         ),
         capture_output=True,
         text=True,
@@ -51,9 +56,19 @@ def test_the_recording_holds_every_sample_and_the_3d_bench(tmp_path):
         "/tension/upper_000",
         "/elongation/lower_315",
         "/force/applied/z",
+        "/gravity/y",
     ):
         assert rows[path] == samples, path  # every sample of the 1 kHz series
-    for path in ("/bench/A", "/bench/cables", "/bench/force", "/bench/trail"):
+    # The base turns between upright and on its side each second: gravity in B follows, sample by sample.
+    gravity_y = np.concatenate(
+        [
+            c.to_record_batch().column("Scalars:scalars").to_numpy(zero_copy_only=False)
+            for c in rc.RrdReader(rrd).stream()
+            if c.entity_path == "/gravity/y"
+        ]
+    )
+    assert set(np.round(np.concatenate(gravity_y).astype(float), 3)) == {0.0, -9.807}
+    for path in ("/bench/A", "/bench/cables", "/bench/force", "/bench/trail", "/bench/gravity"):
         assert 3 * 25 < rows[path] < 4 * 40, path  # geometry at about 30 Hz
     assert rows["/bench/B"] == 1  # static
     assert len(rc.RrdReader(rrd).blueprints()) == 1  # with its default blueprint

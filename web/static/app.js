@@ -153,6 +153,7 @@ function setRow(prefix, v, decimals) {
 }
 
 function renderReading(r, fresh) {
+  renderGravity(r.gravity);
   setRow("force", r.force, 3);
   setRow("sigma", r.sigma_force || [], 4);
   setRow("torque", scaled(r.torque, 1e3), 3);
@@ -533,6 +534,89 @@ async function loadCalibration() {
     "no calibration active");
 }
 
+// ---- gravity and A's mass ------------------------------------------------------------------------
+const grav = { tare: null, session: null };
+const angleDeg = (a, b) => {
+  const c = a.reduce((s, v, i) => s + v * b[i], 0) / (Math.hypot(...a) * Math.hypot(...b) || 1);
+  return (Math.acos(Math.min(1, Math.max(-1, c))) * 180) / Math.PI;
+};
+function renderGravity(g) {
+  const ok = g && g.every(Number.isFinite);
+  ["x", "y", "z"].forEach((a, i) => put($(`grav-${a}`), ok ? fmt(g[i], 3) : "–"));
+  put($("grav-turned"), ok && grav.tare ? fmt(angleDeg(g, grav.tare), 1) : "–");
+}
+async function loadGravity() {
+  const d = await call("GET", "/gravity");
+  grav.tare = d.tare_gravity;
+  const how = d.source === "arm" ? `the arm's pose on ${d.details.key}` : d.source === "driver" ? "the simulator (or the recording)" : "a fixed gravity";
+  put($("grav-source"), `${how}${d.origin === "set" ? ", tilted by hand" : ""}`);
+}
+// B turned about x, then about y (both the world's axes): q = qy qx, as x y z w.
+function tiltQuaternion(xDeg, yDeg) {
+  const hx = (xDeg * Math.PI) / 360, hy = (yDeg * Math.PI) / 360;
+  const [sx, cx, sy, cy] = [Math.sin(hx), Math.cos(hx), Math.sin(hy), Math.cos(hy)];
+  return [cy * sx, sy * cx, -sy * sx, cy * cx];
+}
+$("tilt-set").onclick = async () => {
+  const x = parseFloat($("tilt-x").value), y = parseFloat($("tilt-y").value);
+  if (!Number.isFinite(x) || !Number.isFinite(y)) return put($("tilt-status"), "give both angles in degrees");
+  try {
+    const d = await call("PUT", "/gravity", { rotation: tiltQuaternion(x, y) });
+    put($("tilt-status"), `tilted: gravity in B ${d.gravity.map((v) => fmt(v, 3)).join(", ")} m/s²`);
+    await loadGravity();
+  } catch (e) { put($("tilt-status"), `not tilted: ${e.message}`); }
+};
+$("tilt-reset").onclick = async () => {
+  try { await call("DELETE", "/gravity"); put($("tilt-status"), "upright: the mechanism file's gravity"); await loadGravity(); }
+  catch (e) { put($("tilt-status"), e.message); }
+};
+function massMessage(text) { put($("mass-status"), text); }
+const massBody = () => $("mass-points").tBodies[0];
+$("mass-new").onclick = async () => {
+  try {
+    grav.session = (await call("POST", "/calibration/sessions", { kind: "mass" })).id;
+    massBody().innerHTML = "";
+    $("mass-result").innerHTML = "";
+    massMessage(`mass session ${grav.session}: turn the base, nothing hung, add a point at each pose`);
+  } catch (e) { massMessage(e.message); }
+};
+$("mass-point").onclick = async () => {
+  if (!grav.session) return massMessage("start a mass session first");
+  try {
+    massMessage("averaging…");
+    const p = await call("POST", `/calibration/sessions/${grav.session}/points`, { samples: 1000 });
+    massBody().insertAdjacentHTML("beforeend", `<tr><td>${massBody().rows.length + 1}</td>` +
+      `${p.gravity.map((v) => `<td>${fmt(v, 3)}</td>`).join("")}<td>${p.samples}</td></tr>`);
+    massMessage(`${massBody().rows.length} poses${massBody().rows.length < 3 ? ": at least 3 to fit" : ""}`);
+  } catch (e) { massMessage(`point refused: ${e.message}`); }
+};
+$("mass-fit").onclick = async () => {
+  if (!grav.session) return massMessage("start a mass session first");
+  try {
+    const f = await call("POST", `/calibration/sessions/${grav.session}/fit`);
+    const com = f.com_mm.map((v, i) => `${fmt(v, 3)} ± ${fmt(f.sigma_com_mm[i], 3)}`).join(", ");
+    const notes = f.notes.length ? `<p class="note">${f.notes.join("; ")}</p>` : "";
+    $("mass-result").innerHTML = `<p data-testid="mass-fit-line">mass <b>${fmt(f.mass_kg * 1e3, 3)} ± ${fmt(f.sigma_mass_kg * 1e3, 3)} g</b>` +
+      ` (file ${fmt(f.file_mass_kg * 1e3, 3)} g); centre of mass <b>${com} mm</b> (A frame); residuals rms ` +
+      `${fmt(f.rms_force_n * 1e3, 2)} mN, ${fmt(f.rms_torque_nm * 1e6, 2)} µN m; χ² ${fmt(f.chi2, 2)} over ${f.poses} poses</p>${notes}`;
+    massMessage("fitted: apply it to use it");
+  } catch (e) { massMessage(e.message); }
+};
+$("mass-apply").onclick = async () => {
+  if (!grav.session) return massMessage("start a mass session first");
+  try { await call("POST", `/calibration/sessions/${grav.session}/apply`); await loadMass(); }
+  catch (e) { massMessage(e.message); }
+};
+$("mass-rollback").onclick = async () => {
+  try { await call("POST", "/calibration/mass/rollback"); await loadMass(); }
+  catch (e) { massMessage(e.message); }
+};
+async function loadMass() {
+  const m = await call("GET", "/calibration/mass");
+  massMessage(`A's mass in use: ${fmt(m.mass_kg * 1e3, 3)} g, centre of mass ${m.com_mm.map((v) => fmt(v, 3)).join(", ")} mm` +
+    (m.active ? ` (calibration ${m.active.id}, since ${localTime(m.active.applied_at)})` : " (the mechanism file's)"));
+}
+
 // ---- experiments ---------------------------------------------------------------------------------
 const exp = { id: null, plot: null, stepsSeen: -1, stepSince: 0, polling: false };
 const LIVE_RUN = ["ready", "running"];
@@ -719,6 +803,9 @@ async function start() {
   requestAnimationFrame(frame);
   loadTare().catch((e) => put($("tare-result"), `zero in use: not known (${e.message})`));
   loadCalibration().catch((e) => calMessage(`calibration in use: not known (${e.message})`));
+  loadMass().catch((e) => massMessage(`A's mass in use: not known (${e.message})`));
+  const gravityLoop = () => loadGravity().catch((e) => put($("grav-source"), `not known (${e.message})`)).finally(() => setTimeout(gravityLoop, 1000));
+  gravityLoop();
   followLiveRun();
 }
 

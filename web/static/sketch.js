@@ -121,6 +121,7 @@ export class MechanismView {
     const placed = []; // the cables' number labels so far: the next moves on until it is clear of them
     anchors.forEach((a, i) => this.drawCable(g, s(this.mech.fixed[i]), s(a), i, r.tensions[i], dim ? "#aaa" : colour(i), placed));
     this.drawForce(g, s, tip, r.force, quality, { w, h, top, bottom });
+    this.drawGravity(g, w, top, r.gravity);
     // The bodies' names last, on top, each moved until clear of the cables' numbers (and of each other).
     names.forEach((n) => {
       const [x, y] = clearSpot(n.x, n.y, placed, w, h);
@@ -230,6 +231,24 @@ export class MechanismView {
     ly = Math.max(box.top + 8, Math.min(box.h - box.bottom - 8, ly));
     label(g, text, lx, ly, colour);
     this.forceLabel = { x: lx, y: ly, width: tw, clamped }; // for the browser tests
+  }
+
+  // Gravity's direction in B as this camera sees it (top right): the base's orientation, live. An
+  // arrow seen end-on is a dot (gravity along the line of sight).
+  drawGravity(g, w, top, gravity) {
+    this.gravityArrow = null;
+    if (!gravity || !gravity.every(Number.isFinite)) return;
+    const n = Math.hypot(...gravity) || 1;
+    const [a, b] = this.project(gravity.map((v) => v / n));
+    const ox = w - 22, oy = top + 26;
+    g.save();
+    g.strokeStyle = "#7a4fc4"; g.fillStyle = "#7a4fc4"; g.lineWidth = 1.6;
+    if (Math.hypot(a, b) < 0.15) { g.beginPath(); g.arc(ox, oy, 3, 0, 2 * Math.PI); g.fill(); }
+    else arrow(g, ox, oy, ox + 18 * a, oy - 18 * b);
+    g.font = "10px system-ui, sans-serif"; g.textAlign = "center"; g.textBaseline = "bottom";
+    g.fillText("g", ox, top + 6);
+    g.restore();
+    this.gravityArrow = { dx: a, dy: b }; // for the browser tests
   }
 
   // The view's name and axes (top left), a scale bar (bottom left).
