@@ -226,6 +226,8 @@ class ArmPose:
         self.key, self.max_age_s, self.clock = key, max_age_s, clock
         self.mount = mount_rotation or Rotation.identity()
         self.world = world_rotation or Rotation.identity()
+        self._g_arm_base = tuple(float(v) for v in self.world.inv().apply(WORLD_GRAVITY))  # W^T g
+        self._mount_t = self.mount.as_matrix().T.tolist()  # M^T
         self._poses: deque[tuple[float, np.ndarray]] = deque(maxlen=POSES_HELD)  # (time s, gravity in B)
         self.received = 0
         self.refused = 0  # undecodable, not a unit quaternion, or older than the newest
@@ -235,10 +237,12 @@ class ArmPose:
         self._subscriber = session.declare_subscriber(key, self._on_pose)
 
     def _on_pose(self, sample: Any) -> None:
+        """On zenoh's thread, once per pose: plain floats, no SciPy (a pose costs the loop's
+        interpreter lock a few microseconds, not the hundred a Rotation's would)."""
         arrived = time.time()
         try:
             q, stamp = decode_pose(bytes(sample.payload.to_bytes()))
-            arm = check_rotation(q, "the arm's orientation")
+            g = self._gravity_for(q)
         except (ValueError, GravityError) as exc:
             self._refuse(str(exc))
             return
@@ -246,8 +250,26 @@ class ArmPose:
         if self._poses and t <= self._poses[-1][0]:
             self._refuse(f"a pose stamped {t:.6f} s, not after the one before ({self._poses[-1][0]:.6f} s)")
             return
-        self._poses.append((t, gravity_in_b(self.world * arm * self.mount)))
+        self._poses.append((t, g))
         self.received += 1
+
+    def _gravity_for(self, q: np.ndarray) -> np.ndarray:
+        """Gravity in B with the arm's tool at orientation q (x y z w): M^T R^T (W^T g_world)."""
+        x, y, z, w = (float(v) for v in q)
+        norm = math.sqrt(x * x + y * y + z * z + w * w)
+        if not abs(norm - 1.0) <= 0.01:  # NaN too
+            raise GravityError(f"the arm's orientation {[x, y, z, w]}: its norm is {norm:.4g}, not 1")
+        x, y, z, w = x / norm, y / norm, z / norm, w / norm
+        vx, vy, vz = self._g_arm_base
+        # R^T v = v - 2 w (u x v) + 2 u x (u x v), u = (x, y, z): the inverse rotation of v
+        cx, cy, cz = y * vz - z * vy, z * vx - x * vz, x * vy - y * vx
+        dx, dy, dz = y * cz - z * cy, z * cx - x * cz, x * cy - y * cx
+        rx, ry, rz = vx - 2 * w * cx + 2 * dx, vy - 2 * w * cy + 2 * dy, vz - 2 * w * cz + 2 * dz
+        m = self._mount_t
+        return np.array(
+            [m[0][0] * rx + m[0][1] * ry + m[0][2] * rz, m[1][0] * rx + m[1][1] * ry + m[1][2] * rz,
+             m[2][0] * rx + m[2][1] * ry + m[2][2] * rz]
+        )  # fmt: skip
 
     def _refuse(self, why: str) -> None:
         self.refused += 1
@@ -278,8 +300,9 @@ class ArmPose:
             return GravityAt(poses[0][1], f"the sample is older than every arm pose held ({POSES_HELD})")
         (ta, ga), (tb, gb) = poses[i], poses[i + 1]
         w = (t - ta) / (tb - ta)
-        g = ga + w * (gb - ga)
-        return GravityAt(g * (G / float(np.linalg.norm(g))))
+        x, y, z = (float(ga[k] + w * (gb[k] - ga[k])) for k in range(3))
+        scale = G / math.sqrt(x * x + y * y + z * z)
+        return GravityAt(np.array([x * scale, y * scale, z * scale]))
 
     def describe(self) -> dict[str, Any]:
         poses = self._poses

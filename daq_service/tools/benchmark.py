@@ -18,6 +18,7 @@ in one run.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -291,7 +292,14 @@ def run_bench(seconds: float) -> dict:
         )
         serial.append(svc)
     offline = estimate_files()
+    print("gravity from an arm's pose, bench II ...", flush=True)
+    g = gravity_cost()
+    print(
+        f"  Pipeline.process per sample: fixed gravity {g['fixed_us']:.1f} us; paired with an arm at 1 kHz "
+        f"(7 kHz samples, interpolated) {g['arm_us']:.1f} us; each pose handled in {g['pose_handler_us']:.1f} us"
+    )
     return {
+        "gravity": g,
         "estimator": r,
         "simulator": sim,
         "can": {"rates": rates, "driver": c, "fd": fd},
@@ -299,6 +307,79 @@ def run_bench(seconds: float) -> dict:
         "serial": serial,
         "offline": offline,
     }
+
+
+def gravity_cost(n: int = 20_000) -> dict:
+    """What gravity from an arm costs the loop: ``Pipeline.process`` per sample with the fixed gravity
+    (the baseline) and with an arm's pose at 1 kHz turning 50 deg/s, the samples at 7 kHz paired by
+    interpolation; and the pose handler's time per pose (zenoh's thread: it holds the interpreter's
+    lock that long). The handler is called as zenoh calls it, with a message of the same shape."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from daq_service.gravity.sources import ArmPose
+    from daq_service.pipeline import Pipeline
+    from drivers.base import Sample, Status
+
+    class _Payload:
+        def __init__(self, data: bytes) -> None:
+            self.data = data
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    class _Message:
+        def __init__(self, data: bytes) -> None:
+            self.payload = _Payload(data)
+
+    class _Session:
+        handler: Any = None
+
+        def declare_subscriber(self, key: str, handler: Any) -> _Session:
+            self.handler = handler
+            return self
+
+        def undeclare(self) -> None:
+            pass
+
+    class _NoDriver:
+        counters = None
+
+    est = Estimator(load_mechanism("mm2_bench_ii"))
+    pipe = Pipeline(_NoDriver(), est)  # type: ignore[arg-type]  # process() needs no driver
+    values = est.T0 / est.mech.k_spring
+    samples = [Sample(i, 0.0, 1000.0 + i / 7000, i / 7000, values, Status(0)) for i in range(n)]
+    poses = [
+        _Message(json.dumps({"orientation": Rotation.from_euler("x", 0.05 * k, degrees=True).as_quat().tolist(),
+                             "t": 1000.0 + k * 1e-3}).encode())
+        for k in range(int(n / 7) + 10)
+    ]  # fmt: skip
+
+    def run(session: _Session | None) -> tuple[float, float]:
+        spent, handling, k = 0.0, 0.0, 0
+        for s in samples:
+            while session is not None and 1000.0 + k * 1e-3 <= s.t_wall + 5e-4:
+                t = time.perf_counter()
+                session.handler(poses[k])
+                handling += time.perf_counter() - t
+                k += 1
+            t = time.perf_counter()
+            pipe.process(s)
+            spent += time.perf_counter() - t
+        return spent / n * 1e6, handling / max(k, 1) * 1e6
+
+    fixed = min(run(None)[0] for _ in range(3))
+    timed = []
+    for _ in range(3):  # each run an arm of its own: its poses' stamps start again
+        session = _Session()
+        pipe.gravity = ArmPose(session, "arm", 0.1, clock="stamp")
+        timed.append(run(session))
+    arm, per_pose = min(timed)
+    from daq_service.gravity.sources import angle_deg
+
+    turned = angle_deg(est.gravity, np.asarray(est.mech.gravity, float))  # the arm did turn the estimates
+    return {"fixed_us": fixed, "arm_us": arm, "pose_handler_us": per_pose, "turned_deg": turned}
 
 
 def can_fd() -> dict:

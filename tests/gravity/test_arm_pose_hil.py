@@ -199,3 +199,19 @@ def test_interpolation_between_two_poses_is_at_the_samples_own_time():
     np.testing.assert_allclose(mid.gravity, expected / np.linalg.norm(expected) * 9.80665, atol=1e-12)
     np.testing.assert_allclose(at(100.030).gravity, gravity_in_b(b), atol=1e-12)  # newest, within 50 ms
     assert "0.051 s old (limit 0.05 s" in at(100.061).reason
+
+
+def test_the_mount_and_the_arms_base_turn_gravity_as_scipy_does():
+    """Gravity in B = (W R M)^-1 g_world, worked out in plain floats on zenoh's thread, against SciPy."""
+
+    class Session:
+        def declare_subscriber(self, key, handler):
+            return self
+
+    world = Rotation.from_euler("zyx", [20, -35, 10], degrees=True)
+    mount = Rotation.from_euler("xyz", [90, 15, -40], degrees=True)
+    source = ArmPose(Session(), KEY, 0.1, mount, world)
+    for arm in Rotation.random(20, random_state=3):
+        np.testing.assert_allclose(source._gravity_for(arm.as_quat()), gravity_in_b(world * arm * mount), atol=1e-12)
+    with pytest.raises(ValueError, match="its norm is 2"):
+        source._gravity_for([0.0, 0.0, 0.0, 2.0])
