@@ -662,8 +662,10 @@ class BenchController:
             if self.sim is not None:
                 try:
                     self.sim.set_gravity(g)
-                except ValueError as exc:
+                except ValueError as exc:  # it cannot be turned (a schedule of its own, dynamics)
                     raise Conflict(str(exc)) from exc
+                except RuntimeError as exc:  # NoBalance: no rest under that gravity
+                    raise Conflict(f"the simulated bench has no balance turned so: {exc}") from exc
             if g is None:
                 fixed.set(np.asarray(self.pipeline.estimator.mech.gravity, float), None, "file")
                 (self.dir / "gravity.json").unlink(missing_ok=True)

@@ -67,7 +67,7 @@ def test_tilt_by_hand_and_calibrate_the_mass_from_the_cli(procs, tmp_path):
     refused = cli(url, "calibrate", "point", "--session", force_session, ok=False)
     assert "applied_force" in refused.stderr and "known load" in refused.stderr
     refused = cli(url, "calibrate", "point", "--session", session, "--force", "0", "0", "1", ok=False)
-    assert "unloaded poses: leave out applied_force" in refused.stderr or "has been applied" in refused.stderr
+    assert "is a mass session: its points are unloaded poses, leave out applied_force" in refused.stderr
 
     # Bad input: one line, naming it.
     r = httpx.put(

@@ -18,6 +18,7 @@ import httpx
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from daq_service.settings import Settings
 from web.app import create_app
@@ -131,11 +132,25 @@ def test_fuzz_without_token(case, server):
         assert response.status_code in (400, 401, 413, 422), (case.path, response.status_code, response.text)
 
 
+def _excluded(case) -> list:
+    """PUT /api/v1/gravity refuses with 422 what OpenAPI cannot say: a quaternion that is not of unit
+    length, a gravity under 0.1 or over 20 m/s^2 (tests/gravity/test_gravity_cli_hil.py checks those
+    answers); everything else there is held to every check, as every other operation is."""
+    if case.method == "PUT" and case.path == "/api/v1/gravity":
+        return [positive_data_acceptance]
+    return []
+
+
 @schema.parametrize()
 @fuzz_settings
 def test_fuzz_with_token(case, server):
     _with_real_ids(case, server)
-    response = case.call_and_validate(base_url=server["base"], timeout=30, headers={"Authorization": f"Bearer {TOKEN}"})
+    response = case.call_and_validate(
+        base_url=server["base"],
+        timeout=30,
+        headers={"Authorization": f"Bearer {TOKEN}"},
+        excluded_checks=_excluded(case),
+    )
     statuses["token", case.method, response.status_code] += 1
 
 

@@ -96,8 +96,8 @@ def _call(fn: Callable[P, R], *args: P.args, **kwargs: P.kwargs) -> R:
     "/sessions",
     response_model=SessionId,
     dependencies=[Authorized],
-    responses=errors(401, 413),
-    summary="Start a calibration session",
+    responses=errors(401, body=True),
+    summary='Start a calibration session: of the force (known loads), or with {"kind": "mass"} of A\'s mass',
 )
 def new_session(service: ServiceDep, body: SessionRequest | None = None) -> SessionId:
     if body is not None and body.kind == "mass":
@@ -128,13 +128,12 @@ def get_session(session_id: str, service: ServiceDep) -> Calibration | MassCalib
 )
 async def add_point(session_id: str, body: PointRequest, service: ServiceDep) -> Point | MassPoint | JSONResponse:
     bench = service.bench
+    # Which fields a point takes is the session's kind, the service's state: a 409, not a 422.
     if session_id in bench.mass_sessions:
         for name in ("applied_force", "measured_displacement", "applied_torque"):
             if getattr(body, name) is not None:
-                raise field_error(
-                    name,
-                    ValueError(f"a mass session's points are unloaded poses: leave out {name}"),
-                    getattr(body, name),
+                raise HTTPException(
+                    409, f"session {session_id} is a mass session: its points are unloaded poses, leave out {name}"
                 )
 
         def mass_work(progress: Callable[[int], None] | None) -> MassPoint:
@@ -144,7 +143,11 @@ async def add_point(session_id: str, body: PointRequest, service: ServiceDep) ->
             service, "mass calibration point", body.samples, mass_work, check=lambda: bench.check_mass_point(session_id)
         )
     if body.applied_force is None:
-        raise field_error("applied_force", ValueError("a force session's point needs the known load at P, N"), None)
+        if session_id not in bench.sessions:
+            raise HTTPException(404, f"no calibration session {session_id!r}")
+        raise HTTPException(
+            409, f"session {session_id} calibrates the force: its point needs applied_force, the known load at P, N"
+        )
     try:  # two numbers on a spatial mechanism are a mistake, not (x, y, 0): a 422 now, not in a job
         applied = bench.vector3(body.applied_force, "applied_force")
         md = (
