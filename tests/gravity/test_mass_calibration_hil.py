@@ -1,7 +1,7 @@
 """The issue's proof, on a running service over REST: the simulated A 20 % heavier than its file and
 its centre of mass 1 mm off, turned through +-90 degrees about x and y with nothing hung.
 
-Uncompensated, every pose reads the weight's error; after a mass calibration from four poses, every
+Uncompensated, every pose reads the weight's error; after a mass calibration from three poses, every
 pose reads zero within 3 sigma, where sigma is the mean's own (the readings' 1 sigma over the
 square root of their count) beside the tare's (the zero is an average too, the same in every pose),
 and mass and centre of mass come back within 1 % and 0.1 mm. A known weight hung at a tilted pose
@@ -34,6 +34,7 @@ POSES = {
     "+90 y": Rotation.from_euler("y", 90, degrees=True),
     "-90 y": Rotation.from_euler("y", -90, degrees=True),
 }
+CALIBRATION_POSES = ("+90 x", "+90 y", "-90 y")
 G = 9.80665
 
 
@@ -119,8 +120,8 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
     session = bench.call("POST", "/calibration/sessions", {"kind": "mass"})
     assert session["kind"] == "mass"
     path = f"/calibration/sessions/{session['id']}"
-    for rotation in POSES.values():
-        bench.turn(rotation)
+    for name in CALIBRATION_POSES:  # three poses, as the issue asks; every pose is checked after
+        bench.turn(POSES[name])
         point = bench.call("POST", path + "/points", {"samples": POINT_SAMPLES})
         assert point["samples"] >= 0.98 * POINT_SAMPLES
     fit = bench.call("POST", path + "/fit")
@@ -130,7 +131,7 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
     print(f"com {com} mm (true {np.round(true_com_mm, 4)}, sigma {sigma_com})")
     assert abs(fit["mass_kg"] - true_mass) < 0.01 * true_mass
     assert np.all(np.abs(np.asarray(fit["com_mm"]) - true_com_mm) < 0.1)
-    assert fit["poses"] == len(POSES)
+    assert fit["poses"] == len(CALIBRATION_POSES)
     bench.call("POST", path + "/apply")
     active = bench.call("GET", "/calibration/mass")
     assert active["active"]["id"] == session["id"] and active["mass_kg"] == fit["mass_kg"]
