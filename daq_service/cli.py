@@ -176,7 +176,8 @@ def _add_run(sub: Subparsers[Parser]) -> None:
     p.add_argument(
         "--sim-orientations",
         metavar="SPEC",
-        help="the simulated bench turns through poses: tilt (upright, +-90 deg about x and y) or e.g. '0,x:90,y:-45'",
+        help="the simulated bench turns through poses: tilt (upright, +-90 deg about x and y) or e.g. '0,x:90,y:-45'"
+        " (B in the world, gravity -z; a planar mechanism upright lies flat: its file's gravity is x:90)",
     )
     p.add_argument(
         "--sim-orientation-hold", type=positive, metavar="S", help="with --sim-orientations: each pose held S seconds"
@@ -484,6 +485,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
     if a.sim_orientations is not None:
         driver["orientations"] = a.sim_orientations
     if a.sim_orientation_hold is not None:
+        if a.sim_orientations is None:
+            raise CliError("--sim-orientation-hold goes with --sim-orientations")
         driver["orientation_hold_s"] = a.sim_orientation_hold
     gravity: dict = {}
     if a.arm_pose:

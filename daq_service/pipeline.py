@@ -26,7 +26,7 @@ from daq_service.gravity.sources import FixedGravity, GravitySource
 from daq_service.reading import Reading
 from daq_service.sinks.base import InlineRunner, LatestValue, Runner
 from drivers.base import GAP_BEFORE, Driver, DriverBase, DriverError, EndOfStream, Sample
-from estimators.estimator import Estimator
+from estimators.estimator import Estimator, Reference
 
 if TYPE_CHECKING:
     from daq_service.bench.calibration import Fit
@@ -141,10 +141,10 @@ class Pipeline:
         # The model's tare: the spring stretch of the unloaded balance under gravity. Swapped whole
         # (one reference) by a tare, so that no sample sees half of one.
         self.model_offsets: npt.NDArray[np.float64] = estimator.T0 / mech.k_spring
-        self.offsets: npt.NDArray[np.float64] = self.model_offsets.copy()  # m, one per channel
-        # The estimator's reference (the tare's unloaded balance: its gravity, A's mass and centre of
-        # mass), set before the offsets it goes with and taken up with them, at a sample boundary.
-        self.reference = estimator.ref
+        # The zero: the offsets (m, one per channel) and the estimator's reference they go with (the
+        # tare's unloaded balance: its gravity, A's mass and centre of mass), one tuple swapped whole
+        # (``set_zero``), taken up at the first sample that sees it.
+        self._zero: tuple[npt.NDArray[np.float64], Reference] = (self.model_offsets.copy(), estimator.ref)
         self.correction: Fit | None = None  # swapped whole too
         self.limits: Limits | None = None
         self._collectors: list[tuple[list[Reading], int, threading.Event]] = []
@@ -153,6 +153,23 @@ class Pipeline:
         self._stage = "driver"
         self._logged: set[tuple[str, type]] = set()
         self._offsets_seen = self.offsets
+
+    @property
+    def offsets(self) -> npt.NDArray[np.float64]:
+        return self._zero[0]
+
+    @offsets.setter
+    def offsets(self, offsets: npt.NDArray[np.float64]) -> None:
+        """New offsets with the reference in use (a replay's, a test's)."""
+        self._zero = (offsets, self._zero[1])
+
+    @property
+    def reference(self) -> Reference:
+        return self._zero[1]
+
+    def set_zero(self, offsets: npt.NDArray[np.float64], reference: Reference) -> None:
+        """A tare: its offsets and its reference together, in one swap (from any thread)."""
+        self._zero = (offsets, reference)
 
     def snapshot(self, now: float | None = None) -> Snapshot:
         reading, state, fault = self.latest.reading, self.state, self.fault
@@ -183,19 +200,19 @@ class Pipeline:
         self._stage = "tare"
         if int(sample.status) & GAP_BEFORE:
             self.estimator.reset()
-        offsets = self.offsets
+        offsets, reference = self._zero
         if offsets is not self._offsets_seen:
             # A new tare: the warm start and the residuals before it say nothing of after. Here, at
             # the first sample it applies to, not on the thread that swapped it: a replay of the
             # recorded samples with the recorded tares makes the same estimates, to the last bit.
-            if self.reference is not self.estimator.ref:
-                self.estimator.use(self.reference)  # resets the warm start and the windows too
+            if reference is not self.estimator.ref:
+                self.estimator.use(reference)  # resets the warm start and the windows too
             self.estimator.reset()
             self.estimator.consistency.reset()
             self._offsets_seen = offsets
         elongation = sample.values - offsets
         if elongation.shape != sample.values.shape:
-            raise ValueError(f"the tare has {self.offsets.shape} offsets for {sample.values.shape} channels")
+            raise ValueError(f"the tare has {offsets.shape} offsets for {sample.values.shape} channels")
         self._stage = "gravity"
         gravity = self.gravity.at(sample)
         if gravity.gravity is not self._gravity_seen:
@@ -236,7 +253,8 @@ class Pipeline:
             sigma_torque,
             offsets,
             fit,
-            gravity.gravity,
+            None if gravity.reason else gravity.gravity,  # unknown: none said, never a stand-in
+            reference,
         )
         self.counters.samples += 1
         for collector in self._collectors:

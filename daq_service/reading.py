@@ -11,7 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from drivers.base import Sample
-from estimators.estimator import Estimate
+from estimators.estimator import Estimate, Reference
 
 if TYPE_CHECKING:
     from daq_service.bench.calibration import Fit
@@ -41,7 +41,9 @@ class Reading:
     was computed with: the pipeline's own objects, by reference (each swapped whole, never changed in
     place), so a recorder behind the loop writes a change of either at exactly the sample it first
     applied to. None when the reading was made elsewhere (a test's, an offline estimate's). So is
-    ``gravity``, the gravity in B the reading was estimated under (never changed in place either)."""
+    ``gravity``, the gravity in B the reading was estimated under (never changed in place either;
+    None when the base's orientation was unknown: the reading is then invalid), and ``reference``,
+    the estimator's reference that goes with ``offsets``."""
 
     sample: Sample
     estimate: Estimate
@@ -55,7 +57,8 @@ class Reading:
     sigma_torque: Vector | None  # N m
     offsets: Vector | None  # m, the tare subtracted from the sample's values; None: not said
     correction: Fit | None  # the calibration applied; None: none (or not said)
-    gravity: Vector | None  # m/s^2, B frame: the gravity it was estimated under; None: not said
+    gravity: Vector | None  # m/s^2, B frame: the gravity it was estimated under; None: unknown, or not said
+    reference: Reference | None  # the estimator's reference with the offsets (the tare's gravity, A's body)
 
     def __init__(
         self,
@@ -72,6 +75,7 @@ class Reading:
         offsets: Vector | None = None,
         correction: Fit | None = None,
         gravity: Vector | None = None,
+        reference: Reference | None = None,
     ) -> None:
         init = object.__setattr__  # frozen
         init(self, "sample", sample)
@@ -87,6 +91,7 @@ class Reading:
         init(self, "offsets", offsets)
         init(self, "correction", correction)
         init(self, "gravity", gravity)
+        init(self, "reference", reference)
 
     @property
     def seq(self) -> int:

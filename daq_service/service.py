@@ -200,7 +200,7 @@ class Service:
         self.running = False
         self._switch_interval_before = sys.getswitchinterval()
         driver = build_driver(settings, self.mechanism)
-        fixed = FixedGravity(np.asarray(self.mechanism.gravity, float))
+        fixed = FixedGravity(self.estimator.ref.gravity)  # 3 numbers, a planar mechanism's too
         self.pipeline = Pipeline(
             driver, self.estimator, gravity=DriverGravity(fixed) if self.gravity_source == "driver" else fixed
         )
@@ -214,6 +214,7 @@ class Service:
             # The tare's loaded check takes one relative uncertainty for every force axis: with one
             # per cable, the largest (a list here broke that check with a shape mismatch).
             float(np.max(settings.driver.stiffness_uncertainty)),
+            gravity_by_hand=self.gravity_source != "arm",
         )
         self.jobs = Jobs()  # averages too long for a request (REST answers 202 with the job's URL)
         self.rerun_sink: RerunSink | None = None
@@ -321,8 +322,7 @@ class Service:
             init,
             self.mechanism.n_cables,
             self._state,
-            # The tare in use when asked, not now, with the reference the estimator takes with it.
-            lambda: {**self.bench.tare.as_dict(), "reference": self.bench.reference_dict()},
+            lambda: self.bench.tare.as_dict(),  # noqa: PLW0108 - the tare in use when asked, not now
             lambda: active.as_dict() if (active := self.bench.active()) is not None else None,
         )
 
@@ -414,7 +414,8 @@ class Service:
         c = self.pipeline.health()["counters"]
         print(
             f"stopped: {c['samples']} samples, {c['invalid_estimates']} invalid estimates, "
-            f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)",
+            f"{c['bad_frames']} bad frames, {c['gaps']} gaps (samples missing by sequence number)"
+            + (f", {c['unknown_gravity']} invalid for want of the base's orientation" if c["unknown_gravity"] else ""),
             file=sys.stderr,
         )
         if (rec := self.recorder) is not None:

@@ -24,7 +24,7 @@ def format_line(pipeline: Pipeline, color: bool = False) -> str:
         state = f"{RED}{state}{RESET}"
     tail = (
         f"{h['sample_rate_hz']:7.1f} Hz  {state}  bad={c['bad_frames']} gaps={c['gaps']} "
-        f"invalid={c['invalid_estimates']}"
+        f"invalid={c['invalid_estimates']}" + (f" no-pose={c['unknown_gravity']}" if c["unknown_gravity"] else "")
     )
     r = snap.reading
     if r is None:

@@ -94,8 +94,15 @@ def sample_of(data: bytes | memoryview) -> Sample:
         np.asarray(d["values_m"], dtype=float),
         Status.of(int(d["status"])),
         math.nan if host is None else float(host),
-        None if d.get("gravity") is None else np.asarray(d["gravity"], dtype=float),  # older files: none
+        _gravity(d),
     )
+
+
+def _gravity(d: dict[str, Any]) -> np.ndarray | None:
+    """A raw sample's gravity: None in older files (none recorded); NaN when it was unknown live."""
+    if "gravity" not in d:
+        return None
+    return np.full(3, np.nan) if d["gravity"] is None else np.asarray(d["gravity"], dtype=float)
 
 
 def raw_samples(path: str | Path, channel_names: Sequence[str] | None = None) -> Iterator[Sample]:

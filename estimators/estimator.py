@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -116,6 +116,10 @@ class Reference:
     vectors: np.ndarray  # the kernels' rows: com, point_p, m g now, tip0, p0, (L, 0, 0), m g at the reference
     args: KernelArgs
     closed_form: MM1ClosedForm | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """What makes it again (``Estimator.reference``), JSON-safe: gravity, mass_kg, com_m."""
+        return {"gravity": self.gravity.tolist(), "mass_kg": self.mass_kg, "com_m": self.com.tolist()}
 
 
 class Estimator:

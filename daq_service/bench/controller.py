@@ -65,6 +65,7 @@ from daq_service.gravity.sources import (
 from daq_service.pipeline import Pipeline
 from daq_service.reading import Reading
 from daq_service.store import write_json
+from estimators.statics import to3
 
 if TYPE_CHECKING:
     from daq_service.sinks.base import Sink
@@ -175,11 +176,16 @@ class BenchController:
         pipeline: Pipeline,
         sim: SimControl | None = None,
         stiffness_uncertainty: float = 0.0,
+        gravity_by_hand: bool = True,
     ) -> None:
+        """``gravity_by_hand``: whether a tilt said by hand may set gravity (not when an arm's pose does:
+        a gravity.json left from before is then not used, and said so)."""
         self.pipeline, self.sim = pipeline, sim
         mech = pipeline.estimator.mech
         self.mechanism, self.cables, self.dim = mech.name, mech.cable_names, mech.dim
         self.vector3 = mech.vector3  # a load or displacement given for it: (x, y) planar, (x, y, z) spatial
+        self.file_gravity = to3(np.asarray(mech.gravity, float))  # m/s^2, B frame, 3 (planar: z = 0)
+        self.gravity_by_hand = gravity_by_hand
         self.device_id = device_id
         self.dir = Path(data_dir) / device_id / mech.name
         self.stiffness_uncertainty = stiffness_uncertainty
@@ -379,7 +385,7 @@ class BenchController:
         """The estimator's reference for ``tare``: its balance under the gravity it was taken at (a
         solve, a few ms, off the loop); Conflict when the mechanism has none there."""
         estimator = self.pipeline.estimator
-        gravity = np.asarray(tare.gravity if tare.gravity is not None else estimator.mech.gravity, float)
+        gravity = np.asarray(tare.gravity, float) if tare.gravity is not None else self.file_gravity
         body = self.mass_active()
         try:
             if body is None or body.fit is None:
@@ -394,11 +400,10 @@ class BenchController:
         if tare.source == "model":  # the model's zero is its unloaded balance: A's body moves it
             tare = model_tare(reference.T0 / self.pipeline.estimator.mech.k_spring, self.cables)
         self.tare = tare
-        # One reference swap each, reference first, between two samples; the pipeline takes up the
-        # reference and resets the estimator's warm start at the first sample it sees the new offsets
-        # (a reset from this thread would land at any sample).
-        self.pipeline.reference = reference
-        self.pipeline.offsets = np.array(tare.offsets_m)
+        # One swap of both, between two samples; the pipeline takes up the reference and resets the
+        # estimator's warm start at the first sample it sees the new zero (a reset from this thread
+        # would land at any sample).
+        self.pipeline.set_zero(np.array(tare.offsets_m), reference)
 
     def take_tare(
         self,
@@ -492,12 +497,6 @@ class BenchController:
             self._use_tare(previous)
             return previous
 
-    def reference_dict(self) -> dict[str, Any]:
-        """The estimator's reference with the zero in use (its gravity, A's body), JSON-safe: what a
-        recording needs to make the same estimates again."""
-        ref = self.pipeline.reference
-        return {"gravity": ref.gravity.tolist(), "mass_kg": ref.mass_kg, "com_m": ref.com.tolist()}
-
     def describe_tare(self) -> dict:
         return {**asdict(self.tare), "warnings": self.warnings}
 
@@ -551,6 +550,11 @@ class BenchController:
         cal = self.mass_session(cal_id)
         if cal.applied_at is not None:
             raise Conflict(f"mass calibration {cal_id} has been applied: start a new session to add points")
+        if self.tare.source != "measured":
+            raise Conflict(
+                "a mass calibration's points are relative to a measured zero: take a tare first (nothing hung, at "
+                "any pose); the model's zero assumes the mass the calibration is to find"
+            )
         if len(cal.points) >= MAX_POINTS:
             raise Conflict(f"mass calibration {cal_id} has {MAX_POINTS} points, the most a session takes: fit it")
         if cal.tare_offsets_m is not None and cal.tare_offsets_m != self.tare.offsets_m:
@@ -574,7 +578,7 @@ class BenchController:
             usable = [r for r in readings if not r.sample.status.unusable and r.gravity is not None]
             if len(usable) < (1 - MAX_INVALID_FRACTION) * len(readings):
                 raise Conflict(f"{len(readings) - len(usable)} of {len(readings)} samples unusable (device status)")
-            tare_gravity = self.tare.gravity if self.tare.gravity is not None else self.pipeline.estimator.mech.gravity
+            tare_gravity = self.tare.gravity if self.tare.gravity is not None else self.file_gravity.tolist()
             try:
                 point = point_from(
                     np.array([r.estimate.elongations for r in usable]),
@@ -608,6 +612,8 @@ class BenchController:
         cal = self.mass_session(cal_id)
         if cal.fit is None:
             raise Conflict(f"mass calibration {cal_id} has no fit: fit it first")
+        if cal.applied_at is not None:
+            raise Conflict(f"mass calibration {cal_id} is applied already (at {cal.applied_at})")
         with self.hold(f"applying mass calibration {cal_id}"), self._lock:
             before = list(self.mass_applied)
             self.mass_applied.append(cal_id)
@@ -661,13 +667,14 @@ class BenchController:
         with self.hold("setting gravity"), self._lock:
             if self.sim is not None:
                 try:
-                    self.sim.set_gravity(g)
+                    # A planar bench feels gravity's in-plane part only (its plane's guide carries the rest).
+                    self.sim.set_gravity(None if g is None else np.where(np.arange(3) < self.dim, g, 0.0))
                 except ValueError as exc:  # it cannot be turned (a schedule of its own, dynamics)
                     raise Conflict(str(exc)) from exc
                 except RuntimeError as exc:  # NoBalance: no rest under that gravity
                     raise Conflict(f"the simulated bench has no balance turned so: {exc}") from exc
             if g is None:
-                fixed.set(np.asarray(self.pipeline.estimator.mech.gravity, float), None, "file")
+                fixed.set(self.file_gravity, None, "file")
                 (self.dir / "gravity.json").unlink(missing_ok=True)
             else:
                 rot = None if rotation is None else [float(v) for v in rotation]
@@ -683,6 +690,9 @@ class BenchController:
         setting, warnings = loaded
         self.warnings += warnings
         if setting is None:
+            return
+        if not self.gravity_by_hand:
+            self._warn(f"{self.dir / 'gravity.json'} not used: the base's orientation comes from the arm's pose")
             return
         try:
             self._fixed_gravity("gravity.json")
@@ -708,13 +718,13 @@ class BenchController:
         """Where gravity comes from and what it is now (m/s^2, B frame), beside the tare's."""
         estimator = self.pipeline.estimator
         now = estimator.gravity
-        tare = np.asarray(self.tare.gravity if self.tare.gravity is not None else estimator.mech.gravity, float)
+        tare = np.asarray(self.tare.gravity, float) if self.tare.gravity is not None else self.file_gravity
         return {
             **self.pipeline.gravity.describe(),
             "estimated_under": now.tolist(),
             "tare_gravity": tare.tolist(),
             "turned_since_tare_deg": angle_deg(tare, now),
-            "mechanism_gravity": np.asarray(estimator.mech.gravity, float).tolist(),
+            "mechanism_gravity": self.file_gravity.tolist(),
         }
 
     # simulated loads

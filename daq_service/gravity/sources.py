@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -161,7 +162,11 @@ class DriverGravity:
         if g is None:
             return self.fallback.at(sample)
         if g is not self._last:  # the simulator hands the same array until it turns
-            self._last, self._at = g, GravityAt(g)
+            if math.isnan(g[0]):  # a recording's sample whose orientation was unknown live
+                held = self._at.gravity
+                self._last, self._at = g, GravityAt(held, "the base's orientation was unknown when this was recorded")
+            else:
+                self._last, self._at = g, GravityAt(g)
         return self._at
 
     def describe(self) -> dict[str, Any]:
@@ -189,7 +194,7 @@ def decode_pose(payload: bytes) -> tuple[np.ndarray, float | None]:
         q = pose.get("orientation") if isinstance(pose, dict) else None
         if isinstance(q, dict):
             q = [q.get(k) for k in "xyzw"]
-        if not isinstance(q, list) or len(q) != 4 or not all(isinstance(v, int | float) for v in q):
+        if not isinstance(q, list) or len(q) != 4 or not all(type(v) in (int, float) for v in q):  # no booleans
             raise ValueError("no 'orientation' [x, y, z, w] (or {x, y, z, w}) in the JSON pose")
         stamp = doc.get("t")
         header = doc.get("header")
@@ -229,6 +234,8 @@ class ArmPose:
         self._g_arm_base = tuple(float(v) for v in self.world.inv().apply(WORLD_GRAVITY))  # W^T g
         self._mount_t = self.mount.as_matrix().T.tolist()  # M^T
         self._poses: deque[tuple[float, np.ndarray]] = deque(maxlen=POSES_HELD)  # (time s, gravity in B)
+        # zenoh's thread appends (dropping the oldest once full) while the loop searches: held briefly by both
+        self._lock = threading.Lock()
         self.received = 0
         self.refused = 0  # undecodable, not a unit quaternion, or older than the newest
         self.last_error = ""
@@ -247,11 +254,13 @@ class ArmPose:
             self._refuse(str(exc))
             return
         t = stamp if self.clock == "stamp" and stamp is not None else arrived
-        if self._poses and t <= self._poses[-1][0]:
-            self._refuse(f"a pose stamped {t:.6f} s, not after the one before ({self._poses[-1][0]:.6f} s)")
-            return
-        self._poses.append((t, g))
-        self.received += 1
+        with self._lock:
+            last = self._poses[-1][0] if self._poses else -math.inf
+            if t > last:
+                self._poses.append((t, g))
+                self.received += 1
+        if t <= last:
+            self._refuse(f"a pose stamped {t:.6f} s, not after the one before ({last:.6f} s)")
 
     def _gravity_for(self, q: np.ndarray) -> np.ndarray:
         """Gravity in B with the arm's tool at orientation q (x y z w): M^T R^T (W^T g_world)."""
@@ -279,7 +288,11 @@ class ArmPose:
             log.warning("arm pose on %s refused (logged once; counted): %s", self.key, why)
 
     def at(self, sample: Sample) -> GravityAt:
-        poses, t = self._poses, sample.t_wall
+        with self._lock:
+            return self._at(sample.t_wall)
+
+    def _at(self, t: float) -> GravityAt:
+        poses = self._poses
         if not poses:
             return GravityAt(self._hold.gravity, f"no arm pose yet on {self.key}: the base's orientation is unknown")
         t1, g1 = poses[-1]

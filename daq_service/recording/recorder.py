@@ -85,7 +85,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "gravity": {
                 "type": ["array", "null"],
                 "items": {"type": "number"},
-                "description": "the gravity in B the sample was estimated under, m/s^2 (the base's orientation)",
+                "description": "the gravity in B the sample was estimated under, m/s^2 (the base's "
+                "orientation); null: unknown (no arm pose, or one too old), the reading invalid",
             },
         },
         "required": ["seq", "t_mono", "t_wall", "t_device", "t_device_host", "values_m", "status"],
@@ -335,6 +336,8 @@ class McapRecorder:
         bench = c.describe_tare() if c.describe_tare is not None else None
         if bench is not None and bench.get("offsets_m") != values.tolist():
             bench = None  # the bench's record is of another tare (it changed since)
+        if r.reference is not None:  # the estimator's reference with these offsets, from the reading itself
+            bench = {**(bench or {}), "reference": r.reference.as_dict()}
         return {
             "seq": r.seq,
             "t_wall": r.sample.t_wall,

@@ -175,13 +175,14 @@ class Replayer:
         for sample in raw_samples(rec.path, self.mechanism.cable_names):
             while it < len(tares) and tares[it][0] <= sample.seq:
                 _, offsets, source, reference = tares[it]
-                if reference is not None:  # the balance the zero was taken at: its gravity, A's body
-                    pipe.reference = self.reference(reference)
+                # The balance the zero was taken at (its gravity, A's body); older files: the one in use.
+                ref = self.reference(reference) if reference is not None else pipe.reference
                 # The model's zero at the start is the pipeline's own: live, no reset came with it.
                 if not (first and source == "model" and np.array_equal(offsets, pipe.model_offsets)):
-                    pipe.offsets = offsets
-                elif pipe.reference is not pipe.estimator.ref:
-                    pipe.estimator.use(pipe.reference)
+                    pipe.set_zero(offsets, ref)
+                elif ref is not pipe.estimator.ref:
+                    pipe.set_zero(pipe.offsets, ref)
+                    pipe.estimator.use(ref)
                 it += 1
             while ic < len(cals) and cals[ic][0] <= sample.seq:
                 pipe.correction = cals[ic][1]

@@ -113,11 +113,18 @@ def test_the_papers_model_cannot_stand_behind_a_reading_once_the_base_has_turned
 
 
 def test_the_same_gravity_changes_nothing(mech):
-    """The file's gravity given again is the estimator of before, to the last bit."""
+    """The file's gravity given again, or given back after another, is the estimator of before, to
+    the last bit; the other gravity in between changes the force."""
     a, b = Estimator(mech, "exact"), Estimator(mech, "exact")
     stretch = bench(mech, mech.gravity, (0.3, -0.2, 1.5)) - bench(mech, mech.gravity)
     b.set_gravity(np.asarray(mech.gravity, float))
-    assert np.array_equal(a.update(stretch).force, b.update(stretch).force)
+    before = a.update(stretch).force
+    assert np.array_equal(before, b.update(stretch).force)
+    b.set_gravity(gravity_in_b(POSES["+90 y"]))
+    assert not np.allclose(b.update(stretch).force, before, atol=1e-3)
+    b.set_gravity(np.asarray(mech.gravity, float))
+    b.reset()
+    assert np.array_equal(b.update(stretch).force, Estimator(mech, "exact").update(stretch).force)
 
 
 def test_gravity_with_the_wrong_number_of_components_is_refused(mech):

@@ -215,3 +215,63 @@ def test_the_mount_and_the_arms_base_turn_gravity_as_scipy_does():
         np.testing.assert_allclose(source._gravity_for(arm.as_quat()), gravity_in_b(world * arm * mount), atol=1e-12)
     with pytest.raises(ValueError, match="its norm is 2"):
         source._gravity_for([0.0, 0.0, 0.0, 2.0])
+
+
+def test_a_recording_keeps_which_readings_had_no_known_orientation(tmp_path):
+    """Live, readings before the first pose and after the arm stopped are invalid; replayed, the same
+    readings are invalid for the same want (each raw sample records that its gravity was unknown).
+    A tilt said by hand before (gravity.json) is not used while the arm gives gravity, and said so."""
+    from daq_service.recording.replay import replayer
+    from daq_service.sinks.base import InlineRunner
+
+    device_dir = tmp_path / "data" / "bench" / "mm2_bench_ii"
+    device_dir.mkdir(parents=True)
+    (device_dir / "gravity.json").write_text('{"gravity": [0.0, -9.80665, 0.0], "rotation": null, "set_at": ""}')
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    settings = load_settings(
+        None,
+        data_dir=tmp_path / "data",
+        status_line=False,
+        api={"enabled": False},
+        zenoh={"listen": [ep]},
+        driver={"type": "sim", "schedule": "none"},
+        gravity={"source": "arm", "arm_key": KEY, "max_age_s": MAX_AGE_S},
+        record={"path": tmp_path / "arm.mcap"},
+    )
+    service = Service(settings)
+    assert any("gravity.json not used" in w for w in service.bench.warnings), service.bench.warnings
+    assert np.allclose(service.sim_bench.gravity, [0, 0, -9.80665])  # the bench was not turned by it
+
+    class Keep:
+        name = "keep"
+
+        def __init__(self):
+            self.valid = {}
+
+        def handle(self, r):
+            self.valid[r.seq] = r.valid
+
+        def close(self):
+            pass
+
+    keep = Keep()
+    service.pipeline.sinks.insert(0, InlineRunner(keep))
+    service.start()
+    session = wait_until(lambda: (s := zenoh.open(zenoh_config([], [ep]))) and list(s.info.peers_zid()) and s, 20)
+    try:
+        service.pipeline.collect(200, 5.0)  # no pose yet
+        arm = Arm(session, json.dumps({"orientation": [0.0, 0.0, 0.0, 1.0]}).encode())
+        arm.publish_for(0.6)
+        service.pipeline.collect(int(2 * MAX_AGE_S * 1000), 5.0)  # the arm stopped
+        arm.publish_for(0.4)
+    finally:
+        session.close()
+        service.stop(summary=False)
+    live = keep.valid
+    assert sum(live.values()) > 300 and len(live) - sum(live.values()) > 300
+    replayed = {r.seq: (r.valid, r.reason) for r in replayer(tmp_path / "arm.mcap").readings()}
+    common = set(live) & set(replayed)
+    assert len(common) >= 0.99 * len(live)
+    differ = [s for s in common if live[s] != replayed[s][0]]
+    assert not differ, differ[:5]
+    assert any("unknown when this was recorded" in reason for valid, reason in replayed.values() if not valid)

@@ -47,8 +47,11 @@ def cli(url, *args, ok=True):
 
 def test_tilt_by_hand_and_calibrate_the_mass_from_the_cli(procs, tmp_path):
     proc, url = start(procs, tmp_path)
-    cli(url, "tare")
     session = cli(url, "calibrate", "new", "--mass", "--print-id").stdout.strip()
+    # The model's zero assumes the very mass to be found: a measured zero first.
+    refused = cli(url, "calibrate", "point", "--session", session, ok=False)
+    assert "take a tare first" in refused.stderr
+    cli(url, "tare")
     for euler in ("x", 90), ("y", 90), ("y", -90):
         q = Rotation.from_euler(*euler, degrees=True).as_quat()
         out = cli(url, "gravity", "--rotation", *map(str, q))
@@ -61,6 +64,7 @@ def test_tilt_by_hand_and_calibrate_the_mass_from_the_cli(procs, tmp_path):
     assert abs(fit["mass_kg"] - 0.024) < 0.01 * 0.024, fit
     cli(url, "calibrate", "apply", "--session", session)
     assert cli(url, "calibrate", "mass")["active"]["id"] == session
+    assert "applied already" in cli(url, "calibrate", "apply", "--session", session, ok=False).stderr
 
     # A force session's point needs its load; a mass session's takes none.
     force_session = cli(url, "calibrate", "new", "--print-id").stdout.strip()

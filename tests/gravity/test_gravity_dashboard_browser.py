@@ -39,9 +39,10 @@ def test_gravity_live_tilt_by_hand_and_the_mass_wizard(procs, tmp_path):
             wait_until(lambda e=expected: np.allclose(shown_gravity(page), e, atol=2e-3), timeout=10)
             wait_until(lambda: abs(number(page, "grav-turned") - 90.0) < 0.1, timeout=10)
             assert "tilted by hand" in text(page, "grav-source")
-            # The views draw gravity's direction: in the front view (x right, z up) it is seen as it is.
-            arrow = page.evaluate("() => window.miriDashboard.views[0].gravityArrow")
-            assert arrow is not None
+            # The views draw gravity's direction: the top view (x right, y up) sees x and y as they are.
+            arrow = page.evaluate("() => window.miriDashboard.views[1].gravityArrow")
+            unit = expected / G
+            assert abs(arrow["dx"] - unit[0]) < 0.01 and abs(arrow["dy"] - unit[1]) < 0.01, (arrow, unit)
             n = page.get_by_test_id("mass-points").locator("tbody tr").count()
             page.get_by_test_id("mass-point").click()
             try:

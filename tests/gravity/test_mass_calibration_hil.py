@@ -157,7 +157,8 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
 
     # Rolled back, the file's body again: the weight's error comes back.
     bench.call("POST", "/sim/load", {"force": None})
-    bench.call("POST", "/calibration/mass/rollback")
+    back = bench.call("POST", "/calibration/mass/rollback")
+    assert back["active"] is None and back["mass_kg"] == mech.mass_kg  # the body set, not the loop's last
     bench.turn(POSES["+90 x"])
     force, _, _ = bench.mean_force()
     np.testing.assert_allclose(force, before["+90 x"], atol=0.1 * weight_error)

@@ -228,7 +228,7 @@ def rollback(service: ServiceDep) -> Active:
 
 
 def _mass_active(service: ServiceDep) -> MassActive:
-    ref = service.estimator.ref
+    ref = service.bench.pipeline.reference  # the one set (the loop takes it up at its next sample)
     return MassActive(
         active=service.bench.mass_active(), mass_kg=ref.mass_kg, com_mm=(np.asarray(ref.com) * 1e3).tolist()
     )

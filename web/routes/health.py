@@ -17,6 +17,9 @@ class HealthCounters(BaseModel):
     gaps: int
     invalid_estimates: int
     unusable_samples: int
+    unknown_gravity: int = Field(
+        description="readings invalid because the base's orientation was unknown (no arm pose, or one too old)"
+    )
     reconnects: int
     missing_frames: int
     bus_errors: int
