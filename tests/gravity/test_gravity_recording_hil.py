@@ -74,7 +74,7 @@ def test_a_turned_tared_mass_calibrated_recording_replays_exactly(tmp_path):
     assert len(common) >= 0.99 * len(keep.force)
     worst = max(float(np.max(np.abs(replayed[s] - keep.force[s]))) for s in common)
     assert worst < 1e-9, worst
-    # And the last pose's unloaded readings are near zero only because the recording says how: the
-    # tare's gravity and A's calibrated body.
+    # The last pose's unloaded readings, replayed, are near zero because the recording says how: the
+    # tare's gravity and A's calibrated body (with the file's body they read A's weight error).
     last = common[-100:]
-    assert np.linalg.norm(np.mean([keep.force[s] for s in last], axis=0)) < 0.005
+    assert np.linalg.norm(np.mean([replayed[s] for s in last], axis=0)) < 0.005
