@@ -2,8 +2,9 @@
 its centre of mass 1 mm off, turned through +-90 degrees about x and y with nothing hung.
 
 Uncompensated, every pose reads the weight's error; after a mass calibration from three poses, every
-pose reads zero within 3 sigma, where sigma is the mean's own (the readings' 1 sigma over the
-square root of their count) beside the tare's (the zero is an average too, the same in every pose),
+pose reads |F| within 3 sigma of zero, where sigma is the mean's own (the readings' 1 sigma over
+the square root of their count) beside the tare's (the zero is an average too, the same in every
+pose) and the fit's (its mass's 1 sigma times the change of gravity: the stated model error),
 and mass and centre of mass come back within 1 % and 0.1 mm. A known weight hung at a tilted pose
 reads within 1 %.
 """
@@ -136,14 +137,18 @@ def test_a_three_pose_mass_calibration_makes_every_pose_read_zero(procs, tmp_pat
     active = bench.call("GET", "/calibration/mass")
     assert active["active"]["id"] == session["id"] and active["mass_kg"] == fit["mass_kg"]
 
-    # Compensated: every pose within 3 sigma of zero (the mean's and the tare's noise).
+    # Compensated: |F| within 3 sigma of zero in every pose. Sigma per axis: the mean's noise, the
+    # tare's (an average too, the same in every pose) and the fit's own, its mass's 1 sigma times the
+    # change of gravity since the tare (the centre of mass's reaches the torque, not the force).
+    g0 = np.array([0.0, 0.0, -G])
     for name, rotation in POSES.items():
-        bench.turn(rotation)
+        g = bench.turn(rotation)
         force, sigma_mean, sigma = bench.mean_force()
-        allowed = 3 * np.hypot(sigma_mean, sigma / np.sqrt(TARE_SAMPLES))
-        print(f"{name}: before {np.round(before[name], 4)} N, after {np.round(force, 5)} N")
-        print(f"    3 sigma {np.round(allowed, 5)} N")
-        assert np.all(np.abs(force) < allowed), (name, force, allowed)
+        per_axis = np.sqrt(sigma_mean**2 + sigma**2 / TARE_SAMPLES + (fit["sigma_mass_kg"] * (g - g0)) ** 2)
+        allowed = 3 * float(np.linalg.norm(per_axis))
+        print(f"{name}: before |F| {np.linalg.norm(before[name]):.4f} N, after {np.round(force, 5)} N")
+        print(f"    |F| {np.linalg.norm(force) * 1e3:.3f} mN, 3 sigma {allowed * 1e3:.3f} mN")
+        assert np.linalg.norm(force) < allowed, (name, force, per_axis)
 
     # A known weight hung at a tilted pose, along the world's -z: within 1 %.
     g = bench.turn(Rotation.from_euler("xy", [35, -50], degrees=True))
