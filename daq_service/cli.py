@@ -484,9 +484,7 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         driver["com_offset_mm"] = a.sim_com_offset_mm
     if a.sim_orientations is not None:
         driver["orientations"] = a.sim_orientations
-    if a.sim_orientation_hold is not None:
-        if a.sim_orientations is None:
-            raise CliError("--sim-orientation-hold goes with --sim-orientations")
+    if a.sim_orientation_hold is not None:  # the settings refuse it without orientations (here or in --config)
         driver["orientation_hold_s"] = a.sim_orientation_hold
     gravity: dict = {}
     if a.arm_pose:

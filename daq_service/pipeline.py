@@ -219,7 +219,8 @@ class Pipeline:
             self.estimator.set_gravity(gravity.gravity)
             self._gravity_seen = gravity.gravity
         self._stage = "estimator"
-        estimate = self.estimator.update(elongation, usable=not sample.status.unusable)
+        # Under an unknown orientation, for display only: it moves neither the warm start nor the windows.
+        estimate = self.estimator.update(elongation, usable=not (sample.status.unusable or gravity.reason))
         valid, reason = estimate.valid, estimate.reason
         if sample.status.unusable:
             self.counters.unusable_samples += 1

@@ -73,6 +73,14 @@ class DriverSettings(_Section):
     )
 
     @model_validator(mode="after")
+    def _hold_needs_orientations(self) -> DriverSettings:
+        # Not "was it set": a dump of the settings (a recording's) sets every field, the default too.
+        default = type(self).model_fields["orientation_hold_s"].default
+        if self.orientation_hold_s != default and self.orientations is None:
+            raise ValueError("orientation_hold_s (--sim-orientation-hold) goes with orientations (--sim-orientations)")
+        return self
+
+    @model_validator(mode="after")
     def _ramp_needs_dynamics(self) -> DriverSettings:
         if self.ramp_s > 0 and self.damping_n_s_per_m is None:
             raise ValueError(

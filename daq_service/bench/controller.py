@@ -418,12 +418,10 @@ class BenchController:
         under the zero in use (a measured one) show a force beyond their own sigma."""
         with self.hold(f"a tare ({samples} samples)", lease) as held:
             self.check_tare(allow_loaded)
-            unknown = self.pipeline.counters.unknown_gravity
             readings = self.collect(samples, held, progress)
-            if self.pipeline.counters.unknown_gravity != unknown:
-                why = next((r.reason for r in readings if not r.valid), "")
+            if (lost := _orientation_unknown(readings)) is not None:
                 raise Conflict(
-                    f"the base's orientation was unknown during the tare ({why}): restore the arm's pose stream"
+                    f"the base's orientation was unknown during the tare ({lost}): restore the arm's pose stream"
                 )
             tare = tare_from(readings, self.cables, max_spread_m)
             # On the simulator the load hung is known (checked above); on hardware, judged from the readings.
@@ -568,13 +566,13 @@ class BenchController:
 
     def add_mass_point(self, cal_id: str, samples: int, progress: Callable[[int], None] | None = None) -> MassPoint:
         """Average ``samples`` with no external load at the present pose into a point of ``cal_id``."""
-        cal = self.check_mass_point(cal_id)
+        self.check_mass_point(cal_id)
         with self.hold(f"a mass calibration point of session {cal_id}") as held:
-            unknown = self.pipeline.counters.unknown_gravity
+            cal = self.check_mass_point(cal_id)  # again, held: a tare rolled back in between is refused
+            tare = self.tare
             readings = self.collect(samples, held, progress)
-            if self.pipeline.counters.unknown_gravity != unknown:
-                why = next((r.reason for r in readings if not r.valid), "")
-                raise Conflict(f"the base's orientation was unknown during the point ({why})")
+            if (lost := _orientation_unknown(readings)) is not None:
+                raise Conflict(f"the base's orientation was unknown during the point ({lost})")
             usable = [r for r in readings if not r.sample.status.unusable and r.gravity is not None]
             if len(usable) < (1 - MAX_INVALID_FRACTION) * len(readings):
                 raise Conflict(f"{len(readings) - len(usable)} of {len(readings)} samples unusable (device status)")
@@ -588,7 +586,7 @@ class BenchController:
             except MassCalibrationError as exc:
                 raise Conflict(str(exc)) from exc
             with self._lock:
-                cal.tare_offsets_m = cal.tare_offsets_m or list(self.tare.offsets_m)
+                cal.tare_offsets_m = cal.tare_offsets_m or list(tare.offsets_m)
                 cal.points.append(point)
                 cal.fit = None
                 self._save_mass(cal)
@@ -615,6 +613,8 @@ class BenchController:
         if cal.applied_at is not None:
             raise Conflict(f"mass calibration {cal_id} is applied already (at {cal.applied_at})")
         with self.hold(f"applying mass calibration {cal_id}"), self._lock:
+            if cal.applied_at is not None:  # again, held: two applies at once
+                raise Conflict(f"mass calibration {cal_id} is applied already (at {cal.applied_at})")
             before = list(self.mass_applied)
             self.mass_applied.append(cal_id)
             try:
@@ -633,9 +633,15 @@ class BenchController:
                 raise Conflict(
                     "no mass calibration is active: the mechanism file's mass is in use, nothing to roll back"
                 )
+            before = list(self.mass_applied)
             self.mass_applied.pop()
+            try:
+                reference = self._reference_for(self.tare)
+            except Conflict:
+                self.mass_applied = before
+                raise
             self._save_mass()
-            self._use_tare(self.tare)
+            self._use_tare(self.tare, reference)
             return self.mass_active()
 
     # gravity
@@ -719,6 +725,7 @@ class BenchController:
         estimator = self.pipeline.estimator
         now = estimator.gravity
         tare = np.asarray(self.tare.gravity, float) if self.tare.gravity is not None else self.file_gravity
+        tare = np.where(np.arange(3) < self.dim, tare, 0.0)  # as the estimator has it: a plane's in-plane part
         return {
             **self.pipeline.gravity.describe(),
             "estimated_under": now.tolist(),
@@ -847,6 +854,12 @@ class BenchController:
             active = self.active()
             self.pipeline.correction = active.fit if active else None
             return active
+
+
+def _orientation_unknown(readings: list[Reading]) -> str | None:
+    """Why the base's orientation was unknown at one of these readings (no gravity with a usable
+    sample), or None when it was known at every one."""
+    return next((r.reason for r in readings if r.gravity is None and not r.sample.status.unusable), None)
 
 
 class NotSimulated(Conflict):

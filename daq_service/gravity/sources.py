@@ -171,6 +171,8 @@ class DriverGravity:
 
     def describe(self) -> dict[str, Any]:
         """The driver's latest gravity; with what was set by hand (the simulator is turned by it)."""
+        if self._at.reason:  # a recording's sample whose orientation was unknown: none to show
+            return {**self.fallback.describe(), "source": self.name, "gravity": None}
         g = self._at.gravity if self._last is not None else self.fallback.gravity
         return {**self.fallback.describe(), "source": self.name, "gravity": np.asarray(g).tolist()}
 
@@ -199,9 +201,10 @@ def decode_pose(payload: bytes) -> tuple[np.ndarray, float | None]:
         stamp = doc.get("t")
         header = doc.get("header")
         if stamp is None and isinstance(header, dict) and isinstance(header.get("stamp"), dict):
-            st = header["stamp"]
-            stamp = float(st.get("sec", 0)) + 1e-9 * float(st.get("nanosec", 0))
-        return np.asarray(q, dtype=float), float(stamp) if isinstance(stamp, int | float) and stamp else None
+            sec, nanosec = header["stamp"].get("sec", 0), header["stamp"].get("nanosec", 0)
+            if type(sec) is int and type(nanosec) is int:  # not booleans, not text
+                stamp = sec + 1e-9 * nanosec
+        return np.asarray(q, dtype=float), float(stamp) if type(stamp) in (int, float) and stamp else None
     from daq_service.ros2.interfaces import deserialize
     from daq_service.ros2.messages import stamp_s
 

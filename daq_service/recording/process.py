@@ -119,8 +119,8 @@ class RecorderProcess:
         if r.offsets is not self._offsets:
             self._offsets = r.offsets
             tare = self._describe_tare() if self._describe_tare is not None else None
-            if tare is not None and r.reference is not None:  # the reading's own, not the bench's latest
-                tare = {**tare, "reference": r.reference.as_dict()}
+            if r.reference is not None:  # the reading's own, not the bench's latest
+                tare = {**(tare or {}), "reference": r.reference.as_dict()}
             offsets = None if r.offsets is None else r.offsets.tolist()
             self._queue.append(_frame(b"T", json.dumps({"offsets_m": offsets, "tare": tare}).encode()))
         if r.correction is not self._correction:

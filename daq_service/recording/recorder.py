@@ -334,10 +334,13 @@ class McapRecorder:
         values = np.asarray(offsets if offsets is not None else np.full(c.mechanism.n_cables, np.nan), float)
         model = c.model_offsets is not None and np.array_equal(values, c.model_offsets)
         bench = c.describe_tare() if c.describe_tare is not None else None
+        # The estimator's reference with these offsets: the reading's own (handed over with the tare's
+        # record by the recorder's parent), kept even when the bench's record is of a later tare.
+        reference = r.reference.as_dict() if r.reference is not None else (bench or {}).get("reference")
         if bench is not None and bench.get("offsets_m") != values.tolist():
             bench = None  # the bench's record is of another tare (it changed since)
-        if r.reference is not None:  # the estimator's reference with these offsets, from the reading itself
-            bench = {**(bench or {}), "reference": r.reference.as_dict()}
+        if reference is not None:
+            bench = {**(bench or {}), "reference": reference}
         return {
             "seq": r.seq,
             "t_wall": r.sample.t_wall,

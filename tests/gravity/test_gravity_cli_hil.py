@@ -101,3 +101,15 @@ def test_tilt_by_hand_and_calibrate_the_mass_from_the_cli(procs, tmp_path):
     assert cli(url, "calibrate", "mass")["mass_kg"] == fit["mass_kg"]
     back = cli(url, "gravity", "--reset")
     assert back["origin"] == "file" and back["gravity"] == back["mechanism_gravity"]
+
+
+def test_a_hold_without_orientations_is_one_line():
+    done = subprocess.run(
+        daq_command("run", "--sim-orientation-hold", "2", "--duration", "1", "--no-api", "--no-zenoh"),
+        check=False,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2
+    assert "orientation_hold_s (--sim-orientation-hold) goes with orientations" in done.stderr.strip().splitlines()[-1]
