@@ -87,13 +87,14 @@ class ReplayDriver(DriverBase):
         self._decoder.counters = self.counters  # one set of counters: the decoder's are the driver's
         self._samples: Iterator[Sample] | None = None
         self._next: Sample | None = None
-        self._t0 = 0.0
+        self._t0 = self._wall0 = 0.0  # this host's monotonic and unix clocks when it opened
         self._log_t0: float | None = None  # the log's time of its first sample, once read
 
     def open(self) -> None:
         self._samples = raw_log_samples(self.path, self._decoder)
         self._next = None
         self._t0, self._log_t0 = time.monotonic(), None
+        self._wall0 = time.time()
 
     def close(self) -> None:
         self._samples = None
@@ -114,4 +115,7 @@ class ReplayDriver(DriverBase):
         if wait > 0:
             time.sleep(wait)
         sample, self._next = self._next, None
-        return dataclasses.replace(sample, t_mono=time.monotonic(), t_wall=time.time())
+        # Its times are the log's on this host's clocks (when it was due, not when this thread got to
+        # it): a late read on a busy machine does not move a restart's device-time epoch.
+        since = sample.t_mono - self._log_t0
+        return dataclasses.replace(sample, t_mono=self._t0 + since, t_wall=self._wall0 + since)

@@ -111,13 +111,15 @@ def test_every_sample_with_its_attachment_and_the_json_streams_forces(ros_servic
         session.declare_subscriber(cf_key, on_ros),
         session.declare_subscriber("miri/rosbench/measured_cf", on_json),
     ]
-    wait_until(lambda: len(ros) >= 3000, timeout=60)
+    wait_until(lambda: len(ros) >= 3100, timeout=60)
     time.sleep(0.3)  # the JSON stream's copies of the last ones
     for s in subs:
         s.undeclare()
     with lock:
         got, by_stamp = list(ros), dict(plain)
-    seqs = np.array([g[0] for g in got])
+    # A new subscription's first samples may come ahead of a few it never gets (zenoh's matching
+    # while the route is set up, seen in a fresh clone's run): 3,000 consecutive after the first 100.
+    seqs = np.array([g[0] for g in got])[100:]
     assert np.all(np.diff(seqs) == 1), f"gaps in the attachment's sequence at {np.flatnonzero(np.diff(seqs) != 1)[:5]}"
     assert len({g[2] for g in got}) == 1, "one publisher, one GID"
     # rmw_zenoh's GID: XXH3-128 of the publisher's liveliness token, low 64 bits then high, little-endian
