@@ -1,0 +1,81 @@
+"""The actuated mode's statics against the simulator's (its own code): inverse kinematics and the
+force distribution that holds A at a goal pose within the cables' tension range."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import null_space
+
+from estimators.actuation import cable_lengths, distribute, pose_for_tip
+from estimators.mechanism import load_mechanism
+from estimators.statics import Model
+from simulated_hw.physics import BenchPhysics
+
+
+@pytest.fixture(scope="module")
+def bench_ii():
+    return load_mechanism("mm2_bench_ii")
+
+
+def test_inverse_kinematics_gives_the_simulators_lengths(bench_ii):
+    physics = BenchPhysics(bench_ii)
+    for load in ([0.0, 0.0, 0.0], [1.0, -2.0, -5.0], [0.0, 3.0, 2.0]):
+        bal = physics.balance(np.array(load))
+        np.testing.assert_allclose(cable_lengths(bench_ii, bal.position, bal.rotation), bal.lengths, atol=1e-15)
+        np.testing.assert_allclose(pose_for_tip(bench_ii, bal.tip, bal.rotation), bal.position, atol=1e-15)
+
+
+def balance_residual(mech, p, S, tensions, force=None, gravity=None):
+    model = Model(mech)
+    force = np.zeros(3) if force is None else force
+    if gravity is not None:
+        model.weight = mech.mass_kg * gravity
+    Q, _ = model.cables(p, S)
+    load = np.concatenate([force, np.cross(S @ model.point_p, force)])
+    return (Q @ tensions + model.gravity_wrench(S) + load)[list(mech.dofs)]
+
+
+@pytest.mark.parametrize("force", [[0.0, 0.0, 0.0], [0.5, -0.3, -2.0]])
+def test_the_distribution_holds_a_within_the_range_nearest_its_middle(bench_ii, force):
+    p, S = np.array([0.3e-3, -0.2e-3, 0.5e-3]), np.eye(3)
+    d = distribute(bench_ii, p, S, 2.0, 12.0, force=np.array(force))
+    assert d.feasible, d.reason
+    assert np.max(np.abs(balance_residual(bench_ii, p, S, d.tensions, np.array(force)))) < 1e-9
+    assert np.all(d.tensions >= 2.0 - 1e-12) and np.all(d.tensions <= 12.0 + 1e-12)
+    # The nearest the middle: no balanced move within the range brings it closer.
+    model = Model(bench_ii)
+    Q, _ = model.cables(p, S)
+    N = null_space(Q[list(bench_ii.dofs)])
+    assert N.shape[1] == 2  # 8 cables, 6 degrees of freedom
+    cost = np.sum((d.tensions - 7.0) ** 2)
+    rng = np.random.default_rng(1)
+    for step in rng.normal(0, 0.05, (200, 2)):
+        moved = d.tensions + N @ step
+        if np.all((moved >= 2.0) & (moved <= 12.0)):
+            assert np.sum((moved - 7.0) ** 2) >= cost - 1e-9
+
+
+def test_a_goal_no_tensions_in_the_range_can_hold_is_refused(bench_ii):
+    d = distribute(bench_ii, np.zeros(3), np.eye(3), 1.0, 5.0, force=np.array([40.0, 0.0, 0.0]))
+    assert not d.feasible and d.tensions is None
+    assert "no tensions within [1, 5] N hold A at this pose" in d.reason and "outside the workspace" in d.reason
+
+
+def test_a_planar_mechanism_and_a_turned_base(bench_ii):
+    planar = load_mechanism("mm2_bench_i")
+    d = distribute(planar, np.array([0.5e-3, 0.0, 0.0]), np.eye(3), 1.0, 30.0)
+    assert d.feasible, d.reason
+    assert np.max(np.abs(balance_residual(planar, np.array([0.5e-3, 0, 0]), np.eye(3), d.tensions))) < 1e-9
+    # Gravity along B's x (the base on its side): the tensions change, the balance holds.
+    upright = distribute(bench_ii, np.zeros(3), np.eye(3), 2.0, 12.0)
+    turned = distribute(bench_ii, np.zeros(3), np.eye(3), 2.0, 12.0, gravity=np.array([9.80665, 0.0, 0.0]))
+    assert turned.feasible and not np.allclose(turned.tensions, upright.tensions)
+    g = np.array([9.80665, 0.0, 0.0])
+    assert np.max(np.abs(balance_residual(bench_ii, np.zeros(3), np.eye(3), turned.tensions, gravity=g))) < 1e-9
+    assert np.max(np.abs(balance_residual(bench_ii, np.zeros(3), np.eye(3), turned.tensions))) > 1e-3
+
+
+def test_bad_limits_are_one_line(bench_ii):
+    with pytest.raises(ValueError, match="give 0 <= minimum < maximum"):
+        distribute(bench_ii, np.zeros(3), np.eye(3), 5.0, 5.0)
