@@ -104,3 +104,28 @@ def distribute(
     if not best.success or float(np.max(np.abs(A @ tensions - b))) > BALANCE_TOL_N:
         tensions = np.clip(found.x, lo, hi)  # the linear program's: feasible, if not the most central
     return Distribution(tensions, lengths)
+
+
+def motor_angles(mech: Mechanism, lengths: np.ndarray, tensions: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The motors' angles (rad) that give each cable its ``lengths`` (exit to anchor, m) at its
+    ``tensions`` (N), and "" ; or None and why not (a motor beyond its travel or its torque).
+
+    A motor turned by theta pays out r theta / G of cable (drum radius r, gear ratio G), so the
+    spring in series sees the cable's length less that: T = preload + k_eq (l - l_nominal - r theta / G)
+    (the mechanism file's law, the motor at 0 giving the sensing bench). Hence
+    theta = G (l - l_nominal - (T - preload) / k_eq) / r; the motor's torque is T r / G."""
+    if mech.motors is None:
+        raise ValueError(f"{mech.name} has no motors: give each [[cable]] a [cable.motor] table")
+    r = np.array([m.pulley_radius_m for m in mech.motors])
+    gear = np.array([m.gear_ratio for m in mech.motors])
+    tensions = np.asarray(tensions, float)
+    theta = gear * (np.asarray(lengths, float) - mech.l_nominal - (tensions - mech.preload) / mech.k_eq) / r
+    for name, m, angle, torque in zip(mech.cable_names, mech.motors, theta, tensions * r / gear, strict=True):
+        if not m.angle_min_rad <= angle <= m.angle_max_rad:
+            return None, (
+                f"cable {name}'s motor would turn to {angle:.4g} rad, beyond its travel "
+                f"[{m.angle_min_rad:g}, {m.angle_max_rad:g}] rad"
+            )
+        if torque > m.torque_max_nm:
+            return None, f"cable {name}'s motor would hold {torque:.3g} N m, beyond its {m.torque_max_nm:g} N m"
+    return theta, ""

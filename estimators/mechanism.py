@@ -53,6 +53,22 @@ class MechanismError(ValueError):
     """A mechanism file that cannot be used; the message names the file, the key and the fault."""
 
 
+@dataclass(frozen=True)
+class Motor:
+    """The motor that drives one cable (the actuated mode, the paper's Fig. 16), in SI: the cable
+    winds on a drum of ``pulley_radius_m`` turned by the motor through ``gear_ratio`` (motor turns
+    per drum turn); a positive angle pays cable out. With a spring in series (sensitive-actuated) the
+    springs still measure each cable's tension."""
+
+    pulley_radius_m: float
+    gear_ratio: float
+    angle_min_rad: float
+    angle_max_rad: float
+    speed_max_rad_s: float
+    torque_max_nm: float
+    spring_in_series: bool
+
+
 class VectorError(ValueError):
     """A vector with the wrong number of components for the mechanism it is given for."""
 
@@ -80,6 +96,8 @@ class Mechanism:
     load_direction: np.ndarray | None = None
     frame_id: str = "B"  # the base frame's name in ROS 2 headers (and tf): the file's ``frame_id``
     extra: dict[str, Any] = field(default_factory=dict)
+    motors: tuple[Motor, ...] | None = None  # one per cable, in cable order; None: sensing only
+    tension_range_n: tuple[float, float] | None = None  # [actuation] tension_min_n, tension_max_n
 
     @property
     def dim(self) -> int:
@@ -184,10 +202,13 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
     if not isinstance(cables, list) or not cables:
         r.fail("cable", "missing: give at least one [[cable]] table")
     names, fixed, mobile, ks, kc, pre = [], [], [], [], [], []
+    motors: list[Motor] = []
     for i, table in enumerate(cables):
         c = _Reader(table, source, prefix=f"cable[{i}].")
         if not isinstance(table, dict):
             c.fail("", "must be a table")
+        if "motor" in table:
+            motors.append(_motor(table["motor"], source, f"cable[{i}].motor."))
         names.append(c.string("name"))
         fixed.append(c.vector("fixed_mm", dim) * MM)
         mobile.append(c.vector("mobile_mm", dim) * MM)
@@ -219,6 +240,20 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
         if not np.linalg.norm(load_direction) > 0:
             r.fail("load_direction", "must not be zero")
         load_direction = load_direction / np.linalg.norm(load_direction)
+    if motors and len(motors) != len(names):
+        r.fail("cable", f"{len(motors)} of {len(names)} cables have a [cable.motor]: give every cable a motor, or none")
+    tension_range = None
+    if "actuation" in doc or motors:
+        act = doc.get("actuation")
+        if not motors:
+            r.fail("actuation", "the cables have no [cable.motor]: an [actuation] table goes with motors")
+        if not isinstance(act, dict):
+            r.fail("actuation", "missing: motors need [actuation] tension_min_n and tension_max_n (N)")
+        a = _Reader(act, source, prefix="actuation.")
+        low, high = a.number("tension_min_n", minimum=0.0), a.number("tension_max_n", positive=True)
+        if not low < high:
+            a.fail("tension_max_n", f"{high} N is not above tension_min_n, {low} N")
+        tension_range = (low, high)
     frame_id = r.string("frame_id") if "frame_id" in doc else "B"
     if not all(c.isalnum() or c in "_/" for c in frame_id):
         r.fail("frame_id", f"{frame_id!r}: a ROS frame name has letters, digits, _ and / only")
@@ -243,6 +278,8 @@ def parse_mechanism(doc: dict[str, Any], source: str = "<memory>") -> Mechanism:
         load_direction=load_direction,
         frame_id=frame_id,
         extra=extra,
+        motors=tuple(motors) if motors else None,
+        tension_range_n=tension_range,
     )
     if model == "MM1" and "pulley_radius_mm" in doc:
         radius = r.number("pulley_radius_mm", minimum=0.0) * MM
@@ -319,7 +356,27 @@ def _check_geometry(mech: Mechanism, p: np.ndarray, S: np.ndarray, where: str) -
             )
 
 
+def _motor(table: Any, source: str, prefix: str) -> Motor:
+    """One cable's [cable.motor] table (radius in mm, as a person writes it), in SI."""
+    m = _Reader(table, source, prefix=prefix)
+    if not isinstance(table, dict):
+        m.fail("", "must be a table: pulley_radius_mm, gear_ratio, angle_min_rad, angle_max_rad, ...")
+    low, high = m.number("angle_min_rad"), m.number("angle_max_rad")
+    if not low < high:
+        m.fail("angle_max_rad", f"{high} rad is not above angle_min_rad, {low} rad")
+    return Motor(
+        m.number("pulley_radius_mm", positive=True) * MM,
+        m.number("gear_ratio", positive=True) if "gear_ratio" in table else 1.0,
+        low,
+        high,
+        m.number("speed_max_rad_s", positive=True),
+        m.number("torque_max_nm", positive=True),
+        m.boolean("spring_in_series") if "spring_in_series" in table else True,
+    )
+
+
 _KNOWN = {
+    "actuation",
     "name",
     "model",
     "planar",

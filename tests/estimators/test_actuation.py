@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.linalg import null_space
 
-from estimators.actuation import cable_lengths, distribute, pose_for_tip
+from estimators.actuation import cable_lengths, distribute, motor_angles, pose_for_tip
 from estimators.mechanism import load_mechanism
 from estimators.statics import Model
 from simulated_hw.physics import BenchPhysics
@@ -79,3 +79,42 @@ def test_a_planar_mechanism_and_a_turned_base(bench_ii):
 def test_bad_limits_are_one_line(bench_ii):
     with pytest.raises(ValueError, match="give 0 <= minimum < maximum"):
         distribute(bench_ii, np.zeros(3), np.eye(3), 5.0, 5.0)
+
+
+def test_motor_angles_put_the_simulated_bench_at_the_goal(bench_ii):
+    """End to end on the statics: a goal pose -> lengths -> tensions -> motor angles; the simulator's
+    own bench with its springs' rest moved by those angles (its own solver, from the nominal pose)
+    comes to rest at the goal, under gravity and a load at P."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    motors = load_mechanism("mm2_bench_ii_motors")
+    lo, hi = motors.tension_range_n
+    goal_p = np.array([0.4e-3, -0.3e-3, 0.6e-3])
+    goal_S = Rotation.from_euler("xyz", [1.0, -0.5, 2.0], degrees=True).as_matrix()
+    load = np.array([0.3, 0.0, -1.5])
+    d = distribute(motors, goal_p, goal_S, lo, hi, force=load)
+    assert d.feasible, d.reason
+    theta, why = motor_angles(motors, d.lengths, d.tensions)
+    assert theta is not None, why
+    r = np.array([m.pulley_radius_m for m in motors.motors])
+    moved = dataclasses.replace(motors, preload=motors.preload - motors.k_eq * r * theta)  # gear ratio 1
+    bal = BenchPhysics(moved).balance(load)
+    np.testing.assert_allclose(bal.position, goal_p, atol=1e-12)
+    np.testing.assert_allclose(bal.rotation, goal_S, atol=1e-12)
+    np.testing.assert_allclose(bal.tensions, d.tensions, atol=1e-9)
+    # At the nominal pose with every cable at its preload, the motors are at 0: the sensing bench.
+    zero, _ = motor_angles(motors, motors.l_nominal, motors.preload)
+    np.testing.assert_allclose(zero, 0.0, atol=1e-15)
+
+
+def test_a_motor_beyond_its_travel_or_torque_is_refused():
+    motors = load_mechanism("mm2_bench_ii_motors")
+    far = motors.l_nominal + 0.5  # half a metre of cable each: beyond +-60 rad of a 5 mm drum
+    theta, why = motor_angles(motors, far, motors.preload)
+    assert theta is None and "beyond its travel [-60, 60] rad" in why
+    theta, why = motor_angles(motors, motors.l_nominal, np.full(8, 100.0))
+    assert theta is None and "would hold 0.5 N m, beyond its 0.3 N m" in why
+    with pytest.raises(ValueError, match="has no motors"):
+        motor_angles(load_mechanism("mm2_bench_ii"), motors.l_nominal, motors.preload)

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -102,3 +104,30 @@ def test_mm1_pulley_larger_than_a_cable_is_refused(tmp_path):
 def test_size_and_mm3_minimum_arm():
     m = load_mechanism("mm2_bench_i")
     assert m.size_m == pytest.approx(0.030) and m.min_arm_m == pytest.approx(3e-4)
+
+
+def _with_motors(edit):
+    """bench II with motors, as text, after ``edit``: a file one key wrong."""
+    import tomllib
+
+    from estimators.mechanism import parse_mechanism
+
+    doc = tomllib.loads(packaged_mechanisms()["mm2_bench_ii_motors"].read_text())
+    edit(doc)
+    return parse_mechanism(doc, source="motors.toml")
+
+
+def test_motors_are_read_in_si_and_their_mistakes_named():
+    m = load_mechanism("mm2_bench_ii_motors")
+    assert len(m.motors) == 8 and m.motors[0].pulley_radius_m == 0.005 and m.tension_range_n == (1.0, 30.0)
+    assert load_mechanism("mm2_bench_ii").motors is None
+    with pytest.raises(MechanismError, match=re.escape("7 of 8 cables have a [cable.motor]")):
+        _with_motors(lambda d: d["cable"][3].pop("motor"))
+    with pytest.raises(MechanismError, match=re.escape("key 'actuation': missing")):
+        _with_motors(lambda d: d.pop("actuation"))
+    with pytest.raises(MechanismError, match=re.escape("key 'cable[2].motor.angle_max_rad': -70.0 rad is not above")):
+        _with_motors(lambda d: d["cable"][2]["motor"].update(angle_max_rad=-70.0))
+    with pytest.raises(MechanismError, match=re.escape("key 'cable[0].motor.pulley_radius_mm': must be positive")):
+        _with_motors(lambda d: d["cable"][0]["motor"].update(pulley_radius_mm=0))
+    with pytest.raises(MechanismError, match=re.escape("key 'actuation.tension_max_n': 0.5 N is not above")):
+        _with_motors(lambda d: d["actuation"].update(tension_max_n=0.5))

@@ -17,6 +17,8 @@ CASES = {
     "mm1_reduced": (REDUCED, PLANAR_DIRECTIONS),
     "mm3_planar": ((0.5, 1.0, 1.5, 2.0), [(1, 0), (-1, 0)]),  # its load direction, both ways
     "mm2_bench_ii": (BENCH_II_LOADS_N, [(0, 0, -1), (0.42, 0, -0.9), (0, -0.57, -0.82)]),
+    # bench II with motors: the same geometry and springs, sensing with the motors at 0
+    "mm2_bench_ii_motors": (BENCH_II_LOADS_N, [(0, 0, -1), (0.42, 0, -0.9), (0, -0.57, -0.82)]),
 }
 
 
