@@ -93,7 +93,7 @@ def per_cable(value: float | np.ndarray, name: str, mech: Mechanism) -> np.ndarr
 
 # The kernels' leading arguments: fixed, mobile, vectors, springs, Q0, S0, dofs, paper.
 KernelArgs = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]
-GRAVITY_ROW, REFERENCE_WEIGHT_ROW = 2, 6  # rows of the kernels' ``vectors``: A's weight now, and at the reference
+GRAVITY_ROW = 2  # the row of the kernels' ``vectors`` that holds A's weight now (m g, N)
 
 
 @dataclass(frozen=True)
@@ -107,13 +107,14 @@ class Reference:
     gravity: np.ndarray  # 3, m/s^2, B frame
     mass_kg: float
     com: np.ndarray  # 3, m, A frame
+    weight: np.ndarray  # 3, N: A's weight under ``gravity`` (the paper's model holds it constant)
     p0: np.ndarray
     S0: np.ndarray
     Q0: np.ndarray
     l0: np.ndarray
     T0: np.ndarray
     tip0: np.ndarray
-    vectors: np.ndarray  # the kernels' rows: com, point_p, m g now, tip0, p0, (L, 0, 0), m g at the reference
+    vectors: np.ndarray  # the kernels' rows: com, point_p, m g now, tip0, p0, (L, 0, 0)
     args: KernelArgs
     closed_form: MM1ClosedForm | None
 
@@ -221,11 +222,11 @@ class Estimator:
         T0 = model.tensions(l0)
         tip0 = model.tip(p0, S0)
         size = float(np.sqrt(np.mean(np.sum(model.mobile**2, axis=1)))) or 1.0
-        vectors = np.stack([model.com, model.point_p, model.weight, tip0, p0, [size, 0.0, 0.0], model.weight])
+        vectors = np.stack([model.com, model.point_p, model.weight, tip0, p0, [size, 0.0, 0.0]])
         springs = np.stack([mech.k_spring, model.k_eq, T0, l0, self.noise_m, self.stiffness_uncertainty])
         args = (model.fixed, model.mobile, vectors, springs, Q0, S0, model.dofs, self.model == "paper")
         closed = MM1ClosedForm(body, l0, (p0, S0)) if mech.model == "MM1" and self.model == "paper" else None
-        return Reference(g, mass, com, p0, S0, Q0, l0, T0, tip0, vectors, args, closed)
+        return Reference(g, mass, com, model.weight, p0, S0, Q0, l0, T0, tip0, vectors, args, closed)
 
     def use(self, ref: Reference) -> None:
         """Estimate from ``ref`` on (on the loop's thread, between two samples); the gravity now stays."""
@@ -272,7 +273,7 @@ class Estimator:
         reading's noise (3 of its sigma), its reading cannot be stood behind; "" until then."""
         if self.model != "paper":
             return ""
-        change = float(np.linalg.norm(self._vectors[GRAVITY_ROW] - self._vectors[REFERENCE_WEIGHT_ROW]))
+        change = float(np.linalg.norm(self._vectors[GRAVITY_ROW] - self.ref.weight))
         allowed = 3.0 * float(np.linalg.norm(row[K.SIGMA_FORCE]))
         if not change > allowed:
             return ""
@@ -386,7 +387,7 @@ class Estimator:
         other = converged & ~slack & (~(out[:, K.COND] <= limit) | ~model_ok)
         for i in np.flatnonzero(other).tolist():
             reasons[i] = self._reason(out[i], tensions[i], elongation[i], reasons[i], model_ok[i])
-        if self.model == "paper" and np.any(self._vectors[GRAVITY_ROW] != self._vectors[REFERENCE_WEIGHT_ROW]):
+        if self.model == "paper" and np.any(self._vectors[GRAVITY_ROW] != self.ref.weight):
             for i in range(len(reasons)):
                 reasons[i] = reasons[i] or self._turned(out[i])
         consistent = np.fromiter(map(len, reasons), np.int64, len(reasons)) == 0
