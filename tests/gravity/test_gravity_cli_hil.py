@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ..conftest import daq_command, free_port, wait_until
+from ..conftest import daq_command, wait_until
+from .service import start_service
 
 pytestmark = pytest.mark.hil
 TOKEN = "cli-token"
@@ -19,22 +20,7 @@ G = 9.80665
 
 
 def start(procs, data_dir):
-    port = free_port()
-    proc = procs.start(
-        "run", "--sim", "--schedule", "none", "--sim-mass-scale", "1.2", "--api-port", str(port), "--no-zenoh",
-        "--quiet", "--data-dir", str(data_dir), "--token", TOKEN,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-
-    def ready():
-        try:
-            return httpx.get(f"{url}/api/v1/readings/latest", timeout=2).status_code == 200
-        except httpx.TransportError:
-            assert proc.poll() is None, proc.stderr.read()
-            return False
-
-    wait_until(ready, 60)
-    return proc, url
+    return start_service(procs, data_dir, TOKEN, "--sim-mass-scale", "1.2")
 
 
 def cli(url, *args, ok=True):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ..conftest import free_port, wait_until
+from ..conftest import wait_until
+from .service import start_service
 
 pytestmark = pytest.mark.hil
 TOKEN = "planar-token"
@@ -16,21 +17,8 @@ G = 9.80665
 
 
 def test_a_planar_bench_tilted_in_its_plane_reads_zero_and_out_of_plane_is_carried(procs, tmp_path):
-    port = free_port()
-    proc = procs.start(
-        "run", "--sim", "--schedule", "none", "--mechanism", "mm2_bench_i", "--api-port", str(port),
-        "--no-zenoh", "--quiet", "--data-dir", str(tmp_path), "--token", TOKEN,
-    )  # fmt: skip
-    base = f"http://127.0.0.1:{port}/api/v1"
-
-    def ready():
-        try:
-            return httpx.get(f"{base}/readings/latest", timeout=2).status_code == 200
-        except httpx.TransportError:
-            assert proc.poll() is None, proc.stderr.read()
-            return False
-
-    wait_until(ready, 60)
+    _, url = start_service(procs, tmp_path, TOKEN, "--mechanism", "mm2_bench_i")
+    base = f"{url}/api/v1"
     got = httpx.get(f"{base}/gravity", timeout=10)
     assert got.status_code == 200, got.text
     assert got.json()["mechanism_gravity"] == [0.0, -G, 0.0] and got.json()["tare_gravity"] == [0.0, -G, 0.0]

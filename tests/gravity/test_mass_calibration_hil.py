@@ -20,7 +20,8 @@ from scipy.spatial.transform import Rotation
 
 from estimators.mechanism import load_mechanism
 
-from ..conftest import free_port, wait_until
+from ..conftest import wait_until
+from .service import start_service
 
 pytestmark = pytest.mark.hil
 TOKEN = "mass-token"
@@ -41,31 +42,8 @@ G = 9.80665
 
 class Service:
     def __init__(self, procs, data_dir, *flags):
-        port = free_port()
-        self.base = f"http://127.0.0.1:{port}/api/v1"
-        self.proc = procs.start(
-            "run",
-            "--sim",
-            "--schedule",
-            "none",
-            "--api-port",
-            str(port),
-            "--no-zenoh",
-            "--quiet",
-            "--data-dir",
-            str(data_dir),
-            "--token",
-            TOKEN,
-            *flags,
-        )
-        wait_until(self._ready, timeout=60)
-
-    def _ready(self):
-        try:
-            return httpx.get(f"{self.base}/readings/latest", timeout=2).status_code == 200
-        except httpx.TransportError:
-            assert self.proc.poll() is None, self.proc.stderr.read()
-            return False
+        self.proc, url = start_service(procs, data_dir, TOKEN, *flags)
+        self.base = f"{url}/api/v1"
 
     def call(self, method, path, body=None, status=200):
         r = httpx.request(method, self.base + path, json=body, headers=AUTH, timeout=120)
