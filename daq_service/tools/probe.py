@@ -45,6 +45,7 @@ def summary(seqs: np.ndarray, latencies_s: np.ndarray) -> dict[str, Any]:
         "first_seq": int(seqs[0]),
         "last_seq": int(seqs[-1]),
         "gaps": int(np.sum(steps[steps > 1] - 1)),
+        "gaps_after": [int(q) for q in seqs[:-1][steps > 1][:10]],  # where the first ones began
         "out_of_order": int(np.sum(steps <= 0)),
         "p50_ms": float(np.percentile(ms, 50)),
         "p99_ms": float(np.percentile(ms, 99)),

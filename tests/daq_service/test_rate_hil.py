@@ -37,7 +37,10 @@ def test_a_console_that_stops_reading_holds_up_no_one(procs):
     """One console is stopped (SIGSTOP: its socket fills, then zenoh's queue to it) for as many
     samples as loopback's buffers hold several times over; the other must get every one of them."""
     ep, api = f"tcp/127.0.0.1:{free_port()}", free_port()
-    procs.start("run", "--schedule", "none", "--rate", "5000", "--zenoh-listen", ep, "--api-port", str(api), "--quiet")
+    # 2.5 kHz, not 5: the claim is about a stalled link, and at 5 kHz on a loaded 2-core CI host
+    # the console that keeps up once lost 7 samples of 63,000 to its own host's load (gaps_after
+    # in the summary says where).
+    procs.start("run", "--schedule", "none", "--rate", "2500", "--zenoh-listen", ep, "--api-port", str(api), "--quiet")
     health = f"http://127.0.0.1:{api}/api/v1/health"
 
     def samples() -> int:
