@@ -13,12 +13,16 @@ from drivers.base import ChannelScale, Status
 from drivers.serial.codec import Frame
 from estimators.mechanism import Mechanism
 from simulated_hw.dynamics import Dynamics
+from simulated_hw.motors import SimulatedMotors
 from simulated_hw.physics import Balance, BenchPhysics
 from simulated_hw.schedule import LoadSchedule, OrientationSchedule, gravity_in
 
 COUNT_LIMIT = 2**31 - 1
 NOISE_BLOCK = 1024  # noise drawn this many ticks at a time: the same numbers as one draw a tick
 NO_DYNAMICS = "the simulated bench with dynamics cannot be turned yet: run it without --sim-damping"
+# A bench with motors moves (its dynamics): each cable damped this much unless said (N s/m; assumed,
+# about a fifth of critical for bench II, so that a move rings little and a servoed circle lags little).
+MOTOR_BENCH_DAMPING = 0.5
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,8 @@ class SimulatedBench:
         com_offset_m: np.ndarray | None = None,
         orientations: OrientationSchedule | None = None,
     ) -> None:
+        if mech.motors is not None and damping_n_s_per_m is None:
+            damping_n_s_per_m = MOTOR_BENCH_DAMPING  # motors move A: the bench has dynamics
         if orientations is not None and damping_n_s_per_m is not None:
             raise ValueError(f"{NO_DYNAMICS}, or without orientations")
         # The bench may differ from the file: model errors that calibration must find. Springs S
@@ -97,6 +103,8 @@ class SimulatedBench:
         self._poses = poses
         self._override: tuple[np.ndarray, tuple[Balance, ...]] | None = None  # a balance per pose
         self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
+        # The motors of an actuated mechanism (the drives' side: simulated_hw.motors), stepped at each tick.
+        self.motors = SimulatedMotors(mech.motors) if mech.motors is not None else None
 
     def _pose(self, gravity: np.ndarray, rotation: Rotation | None) -> _Pose:
         """The bench under gravity (m/s^2, B frame, 3), its load schedule's balances solved."""
@@ -220,6 +228,10 @@ class SimulatedBench:
         """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""
         seq, t = self.seq, self.seq / self.rate_hz
         if self.dynamics is not None:
+            if self.motors is not None:  # the drives move first, under the tensions they last felt
+                self.motors.step(1.0 / self.rate_hz, self.dynamics.tensions)
+                self.dynamics.winding = self.motors.winding()
+                self.dynamics.winding_rate = self.motors.radius * self.motors.velocities / self.motors.gear
             stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self._dim])
         else:
             stretch = self.balance_at(t).spring_stretch

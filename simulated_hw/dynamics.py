@@ -77,6 +77,11 @@ class Dynamics:
             else float(mech.extra.get("inertia_kg_m2", 0.5 * mech.mass_kg * size**2))
         )
         self.state = DynamicState(0.0, ph.unloaded.coords.copy(), np.zeros(ph.n_coords))
+        # Cable paid out by each motor from its zero (m; the actuated mode): the springs' rest moves by it.
+        self.winding = np.zeros(mech.n_cables)
+        self.winding_rate = np.zeros(mech.n_cables)  # m/s: the damper sees the spring's stretch rate
+        self.tensions = ph.unloaded.tensions.copy()  # N, elastic, after the last step
+        self.tip = ph.unloaded.tip.copy()  # P in B (m), after the last step
         self.refresh_every = 10
         self._steps = 0
         self._KC: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # K, C and M, refreshed
@@ -115,8 +120,8 @@ class Dynamics:
         lengths = np.linalg.norm(cables, axis=1)
         r = cables / lengths[:, None]
         vel, omega = self._velocity(v)
-        rate = -np.einsum("ij,ij->i", r, vel + _cross(omega, anchors - p))
-        elastic = self.mech.preload + ph.k_series * (lengths - ph.rest)
+        rate = -np.einsum("ij,ij->i", r, vel + _cross(omega, anchors - p)) - self.winding_rate
+        elastic = self.mech.preload + ph.k_series * (lengths - ph.rest - self.winding)
         tensions = np.maximum(elastic + self.damping * rate, 0.0)
         pulls = r * tensions[:, None]
         load = np.concatenate([load, np.zeros(3 - len(load))])
@@ -164,5 +169,6 @@ class Dynamics:
         ph = self.physics
         p, R = self._rotation(x)
         lengths = np.linalg.norm(ph.fixed - p - ph.mobile @ R.T, axis=1)
-        elastic = np.maximum(self.mech.preload + ph.k_series * (lengths - ph.rest), 0.0)
-        return elastic / self.mech.k_spring, p + R @ ph.point_p
+        elastic = np.maximum(self.mech.preload + ph.k_series * (lengths - ph.rest - self.winding), 0.0)
+        self.tensions, self.tip = elastic, p + R @ ph.point_p
+        return elastic / self.mech.k_spring, self.tip

@@ -1,0 +1,99 @@
+"""The simulated bench's motors (the actuated mode): one servo drive per cable, in cyclic
+synchronous position mode, as a CiA 402 drive runs it.
+
+Each drive follows its target angle with a position loop of its own bandwidth (first order,
+``bandwidth_hz``), no faster than the motor's speed limit; a positive angle pays cable out, r
+theta / G of it (drum radius r, gear ratio G). The torque a motor holds is its cable's tension
+times r / G: beyond the motor's limit it cannot wind in further and is driven back (paying out at
+its top speed) until the torque is within the limit again, and the drive says so (``torque_limited``).
+A disabled drive holds its shaft where it is (the brake of a servo motor), so the bench stays as
+it was; only an enabled drive follows its target. The encoders count ``COUNTS_PER_REV`` a turn.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+
+import numpy as np
+
+from estimators.mechanism import Motor
+
+COUNTS_PER_REV = 4 * 4096  # a 4096-line quadrature encoder
+BANDWIDTH_HZ = 200.0  # each drive's position loop (assumed: a small servo drive's, well above the 1 Hz circles)
+
+
+class SimulatedMotors:
+    """The motors of every cable, stepped with the bench at each tick (``step``); the other methods
+    are the drives' side, called from any thread (a command is taken at the next step)."""
+
+    def __init__(self, motors: Sequence[Motor], bandwidth_hz: float = BANDWIDTH_HZ) -> None:
+        self.motors = tuple(motors)
+        n = len(self.motors)
+        self.radius = np.array([m.pulley_radius_m for m in self.motors])
+        self.gear = np.array([m.gear_ratio for m in self.motors])
+        self.speed_max = np.array([m.speed_max_rad_s for m in self.motors])
+        self.torque_max = np.array([m.torque_max_nm for m in self.motors])
+        self.angle_min = np.array([m.angle_min_rad for m in self.motors])
+        self.angle_max = np.array([m.angle_max_rad for m in self.motors])
+        self.gain = 2.0 * math.pi * bandwidth_hz  # 1/s
+        self.angles = np.zeros(n)  # rad, the true shaft angles (0: the sensing bench)
+        self.velocities = np.zeros(n)  # rad/s
+        self.torques = np.zeros(n)  # N m, each motor's load
+        self.torque_limited = np.zeros(n, dtype=bool)
+        self._target = np.zeros(n)
+        self._enabled = False
+        self._lock = threading.Lock()
+
+    @property
+    def n(self) -> int:
+        return len(self.motors)
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
+
+    def enable(self) -> None:
+        """Operation enabled: the drives follow their targets, which start where the shafts are."""
+        with self._lock:
+            self._target = self.angles.copy()
+            self._enabled = True
+
+    def disable(self) -> None:
+        """The drives let go of their targets and hold their shafts (the brake) from the next step."""
+        with self._lock:
+            self._enabled = False
+
+    def command(self, target_rad: np.ndarray) -> None:
+        """Each drive's target angle (rad), taken at the next step; ignored while disabled."""
+        target = np.asarray(target_rad, dtype=float)
+        if target.shape != self.angles.shape or not np.all(np.isfinite(target)):
+            raise ValueError(f"a motor target of shape {target.shape}: give {self.n} finite angles (rad)")
+        with self._lock:
+            if self._enabled:
+                self._target = np.clip(target, self.angle_min, self.angle_max)
+
+    def winding(self) -> np.ndarray:
+        """The cable each motor has paid out from its zero (m): r theta / G."""
+        return self.radius * self.angles / self.gear
+
+    def encoder_counts(self) -> np.ndarray:
+        return np.rint(self.angles * (COUNTS_PER_REV / (2.0 * math.pi))).astype(np.int64)
+
+    def step(self, dt: float, tensions: np.ndarray) -> None:
+        """Advance the shafts by dt (s) under their cables' tensions (N)."""
+        with self._lock:
+            enabled, target = self._enabled, self._target
+        self.torques = np.asarray(tensions, float) * self.radius / self.gear
+        self.torque_limited = self.torques > self.torque_max
+        if not enabled:
+            self.velocities = np.zeros(self.n)
+            return
+        # The position loop, no faster than the motor can go; one step never overshoots its target.
+        v = np.clip(self.gain * (target - self.angles), -self.speed_max, self.speed_max)
+        v = np.where(np.abs(v * dt) > np.abs(target - self.angles), (target - self.angles) / dt, v)
+        # A motor over its torque cannot wind in: the cable drives it back.
+        v = np.where(self.torque_limited, self.speed_max, v)
+        self.angles = np.clip(self.angles + v * dt, self.angle_min, self.angle_max)
+        self.velocities = v
