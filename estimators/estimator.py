@@ -160,6 +160,8 @@ class Estimator:
         self._args = self.ref.args
         self._vectors = self.ref.vectors
         self._closed_form = self.ref.closed_form
+        # Cable paid out by each motor since the reference (m; the actuated mode): see set_winding.
+        self._winding = np.zeros(mech.n_cables)
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self._all_ok = np.ones(1, dtype=bool)
@@ -232,6 +234,7 @@ class Estimator:
         """Estimate from ``ref`` on (on the loop's thread, between two samples); the gravity now stays."""
         self.ref, self._args, self._vectors, self._closed_form = ref, ref.args, ref.vectors, ref.closed_form
         self.set_gravity(self._gravity)
+        self.set_winding(self._winding)
         self.reset()
         self.consistency.reset()
 
@@ -242,6 +245,19 @@ class Estimator:
         if self.mech.planar:
             g[2] = 0.0
         np.multiply(g, self.ref.mass_kg, out=self._vectors[GRAVITY_ROW])
+
+    def set_winding(self, winding_m: np.ndarray) -> None:
+        """The cable each motor has paid out since the reference (m, one per cable; the actuated
+        mode, where a cable's length is its motor's winding plus its spring's stretch): the next
+        samples' lengths are l_0 + winding + dT / k_eq. The reference is the balance with every
+        motor at its zero; n numbers written."""
+        w = self._winding
+        w[:] = winding_m
+        np.add(self.ref.l0, w, out=self._args[3][3])
+
+    @property
+    def winding(self) -> np.ndarray:
+        return self._winding.copy()
 
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""
@@ -264,7 +280,11 @@ class Estimator:
         if fk_ok and inconsistent:
             self.reset()  # a sensor that disagrees must not steer the next sample's start
         out, model_ok = self._finish(row[None, :], elongation[None, :])
-        reason = self._reason(out[0], tensions, elongation, inconsistent, model_ok[0]) or self._turned(out[0])
+        reason = (
+            self._reason(out[0], tensions, elongation, inconsistent, model_ok[0])
+            or self._turned(out[0])
+            or self._moved()
+        )
         return self._estimate(out, row, elongation, tensions, reason)
 
     def _turned(self, row: np.ndarray) -> str:
@@ -282,6 +302,20 @@ class Estimator:
         return (
             f"the base has turned {angle:.1f} deg since the tare: the paper's model (eq. 5) holds A's weight "
             f"constant, and its change ({change:.3g} N) exceeds 3 sigma; tare again here or use the exact model"
+        )
+
+    def _moved(self) -> str:
+        """The paper's model (eq. 5) is linear about the reference's pose: once the motors have moved
+        A (more cable paid out or wound in than one sensor's noise), its reading cannot be stood
+        behind; "" until then, and always for the exact model."""
+        if self.model != "paper":
+            return ""
+        moved = float(np.max(np.abs(self._winding)))
+        if not moved > float(np.min(self.noise_m)):
+            return ""
+        return (
+            f"the motors have moved the cables {moved * 1e3:.3g} mm since the reference: the paper's model (eq. 5) "
+            "is linear about the reference's pose; use the exact model in the actuated mode"
         )
 
     def _reason(
@@ -316,7 +350,7 @@ class Estimator:
             reason=reason,
             sigma_force=out[0, K.SIGMA_FORCE],
             sigma_torque=out[0, K.SIGMA_TORQUE],
-            lengths=self.l0 + (tensions - self.T0) / self.m.k_eq,
+            lengths=self.l0 + self._winding + (tensions - self.T0) / self.m.k_eq,
             chi2=float(row[K.CHI2]),
         )
 

@@ -95,3 +95,35 @@ def test_a_motor_over_its_torque_is_driven_back(mech):
     assert m.angles[2] > 0.0 and np.all(m.angles[[0, 1, 3]] < 0.0)  # paid out while the others wound in
     with pytest.raises(ValueError, match="give 8 finite angles"):
         m.command(np.zeros(3))
+
+
+def test_the_springs_still_sense_a_load_once_the_motors_have_moved_a(mech):
+    """Sensitive-actuated: told each motor's winding (its encoder), the exact model reads a load hung
+    at the moved pose, and the tip's position, from the springs as in the sensing mode."""
+    from estimators.estimator import Estimator
+
+    b = bench(mech)
+    _, _, tare = b.measure()
+    est, paper = Estimator(mech), Estimator(mech, model="paper")
+    goal = b.dynamics.tip + np.array([1e-3, 0.5e-3, -0.3e-3])
+    load = np.array([0.3, -0.2, -1.0])
+    d = distribute(mech, pose_for_tip(mech, goal, np.eye(3)), np.eye(3), *mech.tension_range_n, force=load)
+    theta, _ = motor_angles(mech, d.lengths, d.tensions)
+    b.motors.enable()
+    b.motors.command(theta)
+    b.set_load(load)
+    for _ in range(3000):
+        b.measure()
+    _, _, stretch = b.measure()
+    unaware = est.update(stretch - tare)  # as if the motors were at zero: a wrong force
+    assert np.linalg.norm(unaware.force - load) > 0.1
+    for e in (est, paper):
+        e.set_winding(b.motors.winding())
+    e = est.update(stretch - tare)
+    assert e.valid, e.reason
+    np.testing.assert_allclose(e.force, load, atol=1e-9)
+    np.testing.assert_allclose(e.position, goal, atol=1e-12)
+    np.testing.assert_allclose(e.lengths, d.lengths, atol=1e-12)
+    # The paper's model is linear about the reference's pose: not stood behind once A has moved.
+    p = paper.update(stretch - tare)
+    assert not p.valid and "the motors have moved the cables" in p.reason
