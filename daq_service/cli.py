@@ -191,6 +191,12 @@ def _add_run(sub: Subparsers[Parser]) -> None:
         "--arm-max-age", type=positive, metavar="S", help="with --arm-pose: an older pose makes readings invalid"
     )
     p.add_argument(
+        "--accept-commands",
+        action="store_true",
+        default=None,
+        help="a mechanism with motors: take CRTK commands on zenoh (they move hardware: off unless said)",
+    )
+    p.add_argument(
         "--stiffness-uncertainty",
         type=finite,
         metavar="U",
@@ -495,6 +501,8 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         gravity["max_age_s"] = a.arm_max_age
     if gravity:
         o["gravity"] = gravity
+    if a.accept_commands:
+        o["actuation"] = {"accept_commands": True}
     if a.stiffness_uncertainty is not None:
         driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sensor_noise is not None:

@@ -29,6 +29,7 @@ from drivers.base import GAP_BEFORE, Driver, DriverBase, DriverError, EndOfStrea
 from estimators.estimator import Estimator, Reference
 
 if TYPE_CHECKING:
+    from daq_service.actuation.controller import Actuator
     from daq_service.bench.calibration import Fit
     from daq_service.sinks.filters import Limits
 
@@ -147,6 +148,9 @@ class Pipeline:
         self._zero: tuple[npt.NDArray[np.float64], Reference] = (self.model_offsets.copy(), estimator.ref)
         self.correction: Fit | None = None  # swapped whole too
         self.limits: Limits | None = None
+        # The actuated mode's controller: reads the drives before each estimate (the cables' winding)
+        # and makes the motors' next targets after it (daq_service.actuation). None: sensing only.
+        self.actuator: Actuator | None = None
         self._collectors: list[tuple[list[Reading], int, threading.Event]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -188,6 +192,8 @@ class Pipeline:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
+        if self.actuator is not None:
+            self.actuator.halt("the acquisition stopped")
         for runner in self.sinks:
             runner.close()
         self.driver.close()
@@ -218,6 +224,10 @@ class Pipeline:
         if gravity.gravity is not self._gravity_seen:
             self.estimator.set_gravity(gravity.gravity)
             self._gravity_seen = gravity.gravity
+        if (actuator := self.actuator) is not None:
+            self._stage = "drives"
+            actuator.read_drives()
+            self.estimator.set_winding(actuator.winding())
         self._stage = "estimator"
         # Under an unknown orientation, for display only: it moves neither the warm start nor the windows.
         estimate = self.estimator.update(elongation, usable=not (sample.status.unusable or gravity.reason))
@@ -264,6 +274,10 @@ class Pipeline:
                 readings.append(reading)
                 if len(readings) == wanted:
                     done.set()
+        if actuator is not None:
+            self._stage = "actuation"
+            actuator.step(reading)  # before the sinks: measured_js carries this cycle's motors
+            self._stage = "sinks"
         self.rate.tick(sample.t_mono)
         self.latest.handle(reading)
         for runner in self.sinks:
@@ -345,6 +359,8 @@ class Pipeline:
         if self.state is not OperatingState.FAULT:
             log.error("FAULT: %s", why)
             self.counters.faults += 1
+            if self.actuator is not None:  # no reading to stand on: the motors stop, at once
+                self.actuator.halt(f"the acquisition faulted: {why}")
         self.state, self.fault = OperatingState.FAULT, why
 
     def _reconnect(self) -> None:

@@ -7,8 +7,9 @@ import logging
 import os
 import secrets
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -16,7 +17,7 @@ import zenoh
 from daq_service.bench.controller import BenchController
 from daq_service.bench.jobs import Jobs
 from daq_service.gravity.sources import ArmPose, DriverGravity, FixedGravity, check_rotation
-from daq_service.pipeline import Pipeline
+from daq_service.pipeline import OperatingState, Pipeline
 from daq_service.settings import Settings
 from daq_service.sinks.base import InlineRunner, SinkRunner
 from daq_service.sinks.filters import Limits, LowPass
@@ -28,6 +29,8 @@ from estimators.estimator import Estimator, per_cable
 from estimators.mechanism import Mechanism, load_mechanism
 
 if TYPE_CHECKING:
+    from daq_service.actuation.controller import Actuator
+    from daq_service.actuation.crtk import CrtkCommands
     from daq_service.recording.process import RecorderProcess
     from daq_service.ros2.rmw_zenoh import Ros2Node
     from daq_service.sinks.rerun_sink import RerunSink
@@ -185,6 +188,11 @@ class Service:
             raise ValueError("driver.orientations (--sim-orientations) turns the simulated bench: use it with --sim")
         self.mechanism = load_mechanism(settings.mechanism)
         noise, resolution = declared_noise(settings, self.mechanism)
+        if self.mechanism.motors is not None:  # a cable's length is its winding too: its encoder's count adds
+            from daq_service.actuation.drives import winding_resolution_m
+            from simulated_hw.motors import COUNTS_PER_REV
+
+            resolution = np.hypot(resolution, winding_resolution_m(self.mechanism, COUNTS_PER_REV))
         self.estimator = Estimator(
             self.mechanism,
             settings.model,
@@ -204,6 +212,18 @@ class Service:
         self.pipeline = Pipeline(
             driver, self.estimator, gravity=DriverGravity(fixed) if self.gravity_source == "driver" else fixed
         )
+        # The actuated mode: a mechanism with motors, their drives, and the controller the loop steps.
+        self._event_sinks: list[Callable[[dict[str, Any]], None]] = []
+        self.actuator: Actuator | None = self._actuator(settings) if self.mechanism.motors is not None else None
+        self.pipeline.actuator = self.actuator
+        self.crtk: CrtkCommands | None = None
+        if settings.actuation.accept_commands and self.actuator is None:
+            raise ValueError(
+                f"actuation.accept_commands (--accept-commands): mechanism {self.mechanism.name!r} has no motors; "
+                "give one with a [cable.motor] on every cable (for example --mechanism mm2_bench_ii_motors)"
+            )
+        if settings.actuation.accept_commands and not settings.zenoh.enabled:
+            raise ValueError("actuation.accept_commands (--accept-commands) takes commands on zenoh: drop --no-zenoh")
         if settings.limits.force_n or settings.limits.torque_nm:
             self.pipeline.limits = Limits(_per_axis(settings.limits.force_n), _per_axis(settings.limits.torque_nm))
         self.bench = BenchController(
@@ -251,19 +271,23 @@ class Service:
                 raise
             # At each sample's own time step: its cut-off holds at the device's rate, whatever rate_hz says.
             lowpass = LowPass(z.lowpass_hz) if z.lowpass_hz else None
-            self.pipeline.sinks.append(
-                InlineRunner(  # in the loop: a put only queues, and a thread would cost more than it
-                    ZenohSink(
-                        self.session,
-                        settings.device_id,
-                        self.mechanism.cable_names,
-                        z.encoding,
-                        lowpass,
-                        self._state,
-                        snapshot=self.pipeline.snapshot,
-                    )
-                )
+            zsink = ZenohSink(
+                self.session,
+                settings.device_id,
+                self.mechanism.cable_names,
+                z.encoding,
+                lowpass,
+                self._state,
+                snapshot=self.pipeline.snapshot,
+                actuator=self.actuator,
             )
+            # In the loop: a put only queues, and a thread would cost more than it.
+            self.pipeline.sinks.append(InlineRunner(zsink))
+            self._event_sinks.append(zsink.event)
+            if self.actuator is not None and settings.actuation.accept_commands:
+                from daq_service.actuation.crtk import CrtkCommands
+
+                self.crtk = CrtkCommands(self.session, settings.device_id, self.actuator)
             if self.ros_domain_id is not None:
                 self._add_ros2(self.ros_domain_id)
             if self.gravity_source == "arm":
@@ -364,9 +388,38 @@ class Service:
         self.pipeline.sinks.append(SinkRunner(sink, capacity=20_000))
         print(f"rerun: {where}", file=sys.stderr)
 
-    def _state(self) -> dict[str, str]:
-        p = self.pipeline
-        return {"state": p.state.value, "fault": p.fault}
+    def _state(self) -> dict[str, Any]:
+        """CRTK's operating state: the acquisition's for a sensor (homed, never busy); with motors,
+        theirs (DISABLED until enabled), the acquisition's FAULT first, and is_homed, is_busy."""
+        p, a = self.pipeline, self.actuator
+        if a is None:
+            return {"state": p.state.value, "fault": p.fault, "is_homed": True, "is_busy": False}
+        if p.state is not OperatingState.ENABLED:
+            return {"state": p.state.value, "fault": p.fault, "is_homed": a.homed, "is_busy": False}
+        return {"state": a.state.value, "fault": a.fault, "is_homed": a.homed, "is_busy": a.busy}
+
+    def _actuator(self, settings: Settings) -> Actuator:
+        from daq_service.actuation.controller import Actuator, Safety
+        from daq_service.actuation.drives import SimulatedDrives
+
+        if settings.model != "exact":
+            raise ValueError(
+                f"mechanism {self.mechanism.name!r} has motors: the paper's model (eq. 5) is linear about the "
+                "reference's pose and cannot follow them; run it with the exact model (--model exact)"
+            )
+        bench = self.sim_bench
+        if bench is None or bench.motors is None:
+            raise ValueError(
+                f"mechanism {self.mechanism.name!r} has motors, and their drives are the simulator's here: run it "
+                "with --sim (CANopen drives on a bus are not yet wired into the service)"
+            )
+        a = settings.actuation
+        safety = Safety(watchdog_s=a.watchdog_s, move_speed_m_s=a.move_speed_m_s)
+        return Actuator(self.mechanism, SimulatedDrives(bench.motors), safety, on_event=self._actuation_event)
+
+    def _actuation_event(self, event: dict[str, Any]) -> None:
+        for publish in self._event_sinks:
+            publish(event)
 
     def start(self) -> None:
         """Start acquisition; calling it again while running does nothing."""
@@ -405,6 +458,8 @@ class Service:
             self.recorder.close()  # its file finished (the pipeline's close of it waits 2 s at most)
         sys.setswitchinterval(self._switch_interval_before)
         gc.unfreeze()  # what start froze can be collected again
+        if self.crtk is not None:
+            self.crtk.close()
         if self.session is not None:
             self.session.close()
             self.session = None

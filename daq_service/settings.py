@@ -135,6 +135,16 @@ class Ros2Settings(_Section):
 Quaternion = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=4, max_length=4)]
 
 
+class ActuationSettings(_Section):
+    accept_commands: bool = Field(
+        default=False,
+        description="take CRTK commands on zenoh (miri/<device>/state_command, move_cp, servo_cp, move_jp, "
+        "servo_jp): they move hardware, so off unless said; the REST commands need the token",
+    )
+    watchdog_s: float = Field(default=0.1, gt=0, le=10, description="no servo setpoint for this long: hold, s")
+    move_speed_m_s: float = Field(default=5e-3, gt=0, le=0.1, description="a move_cp's top speed of P, m/s")
+
+
 class GravitySettings(_Section):
     source: Literal["auto", "fixed", "driver", "arm"] = Field(
         default="auto",
@@ -218,6 +228,7 @@ class Settings(BaseSettings):
     ros2: Ros2Settings = Ros2Settings()
     limits: LimitSettings = LimitSettings()
     gravity: GravitySettings = GravitySettings()
+    actuation: ActuationSettings = ActuationSettings()
     validity: ValiditySettings = ValiditySettings()
     record: RecordSettings = RecordSettings()
     rerun: str | None = Field(default=None, description="save:FILE, spawn, connect:URL or serve")

@@ -9,7 +9,8 @@ external force f at P is Q T = -(U_G + U_P) over the mechanism's degrees of free
 for n tensions; with more cables than degrees of freedom, n - d tensions are free. Of those that
 balance A exactly and stay within [T_min, T_max], the one nearest the middle of the range is taken
 (the least squares of T - (T_min + T_max) / 2, SciPy's SLSQP with the balance as equalities and the
-range as bounds): each cable as far from slack and from its maximum as the others allow. A pose
+range as bounds; where no bound is reached, that is the least-norm step from the middle onto the
+balance, in closed form): each cable as far from slack and from its maximum as the others allow. A pose
 that no tensions in the range can hold (outside the workspace for these limits, or needing a slack
 cable) is refused with the reason, and nothing is to move: first a linear program (HiGHS) says
 whether any exist, then the least squares picks one.
@@ -60,9 +61,12 @@ def distribute(
     t_max: float | np.ndarray,
     force: np.ndarray | None = None,
     gravity: np.ndarray | None = None,
+    prefer: np.ndarray | None = None,
 ) -> Distribution:
     """The tensions that hold A at (p, S) under gravity (m/s^2, B frame; the file's if None) and a
-    force at P (N, B frame), each within [t_min, t_max] (N, one value or one per cable)."""
+    force at P (N, B frame), each within [t_min, t_max] (N, one value or one per cable): those
+    nearest ``prefer`` (N, one per cable; the middle of the range if None), as a controller moving
+    from one distribution to another asks for."""
     n = mech.n_cables
     lo = np.broadcast_to(np.asarray(t_min, float), (n,)).astype(float)
     hi = np.broadcast_to(np.asarray(t_max, float), (n,)).astype(float)
@@ -79,6 +83,12 @@ def distribute(
     scale = np.where(np.asarray(dofs) < 3, 1.0, 1.0 / mech.size_m)  # moments in N over the size L
     A = Q[dofs] * scale[:, None]
     b = -(model.gravity_wrench(S) + load)[dofs] * scale
+    mid = (lo + hi) / 2 if prefer is None else np.asarray(prefer, float)
+    # Where no bound is reached, the nearest the middle is the least-norm step from it onto the
+    # balance (microseconds, where the programs take milliseconds: a servoed goal at 1 kHz).
+    central = mid + np.linalg.lstsq(A, b - A @ mid, rcond=None)[0]
+    if np.all((central >= lo) & (central <= hi)) and float(np.max(np.abs(A @ central - b))) <= BALANCE_TOL_N:
+        return Distribution(central, lengths)
     bounds = list(zip(lo.tolist(), hi.tolist(), strict=True))
     found = linprog(np.zeros(n), A_eq=A, b_eq=b, bounds=bounds, method="highs")
     if found.status != 0:
@@ -90,7 +100,6 @@ def distribute(
             f"no tensions within [{lo.min():g}, {hi.max():g}] N hold A at this pose (the nearest leave {left:.3g} N "
             "unbalanced): the goal is outside the workspace for these limits",
         )
-    mid = (lo + hi) / 2
     best = minimize(
         lambda t: float(np.sum((t - mid) ** 2)),
         np.clip(found.x, lo, hi),

@@ -20,7 +20,7 @@ from daq_service.settings import Settings
 from estimators.mechanism import load_mechanism
 from web.errors import api_fallback, internal_error, validation_error
 from web.limits import BodyLimit
-from web.routes import calibration, experiments, gravity, health, jobs, readings, sim, stream, tare
+from web.routes import actuation, calibration, experiments, gravity, health, jobs, readings, sim, stream, tare
 
 STATIC = Path(__file__).parent / "static"
 SWAGGER_UI = "/vendor/swagger-ui"  # swagger-ui-dist, vendored in static/ (see static/vendor/README.md)
@@ -110,6 +110,7 @@ def create_app(settings: Settings, service: Service | None = None) -> FastAPI:
     app.include_router(gravity.router, prefix="/api/v1")
     app.include_router(calibration.router, prefix="/api/v1")
     app.include_router(sim.router, prefix="/api/v1")
+    app.include_router(actuation.router, prefix="/api/v1")
     app.include_router(experiments.router, prefix="/api/v1")
     app.include_router(jobs.router, prefix="/api/v1")
     app.include_router(stream.router, prefix="/api/v1")

@@ -136,6 +136,10 @@ class SimControl(Protocol):
         """The simulated bench's own physics (its unloaded balance among them)."""
         ...
 
+    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(P in B m, each cable's elastic tension N, each motor's angle rad or None) now."""
+        ...
+
     def set_gravity(self, gravity: np.ndarray | None) -> None:
         """Turn the simulated bench: gravity in B (m/s^2), or None for the file's; a ValueError
         when it cannot be turned (it follows an orientation schedule, or has dynamics)."""

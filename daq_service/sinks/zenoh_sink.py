@@ -56,6 +56,7 @@ from daq_service.reading import Reading
 from daq_service.sinks.filters import LowPass
 
 if TYPE_CHECKING:
+    from daq_service.actuation.controller import Actuator
     from daq_service.pipeline import Snapshot
 
 KEY_PREFIX = "miri"
@@ -230,6 +231,7 @@ class ZenohSink:
         lowpass: LowPass | None = None,
         state: Callable[[], dict[str, str]] | None = None,
         snapshot: Callable[[], Snapshot] | None = None,
+        actuator: Actuator | None = None,
     ) -> None:
         """``snapshot`` (``Pipeline.snapshot``) gives a get's answer the state and the staleness;
         without it, a value is stale when it is older than ``STALL_S`` and no state is named."""
@@ -241,7 +243,9 @@ class ZenohSink:
         # slow_puts: the loop is never held longer. A subscriber that cannot keep up may also
         # subscribe with a ring channel (as `daq-service console` does): it loses its own oldest
         # samples, seen as gaps in seq.
+        self.actuator = actuator
         topics = ["measured_cf", "measured_cp", "measured_js"] + (["measured_cf_filtered"] if lowpass else [])
+        topics += ["setpoint_js", "setpoint_cp"] if actuator is not None else []
         self._enc = {t: self._encoding(t) for t in [*topics, "operating_state", "events"]}
         self._pub = {
             t: session.declare_publisher(
@@ -249,7 +253,9 @@ class ZenohSink:
                 encoding=self._enc[t],
                 priority=PRIORITY.get(t, zenoh.Priority.DATA),
                 congestion_control=(
-                    zenoh.CongestionControl.DROP if t.startswith("measured_") else zenoh.CongestionControl.BLOCK
+                    zenoh.CongestionControl.DROP
+                    if t.startswith(("measured_", "setpoint_"))
+                    else zenoh.CongestionControl.BLOCK
                 ),
                 reliability=zenoh.Reliability.RELIABLE,
             )
@@ -330,7 +336,15 @@ class ZenohSink:
         else:
             self._put_json("measured_cf", reading.measured_cf(), reading)
             self._put_json("measured_cp", reading.measured_cp(), reading)
-            self._put_json("measured_js", reading.measured_js(self.cables), reading)
+            js = reading.measured_js(self.cables)
+            if (actuator := self.actuator) is not None:  # the motors of this cycle, and where they were sent
+                js["motor"] = actuator.motors_message()
+                setpoint_js, setpoint_cp = actuator.setpoints()
+                head = {"t": reading.sample.t_wall, "seq": reading.seq}
+                self._put_json("setpoint_js", {**head, "name": self.cables, **setpoint_js}, reading)
+                if setpoint_cp is not None:
+                    self._put_json("setpoint_cp", {**head, **setpoint_cp}, reading)
+            self._put_json("measured_js", js, reading)
         if self.lowpass is not None:
             s = reading.sample
             w, valid = self.lowpass.update(
@@ -365,6 +379,11 @@ class ZenohSink:
                 self._events.append(dumps(event))  # sent by the events thread: its put may block
                 self._event_ready.set()
             self._exceeded = reading.exceeded
+
+    def event(self, event: dict[str, Any]) -> None:
+        """Publish one event on miri/<device>/events (from any thread; the events thread sends it)."""
+        self._events.append(dumps(event))
+        self._event_ready.set()
 
     def _publish_events(self) -> None:
         """Events, in order, with congestion control BLOCK: a console's full link holds this thread

@@ -67,3 +67,18 @@ async def set_load(body: LoadRequest, service: ServiceDep) -> LoadOut:
     except (NoBalance, VectorError) as exc:  # no rest pose under it (a cable would go slack); 2 numbers, spatial
         raise field_error("force", exc, body.force) from exc
     return _describe(service)
+
+
+class TruthOut(BaseModel):
+    tip: list[float] = Field(description="P in B now, m: the simulator's truth")
+    tensions: list[float] = Field(description="each cable's elastic tension now, N")
+    motors: list[float] | None = Field(description="each motor's shaft angle now, rad (null: no motors)")
+
+
+@router.get("/truth", response_model=TruthOut, responses=errors(409), summary="The simulated bench's truth now")
+def get_truth(service: ServiceDep) -> TruthOut:
+    _describe(service)  # 409 when the driver is not the simulator
+    sim = service.bench.sim
+    assert sim is not None
+    tip, tensions, motors = sim.truth()
+    return TruthOut(tip=tip.tolist(), tensions=tensions.tolist(), motors=None if motors is None else motors.tolist())

@@ -1,0 +1,213 @@
+"""The actuation controller on the simulated bench with motors, stepped sample by sample through the
+acquisition's own pipeline (the simulator's frames, the estimator, the controller, in the loop's
+order): the goals it takes and refuses, and its safety, against the simulator's truth."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from daq_service.actuation.controller import Actuator, Refused, Safety, State
+from daq_service.actuation.drives import DriveState, SimulatedDrives, winding_resolution_m
+from daq_service.pipeline import Pipeline
+from drivers.base import Sample, Status
+from drivers.sim import SimDriver
+from estimators.estimator import Estimator
+from estimators.mechanism import load_mechanism
+from simulated_hw.motors import COUNTS_PER_REV
+
+MECH = load_mechanism("mm2_bench_ii_motors")
+
+
+class Rig:
+    """The bench, its pipeline and the controller; ``run(n)`` steps n samples (1 ms of device time each)."""
+
+    def __init__(self, safety: Safety | None = None, drives=None) -> None:  # noqa: ANN001
+        self.driver = SimDriver(MECH, schedule="none", noise_m=1e-6)
+        self.bench = self.driver.bench
+        resolution = np.hypot(1e-7, winding_resolution_m(MECH, COUNTS_PER_REV))
+        self.pipeline = Pipeline(self.driver, Estimator(MECH, resolution_m=resolution))
+        self.events: list[dict] = []
+        self.drives = drives(self.bench.motors) if drives else SimulatedDrives(self.bench.motors)
+        self.act = Actuator(MECH, self.drives, safety, on_event=self.events.append)
+        self.pipeline.actuator = self.act
+        self.truth: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # after each sample
+
+    def run(self, n: int, until=None) -> None:  # noqa: ANN001
+        scale = self.bench.scale
+        for _ in range(n):
+            frame = self.bench.tick()
+            values = frame.counts * scale.scale + scale.offset
+            self.pipeline.process(
+                Sample(frame.seq, time.monotonic(), time.time(), frame.t_device_us * 1e-6, values, Status(0))
+            )
+            self.truth.append(self.bench.truth())
+            if until is not None and until():
+                return
+
+    def command(self, command: str, payload: dict) -> None:
+        self.act.submit(command, payload, "test")
+
+    def ready(self) -> None:
+        self.run(50)
+        self.command("state_command", {"command": "enable"})
+        self.command("state_command", {"command": "home"})
+        self.run(5000, until=lambda: self.act.homed and not self.act.busy)
+        assert self.act.homed and self.act.state is State.ENABLED
+
+
+def kinds(events: list[dict]) -> list[str]:
+    return [e["event"] for e in events]
+
+
+def test_nothing_moves_before_enable_and_home():
+    rig = Rig()
+    rig.run(50)
+    goal = {"position": (rig.bench.truth()[0] + [1e-3, 0, 0]).tolist()}
+    with pytest.raises(Refused, match="DISABLED"):
+        rig.command("move_cp", goal)
+    rig.command("state_command", {"command": "enable"})
+    rig.run(5)
+    with pytest.raises(Refused, match="not homed"):
+        rig.command("move_cp", goal)
+    with pytest.raises(Refused, match="not homed"):
+        rig.command("servo_jp", {"position": [0.1] * 8})
+    rig.run(100)
+    assert np.all(rig.bench.motors.angles == 0.0)  # refused: nothing moved
+    assert kinds(rig.events) == ["refused", "state", "refused", "refused"]
+    assert rig.events[0]["reason"] == "move_cp: the motors are DISABLED" and rig.events[0]["source"] == "test"
+    rig.command("state_command", {"command": "home"})
+    rig.run(1)
+    assert rig.act.busy and not rig.act.homed
+    rig.run(5000, until=lambda: rig.act.homed)
+    assert rig.act.homed and not rig.act.busy and "homed" in kinds(rig.events)
+
+
+def test_move_cp_settles_at_its_goal_with_every_cable_in_range():
+    rig = Rig()
+    rig.ready()
+    start = rig.bench.truth()[0]
+    goal = start + np.array([1e-3, 0.0, 0.0])
+    rig.truth.clear()
+    rig.command("move_cp", {"position": goal.tolist(), "orientation": [0, 0, 0, 1]})
+    rig.run(1)
+    assert rig.act.busy
+    rig.run(10_000, until=lambda: not rig.act.busy)
+    assert not rig.act.busy and kinds(rig.events)[-1] == "reached"
+    tip = rig.bench.truth()[0]
+    error = float(np.linalg.norm(tip - goal))
+    tensions = np.array([t[1] for t in rig.truth])
+    print(
+        f"move_cp 1 mm: {len(rig.truth)} samples to settle, error {error * 1e6:.3f} um, tensions {tensions.min():.2f}-{tensions.max():.2f} N"
+    )
+    assert error < 10e-6
+    assert tensions.min() >= MECH.tension_range_n[0] and tensions.max() <= MECH.tension_range_n[1]
+    # The path is the straight line: no point of P's path strays from it by more than a few um.
+    path = np.array([t[0] for t in rig.truth]) - start
+    off_line = np.linalg.norm(path - np.outer(path @ [1, 0, 0], [1, 0, 0]), axis=1)
+    assert off_line.max() < 20e-6, off_line.max()
+
+
+def test_a_goal_outside_the_workspace_is_refused_and_nothing_moves():
+    rig = Rig()
+    rig.ready()
+    before = rig.bench.motors.angles.copy()
+    with pytest.raises(Refused, match="outside the workspace"):
+        rig.command("move_cp", {"position": [0.03, 0.0, 0.015]})
+    with pytest.raises(Refused, match="outside the workspace"):
+        rig.command("servo_cp", {"position": [0.0, 0.03, 0.015]})
+    with pytest.raises(Refused, match="beyond its travel"):
+        rig.command("move_jp", {"position": [100.0] * 8})
+    with pytest.raises(Refused, match="not a unit quaternion"):
+        rig.command("move_cp", {"position": [0.0, 0.0, 0.015], "orientation": [0, 0, 0, 2]})
+    rig.run(200)
+    np.testing.assert_array_equal(rig.bench.motors.angles, before)
+    assert kinds(rig.events)[-4:] == ["refused"] * 4 and not rig.act.busy
+
+
+def test_disable_stops_the_motors_at_the_next_cycle_whatever_else_is_going_on():
+    rig = Rig()
+    rig.ready()
+    rig.command("move_cp", {"position": (rig.bench.truth()[0] + [1e-3, 0, 0]).tolist()})
+    rig.run(150)  # under way
+    assert rig.act.busy and np.any(rig.bench.motors.velocities != 0.0)
+    t = threading.Thread(target=rig.act.disable, args=("another thread",))
+    t.start()
+    t.join()
+    held = rig.bench.motors.angles.copy()
+    rig.run(1)  # one control cycle
+    np.testing.assert_array_equal(rig.bench.motors.angles, held)
+    assert rig.act.state is State.DISABLED and not rig.act.busy
+    rig.run(300)
+    np.testing.assert_array_equal(rig.bench.motors.angles, held)
+    # An enable queued after the disable is taken after it, and holds where the motors are.
+    rig.command("state_command", {"command": "enable"})
+    rig.run(50)
+    assert rig.act.state is State.ENABLED and rig.act.homed
+    np.testing.assert_allclose(rig.bench.motors.angles, held, atol=2 * np.pi / COUNTS_PER_REV)  # its encoder's count
+
+
+def test_the_watchdog_holds_when_servo_setpoints_stop():
+    rig = Rig(Safety(watchdog_s=0.05))
+    rig.ready()
+    start = rig.bench.truth()[0]
+    for k in range(20):
+        rig.command("servo_cp", {"position": (start + [k * 5e-6, 0, 0]).tolist()})
+        rig.run(1)
+    assert rig.act.mode == "servo_cp" and not rig.act.busy
+    deadline = time.monotonic() + 10
+    while "watchdog" not in kinds(rig.events) and time.monotonic() < deadline:
+        rig.run(1)
+    assert "watchdog" in kinds(rig.events) and rig.act.mode == "hold"
+    held = rig.act.target.copy()
+    rig.run(500)
+    np.testing.assert_array_equal(rig.act.target, held)
+    np.testing.assert_allclose(rig.bench.truth()[0], start + [95e-6, 0, 0], atol=2e-6)  # at the last setpoint
+
+
+def test_a_cable_beyond_its_tension_range_stops_the_motors_and_faults():
+    rig = Rig()
+    rig.ready()
+    rig.bench.set_load(np.array([0.0, 0.0, -60.0]))  # far more than the range can carry
+    rig.run(2000, until=lambda: rig.act.state is State.FAULT)
+    assert (
+        rig.act.state is State.FAULT and "N, above its maximum" in rig.act.fault or "below its minimum" in rig.act.fault
+    )
+    assert not rig.bench.motors.enabled and kinds(rig.events)[-1] == "fault"
+    with pytest.raises(Refused, match="FAULT"):
+        rig.command("move_jp", {"position": [0.0] * 8})
+
+
+def test_a_following_error_faults():
+    rig = Rig()
+    rig.ready()
+    rig.command("servo_jp", {"position": [3.0] + [0.0] * 7})  # 3 rad at once: the motor lags beyond 1 rad
+    rig.run(200, until=lambda: rig.act.state is State.FAULT)
+    assert rig.act.state is State.FAULT and "following error" in rig.act.fault, rig.act.fault
+
+
+class SlippingEncoder(SimulatedDrives):
+    """The simulator's drives with cable 2's encoder slipping 0.05 rad (250 um of cable) once asked."""
+
+    slipped = False
+
+    def state(self) -> DriveState:
+        s = super().state()
+        if not self.slipped:
+            return s
+        position = s.position_rad.copy()
+        position[2] += 0.05
+        return DriveState(position, s.velocity_rad_s, s.torque_nm, s.enabled, s.fault)
+
+
+def test_encoders_and_springs_that_disagree_fault():
+    rig = Rig(drives=SlippingEncoder)
+    rig.ready()
+    rig.run(300)
+    assert rig.act.state is State.ENABLED  # in agreement: no fault
+    rig.drives.slipped = True
+    rig.run(200, until=lambda: rig.act.state is State.FAULT)
+    assert rig.act.state is State.FAULT and "encoders and springs disagree" in rig.act.fault, rig.act.fault
