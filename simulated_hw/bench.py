@@ -224,6 +224,15 @@ class SimulatedBench:
         override = self._override
         return None if override is None else override[0].copy()
 
+    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The bench now: (P in B, m; each cable's elastic tension, N; each motor's angle, rad, or None)."""
+        if self.dynamics is not None:
+            tip, tensions = self.dynamics.tip.copy(), self.dynamics.tensions.copy()
+        else:
+            balance = self.balance_at(self.seq / self.rate_hz)
+            tip, tensions = balance.tip.copy(), balance.tensions.copy()
+        return tip, tensions, None if self.motors is None else self.motors.angles.copy()
+
     def measure(self) -> tuple[int, float, np.ndarray]:
         """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""
         seq, t = self.seq, self.seq / self.rate_hz

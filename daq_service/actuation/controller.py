@@ -54,7 +54,8 @@ log = logging.getLogger(__name__)
 
 MOVE_KNOTS = 50  # a move_cp is solved at this many points along its path when it is accepted
 SERVO_DRIFT = 0.002  # each servo_cp's tensions move this fraction toward the middle of the range
-LOAD_GAIN = 0.006  # the load the motors carry: the springs' valid readings low-passed over about 170 samples (1 Hz at 1 kHz)
+# The load the motors carry: the springs' valid readings, low-passed over about 170 samples (1 Hz at 1 kHz).
+LOAD_GAIN = 0.006
 COMMANDS = ("state_command", "move_cp", "servo_cp", "move_jp", "servo_jp")
 STATE_COMMANDS = ("enable", "disable", "home", "pause", "resume")
 

@@ -25,7 +25,7 @@ MECH = load_mechanism("mm2_bench_ii_motors")
 class Rig:
     """The bench, its pipeline and the controller; ``run(n)`` steps n samples (1 ms of device time each)."""
 
-    def __init__(self, safety: Safety | None = None, drives=None) -> None:  # noqa: ANN001
+    def __init__(self, safety: Safety | None = None, drives=None) -> None:
         self.driver = SimDriver(MECH, schedule="none", noise_m=1e-6)
         self.bench = self.driver.bench
         resolution = np.hypot(1e-7, winding_resolution_m(MECH, COUNTS_PER_REV))
@@ -36,7 +36,7 @@ class Rig:
         self.pipeline.actuator = self.act
         self.truth: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # after each sample
 
-    def run(self, n: int, until=None) -> None:  # noqa: ANN001
+    def run(self, n: int, until=None) -> None:
         scale = self.bench.scale
         for _ in range(n):
             frame = self.bench.tick()
@@ -100,9 +100,8 @@ def test_move_cp_settles_at_its_goal_with_every_cable_in_range():
     tip = rig.bench.truth()[0]
     error = float(np.linalg.norm(tip - goal))
     tensions = np.array([t[1] for t in rig.truth])
-    print(
-        f"move_cp 1 mm: {len(rig.truth)} samples to settle, error {error * 1e6:.3f} um, tensions {tensions.min():.2f}-{tensions.max():.2f} N"
-    )
+    span = f"{tensions.min():.2f}-{tensions.max():.2f} N"
+    print(f"move_cp 1 mm: {len(rig.truth)} samples to settle, error {error * 1e6:.3f} um, tensions {span}")
     assert error < 10e-6
     assert tensions.min() >= MECH.tension_range_n[0] and tensions.max() <= MECH.tension_range_n[1]
     # The path is the straight line: no point of P's path strays from it by more than a few um.
@@ -155,7 +154,7 @@ def test_the_watchdog_holds_when_servo_setpoints_stop():
     rig.ready()
     start = rig.bench.truth()[0]
     for k in range(20):
-        rig.command("servo_cp", {"position": (start + [k * 5e-6, 0, 0]).tolist()})
+        rig.command("servo_cp", {"position": (start + np.array([k * 5e-6, 0, 0])).tolist()})
         rig.run(1)
     assert rig.act.mode == "servo_cp" and not rig.act.busy
     deadline = time.monotonic() + 10
@@ -165,7 +164,7 @@ def test_the_watchdog_holds_when_servo_setpoints_stop():
     held = rig.act.target.copy()
     rig.run(500)
     np.testing.assert_array_equal(rig.act.target, held)
-    np.testing.assert_allclose(rig.bench.truth()[0], start + [95e-6, 0, 0], atol=2e-6)  # at the last setpoint
+    np.testing.assert_allclose(rig.bench.truth()[0], start + np.array([95e-6, 0, 0]), atol=2e-6)  # at the last setpoint
 
 
 def test_a_cable_beyond_its_tension_range_stops_the_motors_and_faults():
@@ -173,9 +172,8 @@ def test_a_cable_beyond_its_tension_range_stops_the_motors_and_faults():
     rig.ready()
     rig.bench.set_load(np.array([0.0, 0.0, -60.0]))  # far more than the range can carry
     rig.run(2000, until=lambda: rig.act.state is State.FAULT)
-    assert (
-        rig.act.state is State.FAULT and "N, above its maximum" in rig.act.fault or "below its minimum" in rig.act.fault
-    )
+    assert rig.act.state is State.FAULT, rig.act.fault
+    assert "N, above its maximum" in rig.act.fault or "N, below its minimum" in rig.act.fault, rig.act.fault
     assert not rig.bench.motors.enabled and kinds(rig.events)[-1] == "fault"
     with pytest.raises(Refused, match="FAULT"):
         rig.command("move_jp", {"position": [0.0] * 8})
