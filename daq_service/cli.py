@@ -1202,6 +1202,7 @@ def _main(argv: list[str] | None) -> int:
     logging.basicConfig(
         level=logging.INFO if a.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
+    logging.getLogger("daq_service.actuation.commands").setLevel(logging.INFO)  # who moved the motors, always
     try:
         return COMMANDS[a.command](a)
     except (

@@ -2,7 +2,8 @@
 synchronous position mode, as a CiA 402 drive runs it.
 
 Each drive follows its target angle with a position loop of its own bandwidth (first order,
-``bandwidth_hz``), no faster than the motor's speed limit; a positive angle pays cable out, r
+``bandwidth_hz``) and the target's own rate fed forward (as CSP drives do: the EPOS4's velocity
+feed-forward), no faster than the motor's speed limit; a positive angle pays cable out, r
 theta / G of it (drum radius r, gear ratio G). The torque a motor holds is its cable's tension
 times r / G: beyond the motor's limit it cannot wind in further and is driven back (paying out at
 its top speed) until the torque is within the limit again, and the drive says so (``torque_limited``).
@@ -43,6 +44,7 @@ class SimulatedMotors:
         self.torques = np.zeros(n)  # N m, each motor's load
         self.torque_limited = np.zeros(n, dtype=bool)
         self._target = np.zeros(n)
+        self._last_target = np.zeros(n)  # the target at the previous step: its rate is fed forward
         self._enabled = False
         self._lock = threading.Lock()
 
@@ -58,6 +60,7 @@ class SimulatedMotors:
         """Operation enabled: the drives follow their targets, which start where the shafts are."""
         with self._lock:
             self._target = self.angles.copy()
+            self._last_target = self.angles.copy()
             self._enabled = True
 
     def disable(self) -> None:
@@ -90,9 +93,14 @@ class SimulatedMotors:
         if not enabled:
             self.velocities = np.zeros(self.n)
             return
-        # The position loop, no faster than the motor can go; one step never overshoots its target.
-        v = np.clip(self.gain * (target - self.angles), -self.speed_max, self.speed_max)
-        v = np.where(np.abs(v * dt) > np.abs(target - self.angles), (target - self.angles) / dt, v)
+        # The target's rate fed forward, plus the position loop, no faster than the motor can go;
+        # the loop's part of a step never overshoots the target.
+        feed = (target - self._last_target) / dt
+        self._last_target = target
+        error = target - (self.angles + feed * dt)
+        loop = self.gain * error
+        loop = np.where(np.abs(loop * dt) > np.abs(error), error / dt, loop)
+        v = np.clip(feed + loop, -self.speed_max, self.speed_max)
         # A motor over its torque cannot wind in: the cable drives it back.
         v = np.where(self.torque_limited, self.speed_max, v)
         self.angles = np.clip(self.angles + v * dt, self.angle_min, self.angle_max)

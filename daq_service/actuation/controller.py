@@ -20,7 +20,9 @@ them must be reachable, with every cable in range, or the move is refused) and f
 interpolating the motor angles between them. A ``move_jp`` is a straight line in the motors'
 angles. Both are busy until the trajectory is done and the measured position has settled. A
 ``servo_cp`` or ``servo_jp`` is followed at once, never busy, and held by the watchdog if the next
-one does not come within ``watchdog_s``. The load the springs measure (low-passed) is taken into
+one does not come within ``watchdog_s``; its targets are followed no faster than ``servo_speed`` of
+each motor's top speed (a setpoint that came late is caught up, not jumped to), and one farther
+than ``servo_step_rad`` from the present target is refused. The load the springs measure (low-passed) is taken into
 each solve, so the motors carry it and P stays where it was sent.
 
 Nothing moves before ``enable`` and ``home``: home drives every motor to its zero (the bench as
@@ -51,6 +53,9 @@ if TYPE_CHECKING:
     from daq_service.reading import Reading
 
 log = logging.getLogger(__name__)
+commands_log = logging.getLogger("daq_service.actuation.commands")  # every command taken, with its source
+SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 1000th, is logged
+REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
 MOVE_KNOTS = 50  # a move_cp is solved at this many points along its path when it is accepted
 SERVO_DRIFT = 0.002  # each servo_cp's tensions move this fraction toward the middle of the range
@@ -82,6 +87,8 @@ class Safety:
     disagreement_false_alarm: float = 1e-6  # the lengths' chi-square beyond this test's (encoders + springs) ...
     disagreement_samples: int = 20  # ... for this many samples in a row: FAULT
     unusable_samples: int = 20  # spring sensors unusable this many samples in a row: FAULT
+    servo_step_rad: float = 1.0  # a servo setpoint this far (any motor) from the present one is refused
+    servo_speed: float = 0.5  # servo targets are followed no faster than this fraction of each motor's top speed
     move_speed_m_s: float = 5e-3  # a move_cp's P, at its fastest
     move_joint_speed: float = 0.25  # a move_jp's (and home's) fastest, as a fraction of each motor's top speed
     settle_m: float = 2e-6  # a move is done once P is this near its goal ...
@@ -162,6 +169,10 @@ class Actuator:
         self._measured_tip: np.ndarray | None = None  # P, m, B frame: the newest valid reading's
         self._measured_q = np.array([0.0, 0.0, 0.0, 1.0])
         self._commands: deque[tuple[str, Any, str]] = deque()
+        self._last_t: float | None = None  # the device time of the last control cycle
+        self._servos = 0  # servo setpoints taken
+        self._refusals = 0  # servo setpoints refused since the last said
+        self._refusal_said = -math.inf
         self._lock = threading.Lock()  # one command checked at a time
 
     # --- What the loop and every consumer read -------------------------------------------------
@@ -199,10 +210,30 @@ class Actuator:
             with self._lock:
                 self._submit(command, payload, source)
         except Refused as exc:
-            log.warning("refused %s from %s: %s", command, source, exc)
-            self._event("refused", command=command, source=source, reason=str(exc))
+            if not command.startswith("servo_"):
+                commands_log.warning("refused %s from %s: %s", command, source, exc)
+                self._event("refused", command=command, source=source, reason=str(exc))
+                raise
+            # A console refused at 1 kHz must flood neither the log nor the events: the first of a
+            # run, then one a second with the count since the last one said.
+            self._refusals += 1
+            now = time.monotonic()
+            if now - self._refusal_said >= REFUSAL_EVERY_S:
+                commands_log.warning(
+                    "refused %s from %s (%d since the last said): %s", command, source, self._refusals, exc
+                )
+                self._event("refused", command=command, source=source, reason=str(exc), count=self._refusals)
+                self._refusal_said, self._refusals = now, 0
             raise
-        log.info("accepted %s from %s: %s", command, source, payload)
+        if command.startswith("servo_"):
+            self._servos += 1
+            if self._servos % SERVO_LOG_EVERY != 1:
+                return
+            commands_log.info(
+                "accepted %s from %s (setpoint %d of this service): %s", command, source, self._servos, payload
+            )
+            return
+        commands_log.info("accepted %s from %s: %s", command, source, payload)
 
     def _submit(self, command: str, payload: Any, source: str) -> None:
         if command == "state_command":
@@ -230,6 +261,7 @@ class Actuator:
                         f"{command}: motor of cable {self.mech.cable_names[i]} to {angles[i]:.4g} rad, beyond its "
                         f"travel [{self._lo[i]:g}, {self._hi[i]:g}] rad"
                     )
+                self._check_step(command, angles)
                 self._commands.append((command, angles, source))
                 return
             position, rotation = parse_cp(payload)
@@ -243,10 +275,25 @@ class Actuator:
             sol = self.planner.solve(position, rotation, load, plan + SERVO_DRIFT * (self._mid - plan))
             if sol.angles is None:
                 raise Refused(f"servo_cp to {_mm(position)}: {sol.reason}")
+            self._check_step(command, sol.angles)
             self._plan = sol.tensions
             self._commands.append((command, (sol.angles, position, rotation), source))
             return
         self._commands.append((command, self._plan_cp(position, rotation, load, plan), source))
+
+    def _check_step(self, command: str, angles: np.ndarray) -> None:
+        """Servo setpoints are a continuous stream: one far from where the motors are sent now (a
+        console's jump, or a stream resumed after the watchdog held) is refused, never followed."""
+        if not command.startswith("servo_"):
+            return
+        step = np.abs(angles - self.target)
+        if float(step.max()) > self.safety.servo_step_rad:
+            i = int(np.argmax(step))
+            raise Refused(
+                f"{command}: cable {self.mech.cable_names[i]}'s motor {step[i]:.3g} rad from its present setpoint, "
+                f"beyond {self.safety.servo_step_rad:g} rad a setpoint: servo setpoints must be continuous; "
+                "use move_cp or move_jp to get there"
+            )
 
     def _plan_cp(self, position: np.ndarray, rotation: np.ndarray, load: np.ndarray, plan: np.ndarray) -> _Trajectory:
         """A move_cp from the present setpoint, solved at every knot (each must be reachable)."""
@@ -308,7 +355,7 @@ class Actuator:
         behind what came before it, so that an enable sent earlier cannot undo it)."""
         self.drives.disable()
         self._commands.append(("disable", None, source))
-        log.info("disable from %s", source)
+        commands_log.info("disable from %s", source)
 
     def halt(self, reason: str) -> None:
         """Stop the motors now, from this thread, and FAULT with ``reason`` at the loop's next sample
@@ -462,8 +509,10 @@ class Actuator:
                     seq=reading.seq,
                 )
                 self.mode, self._servo = "hold", None
-            else:
-                self.target = self._servo
+            else:  # at most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to
+                step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
+                self.target = self.target + np.clip(self._servo - self.target, -step, step)
+        self._last_t = now
         self.drives.command(self.target)
 
     def _settle(self, reading: Reading, traj: _Trajectory, now: float) -> None:

@@ -6,6 +6,11 @@
     move_jp         {"position": [...]}   the motors' angles (rad), in cable order
     servo_jp        the same, followed at once
 
+Servo setpoints are the newest wins: each key's newest body is taken by a thread of its own as soon
+as the one before it is solved, and one that a newer one overtook before it was taken is dropped
+(counted in ``superseded``): a console streaming faster than goals can be solved gets no growing
+lag. The other commands are taken in order, as they come.
+
 Taken only when the service runs with ``--accept-commands`` (``[actuation] accept_commands``):
 commands move hardware. A refused command publishes an event on ``miri/<device>/events`` with
 the reason; every command taken is logged with its source (the zenoh session that put it, when
@@ -16,6 +21,7 @@ these keys at all is zenoh's access control (see the TLS and access-control exam
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 
 import orjson
@@ -34,33 +40,60 @@ class CrtkCommands:
         self.actuator = actuator
         self.received = 0
         self.refused = 0
+        self.superseded = 0  # servo setpoints overtaken by a newer one before they were taken
+        self._newest: dict[str, tuple[bytes, str]] = {}  # servo key -> its newest (body, source)
+        self._ready = threading.Event()
+        self._stop = False
+        self._servo_thread = threading.Thread(target=self._serve, name="crtk-servo", daemon=True)
+        self._servo_thread.start()
         self._subs = [session.declare_subscriber(key(device_id, c), self._handler(c)) for c in COMMANDS]
 
     def _handler(self, command: str) -> Callable[[zenoh.Sample], None]:
         def on(sample: zenoh.Sample) -> None:
             self.received += 1
-            source = _source(sample)
-            try:
-                body = orjson.loads(sample.payload.to_bytes())
-            except orjson.JSONDecodeError as exc:
-                body = None
-                why = f"{command}: the body is not JSON ({exc}): give a JSON object"
-                self.refused += 1
-                log.warning("refused %s from %s: %s", command, source, why)
-                self.actuator.refuse(command, source, why)
+            if command.startswith("servo_"):
+                if self._newest.get(command) is not None:
+                    self.superseded += 1
+                self._newest[command] = (sample.payload.to_bytes(), _source(sample))
+                self._ready.set()
                 return
-            if isinstance(body, dict) and isinstance(body.get("source"), str):
-                source = f"{source} ({body['source'][:80]})"
-            try:
-                self.actuator.submit(command, body, source)
-            except Refused:
-                self.refused += 1  # the actuator published the event with the reason
+            self._take(command, sample.payload.to_bytes(), _source(sample))
 
         return on
+
+    def _serve(self) -> None:
+        while True:
+            self._ready.wait()
+            self._ready.clear()
+            if self._stop:
+                return
+            for command in ("servo_cp", "servo_jp"):
+                item = self._newest.pop(command, None)
+                if item is not None:
+                    self._take(command, *item)
+
+    def _take(self, command: str, raw: bytes, source: str) -> None:
+        try:
+            body = orjson.loads(raw)
+        except orjson.JSONDecodeError as exc:
+            self.refused += 1
+            why = f"{command}: the body is not JSON ({exc}): give a JSON object"
+            log.warning("refused %s from %s: %s", command, source, why)
+            self.actuator.refuse(command, source, why)
+            return
+        if isinstance(body, dict) and isinstance(body.get("source"), str):
+            source = f"{source} ({body['source'][:80]})"
+        try:
+            self.actuator.submit(command, body, source)
+        except Refused:
+            self.refused += 1  # the actuator published the event with the reason
 
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
+        self._stop = True
+        self._ready.set()
+        self._servo_thread.join(2.0)
 
 
 def _source(sample: zenoh.Sample) -> str:

@@ -110,6 +110,25 @@ def test_move_cp_settles_at_its_goal_with_every_cable_in_range():
     assert off_line.max() < 20e-6, off_line.max()
 
 
+def test_servo_cp_tracks_a_1_mm_circle_at_1_hz():
+    """A setpoint a sample (1 kHz) on a 1 mm circle at 1 Hz, for 3 s: P's RMS error against the
+    simulator's truth, after the first turn."""
+    rig = Rig()
+    rig.ready()
+    start = rig.bench.truth()[0]
+    centre, errors = start - np.array([1e-3, 0.0, 0.0]), []
+    for k in range(3000):
+        a = 2 * np.pi * k / 1000
+        setpoint = centre + 1e-3 * np.array([np.cos(a), np.sin(a), 0.0])
+        rig.command("servo_cp", {"position": setpoint.tolist()})
+        rig.run(1)
+        errors.append(np.linalg.norm(rig.bench.truth()[0] - setpoint))
+    rms = float(np.sqrt(np.mean(np.square(errors[1000:]))))
+    print(f"servo_cp 1 mm circle at 1 Hz, 1 kHz setpoints: RMS error {rms * 1e6:.2f} um (truth)")
+    assert rig.act.state is State.ENABLED and not rig.act.busy
+    assert rms < 20e-6
+
+
 def test_a_goal_outside_the_workspace_is_refused_and_nothing_moves():
     rig = Rig()
     rig.ready()
@@ -179,12 +198,36 @@ def test_a_cable_beyond_its_tension_range_stops_the_motors_and_faults():
         rig.command("move_jp", {"position": [0.0] * 8})
 
 
-def test_a_following_error_faults():
+class JammedMotor(SimulatedDrives):
+    """The simulator's drives with cable 0's motor jammed: it never moves from where it is."""
+
+    def command(self, position_rad: np.ndarray) -> None:
+        position = np.array(position_rad, float)
+        position[0] = self._m.angles[0]
+        super().command(position)
+
+
+def test_a_motor_that_cannot_follow_faults():
+    rig = Rig(drives=JammedMotor)
+    rig.ready()  # home: every motor at 0 already, the jammed one too
+    rig.command("move_jp", {"position": [2.0] + [0.0] * 7})
+    rig.run(3000, until=lambda: rig.act.state is State.FAULT)
+    assert rig.act.state is State.FAULT and "following error beyond 1 rad" in rig.act.fault, rig.act.fault
+    assert not rig.bench.motors.enabled
+
+
+def test_a_servo_setpoint_that_jumps_is_refused():
     rig = Rig()
     rig.ready()
-    rig.command("servo_jp", {"position": [3.0] + [0.0] * 7})  # 3 rad at once: the motor lags beyond 1 rad
-    rig.run(200, until=lambda: rig.act.state is State.FAULT)
-    assert rig.act.state is State.FAULT and "following error" in rig.act.fault, rig.act.fault
+    with pytest.raises(Refused, match="servo setpoints must be continuous"):
+        rig.command("servo_jp", {"position": [1.5] + [0.0] * 7})
+    with pytest.raises(Refused, match="servo setpoints must be continuous"):
+        rig.command("servo_cp", {"position": (rig.bench.truth()[0] + np.array([4e-3, 0, 0])).tolist()})
+    rig.command("servo_jp", {"position": [0.5] + [0.0] * 7})  # within the limit: taken, at half the top speed
+    rig.run(5)
+    assert 0.0 < rig.act.target[0] <= 5 * 0.5 * 60.0 * 1e-3 + 1e-12  # 30 mrad a cycle at most
+    rig.run(100)
+    assert rig.act.state is State.ENABLED and abs(rig.bench.motors.angles[0] - 0.5) < 1e-3
 
 
 class SlippingEncoder(SimulatedDrives):

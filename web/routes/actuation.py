@@ -50,7 +50,11 @@ def _submit(service: ServiceDep, request: Request, command: str, body: dict[str,
     return actuator.status()
 
 
-@router.get("", summary="The motors: state, is_homed, is_busy, setpoints, measured angles, velocities, torques")
+@router.get(
+    "",
+    responses=errors(409),
+    summary="The motors: state, is_homed, is_busy, setpoints, measured angles, velocities, torques",
+)
 def get_actuation(service: ServiceDep) -> dict[str, Any]:
     return _actuator(service).status()
 
