@@ -113,8 +113,19 @@ class _Trajectory:
         return float(self.times[-1])
 
     def at(self, t: float) -> np.ndarray:
-        a = self.angles
-        return np.array([np.interp(t, self.times, a[:, i]) for i in range(a.shape[1])])
+        return _interp_rows(self.times, self.angles, t)
+
+
+def _interp_rows(times: np.ndarray, rows: np.ndarray, t: float) -> np.ndarray:
+    """Rows (knots, m) at time t, linear between knots and held beyond the ends: one search a
+    sample, not one np.interp a column (this runs in the loop, each sample of a move)."""
+    k = int(np.searchsorted(times, t))
+    if k <= 0:
+        return rows[0].copy()
+    if k >= len(times):
+        return rows[-1].copy()
+    w = (t - times[k - 1]) / (times[k] - times[k - 1])
+    return rows[k - 1] + w * (rows[k] - rows[k - 1])
 
 
 def minimum_jerk(s: np.ndarray) -> np.ndarray:
@@ -182,22 +193,17 @@ class Actuator:
         return self._r * self.drive_state.position_rad / self._gear
 
     def status(self) -> dict[str, Any]:
-        ds = self.drive_state
-        cp = self.setpoint_cp
+        """Everything REST shows, JSON-safe: the streams' messages (``setpoints``, ``motors_message``) as lists."""
+        setpoint_js, setpoint_cp = self.setpoints()
         return {
             "state": self.state.value,
             "fault": self.fault,
             "is_homed": self.homed,
             "is_busy": self.busy,
             "mode": self.mode,
-            "setpoint_js": {"position": self.target.tolist()},
-            "setpoint_cp": None if cp is None else {"position": cp[0].tolist(), "orientation": cp[1].tolist()},
-            "motors": {
-                "position": ds.position_rad.tolist(),
-                "velocity": ds.velocity_rad_s.tolist(),
-                "effort": ds.torque_nm.tolist(),
-                "enabled": ds.enabled,
-            },
+            "setpoint_js": _listed(setpoint_js),
+            "setpoint_cp": None if setpoint_cp is None else _listed(setpoint_cp),
+            "motors": {**_listed(self.motors_message()), "enabled": self.drive_state.enabled},
             "tension_range_n": [self.t_min, self.t_max],
             "watchdog_s": self.safety.watchdog_s,
         }
@@ -497,7 +503,7 @@ class Actuator:
             self.target = traj.at(t)
             if traj.points is not None and traj.quats is not None:
                 k = min(int(np.searchsorted(traj.times, t)), len(traj.times) - 1)
-                here = np.array([np.interp(t, traj.times, traj.points[:, i]) for i in range(3)])
+                here = _interp_rows(traj.times, traj.points, t)
                 self.setpoint_cp = (here, traj.quats[k])
             if t >= traj.duration:
                 self._settle(reading, traj, now)
@@ -559,6 +565,10 @@ class Actuator:
     def _event(self, kind: str, **fields: Any) -> None:
         if self.on_event is not None:
             self.on_event({"type": "actuation", "event": kind, "t": time.time(), **fields})
+
+
+def _listed(message: dict[str, np.ndarray]) -> dict[str, list[float]]:
+    return {k: v.tolist() for k, v in message.items()}
 
 
 def _mm(p: np.ndarray) -> str:
