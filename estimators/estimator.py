@@ -255,10 +255,6 @@ class Estimator:
         w[:] = winding_m
         np.add(self.ref.l0, w, out=self._args[3][3])
 
-    @property
-    def winding(self) -> np.ndarray:
-        return self._winding.copy()
-
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""
         self._p[:], self._S[:] = self.p0, self.S0
