@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import linprog, lsq_linear, minimize
 
 from estimators.mechanism import Mechanism
-from estimators.statics import Model, to3
+from estimators.statics import Model, cross3, to3
 
 BALANCE_TOL_N = 1e-9  # the distribution's balance, N (and N m over the mechanism's size)
 
@@ -62,25 +62,30 @@ def distribute(
     force: np.ndarray | None = None,
     gravity: np.ndarray | None = None,
     prefer: np.ndarray | None = None,
+    model: Model | None = None,
 ) -> Distribution:
     """The tensions that hold A at (p, S) under gravity (m/s^2, B frame; the file's if None) and a
     force at P (N, B frame), each within [t_min, t_max] (N, one value or one per cable): those
     nearest ``prefer`` (N, one per cable; the middle of the range if None), as a controller moving
-    from one distribution to another asks for."""
+    from one distribution to another asks for. ``model``: the mechanism's, built once by a caller
+    that solves many goals (under ``gravity``, which is then not given)."""
     n = mech.n_cables
     lo = np.broadcast_to(np.asarray(t_min, float), (n,)).astype(float)
     hi = np.broadcast_to(np.asarray(t_max, float), (n,)).astype(float)
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo >= 0) and np.all(hi > lo)):
         raise ValueError(f"tension limits [{lo.tolist()}, {hi.tolist()}] N: give 0 <= minimum < maximum, finite")
-    model = Model(mech)
-    if gravity is not None:
-        model.weight = mech.mass_kg * to3(np.asarray(gravity, float))
+    if model is None:
+        model = Model(mech)
+        if gravity is not None:
+            model.weight = mech.mass_kg * to3(np.asarray(gravity, float))
+    elif gravity is not None:
+        raise ValueError("distribute: give the gravity in the model, or the gravity without a model")
     p, S = to3(np.asarray(p, float)), np.asarray(S, float)
     Q, lengths = model.cables(p, S)
     f = np.zeros(3) if force is None else to3(np.asarray(force, float))
-    load = np.concatenate([f, np.cross(S @ model.point_p, f)])
+    load = np.concatenate([f, cross3(S @ model.point_p, f)])
     dofs = list(mech.dofs)
-    scale = np.where(np.asarray(dofs) < 3, 1.0, 1.0 / mech.size_m)  # moments in N over the size L
+    scale = np.where(np.asarray(dofs) < 3, 1.0, 1.0 / model.size_m)  # moments in N over the size L
     A = Q[dofs] * scale[:, None]
     b = -(model.gravity_wrench(S) + load)[dofs] * scale
     mid = (lo + hi) / 2 if prefer is None else np.asarray(prefer, float)
@@ -115,7 +120,9 @@ def distribute(
     return Distribution(tensions, lengths)
 
 
-def motor_angles(mech: Mechanism, lengths: np.ndarray, tensions: np.ndarray) -> tuple[np.ndarray | None, str]:
+def motor_angles(
+    mech: Mechanism, lengths: np.ndarray, tensions: np.ndarray, model: Model | None = None
+) -> tuple[np.ndarray | None, str]:
     """The motors' angles (rad) that give each cable its ``lengths`` (exit to anchor, m) at its
     ``tensions`` (N), and "" ; or None and why not (a motor beyond its travel or its torque).
 
@@ -128,7 +135,8 @@ def motor_angles(mech: Mechanism, lengths: np.ndarray, tensions: np.ndarray) -> 
     r = np.array([m.pulley_radius_m for m in mech.motors])
     gear = np.array([m.gear_ratio for m in mech.motors])
     tensions = np.asarray(tensions, float)
-    theta = gear * (np.asarray(lengths, float) - mech.l_nominal - (tensions - mech.preload) / mech.k_eq) / r
+    model = model or Model(mech)
+    theta = gear * (np.asarray(lengths, float) - model.l_nominal - (tensions - model.preload) / model.k_eq) / r
     for name, m, angle, torque in zip(mech.cable_names, mech.motors, theta, tensions * r / gear, strict=True):
         if not m.angle_min_rad <= angle <= m.angle_max_rad:
             return None, (

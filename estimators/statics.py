@@ -9,6 +9,13 @@ from estimators import kernels
 from estimators.mechanism import Mechanism
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors (the compiled kernel's: np.cross costs tens of microseconds in its axis handling)."""
+    out = np.empty(3)
+    kernels.cross(np.asarray(a, float), np.asarray(b, float), out)
+    return out
+
+
 def to3(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     return np.concatenate([v, np.zeros((*v.shape[:-1], 3 - v.shape[-1]))], -1)
@@ -25,6 +32,7 @@ class Model:
         self.k_spring, self.k_eq, self.preload = mech.k_spring, mech.k_eq, mech.preload
         self.l_nominal = mech.l_nominal
         self.dofs = np.array(mech.dofs)
+        self.size_m = mech.size_m
 
     def pose(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A pose from its coordinates over the mechanism's degrees of freedom, from the nominal."""
@@ -45,7 +53,7 @@ class Model:
 
     def gravity_wrench(self, S: np.ndarray) -> np.ndarray:
         """U_G = [m g ; (S p_com) x m g], about A's origin G."""
-        return np.concatenate([self.weight, np.cross(S @ self.com, self.weight)])
+        return np.concatenate([self.weight, cross3(S @ self.com, self.weight)])
 
     def tip(self, p: np.ndarray, S: np.ndarray) -> np.ndarray:
         return p + S @ self.point_p

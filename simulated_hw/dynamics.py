@@ -33,7 +33,27 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis; np.cross costs more in its axis handling than in the arithmetic."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0], out[..., 1], out[..., 2] = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    return out
+
+
+def _rodrigues(x: float, y: float, z: float) -> np.ndarray:
+    """The rotation matrix of the rotation vector (x, y, z)."""
+    t = math.sqrt(x * x + y * y + z * z)
+    if t < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / (t * t)
+    # I + a K + b K^2, K the cross-product matrix of (x, y, z); K^2 = w w^T - |w|^2 I.
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return np.array(
+        [
+            [1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
+            [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
+            [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)],
+        ]
+    )
 
 
 def per_cable(per_degree_n_mm: float, pulley_radius_m: float) -> float:
@@ -87,19 +107,35 @@ class Dynamics:
         self._KC: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # K, C and M, refreshed
 
     def _rotation(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(p, rotation matrix) at x, without SciPy's per-call overhead for the planar cases."""
-        ph = self.physics
+        """(p, rotation matrix) at x."""
+        p, R = self._rotations(x[None])
+        return p[0], R[0]
+
+    def _rotations(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(p, rotation matrices) at each row of X (m, n): (m, 3) and (m, 3, 3), Rodrigues' formula
+        for the rotation vector (without SciPy's per-call overhead)."""
+        ph, m = self.physics, len(X)
         if ph.joint or self.mech.planar:
-            a = x[-1]
-            c, s = math.cos(a), math.sin(a)
-            p = np.zeros(3) if ph.joint else np.array([x[0], x[1], 0.0])
-            return p, np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        w = x[3:]
-        t = math.sqrt(float(w @ w))
-        k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-        if t < 1e-8:
-            return x[:3], np.eye(3) + k + 0.5 * k @ k
-        return x[:3], np.eye(3) + math.sin(t) / t * k + (1.0 - math.cos(t)) / (t * t) * (k @ k)
+            a = X[:, -1]
+            c, s = np.cos(a), np.sin(a)
+            R = np.zeros((m, 3, 3))
+            R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+            p = np.zeros((m, 3))
+            if not ph.joint:
+                p[:, :2] = X[:, :2]
+            return p, R
+        if m == 1:  # a step's own pose: in floats, a few microseconds where the arrays' way takes tens
+            return X[:, :3].copy(), _rodrigues(*X[0, 3:].tolist())[None]
+        w = X[:, 3:]
+        t = np.sqrt(np.einsum("ij,ij->i", w, w))
+        small = t < 1e-8
+        safe = np.where(small, 1.0, t)
+        a = np.where(small, 1.0, np.sin(safe) / safe)
+        b = np.where(small, 0.5, (1.0 - np.cos(safe)) / (safe * safe))
+        k = np.zeros((m, 3, 3))
+        k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+        k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+        return X[:, :3].copy(), np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)
 
     def mass_matrix(self, x: np.ndarray) -> np.ndarray:
         ph, m = self.physics, self.mech.mass_kg
@@ -113,39 +149,55 @@ class Dynamics:
 
     def forces(self, x: np.ndarray, v: np.ndarray, load: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(f, lengths, elastic tensions): the generalised force on A about its origin."""
+        f, lengths, elastic = self._forces(x[None], v[None], load)
+        return f[0], lengths[0], elastic[0]
+
+    def _forces(self, X: np.ndarray, V: np.ndarray, load: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``forces`` at each row of X and V (m, n) at once: (m, n), (m, cables), (m, cables)."""
         ph = self.physics
-        p, R = self._rotation(x)
-        anchors = p + ph.mobile @ R.T
-        cables = ph.fixed - anchors
-        lengths = np.linalg.norm(cables, axis=1)
-        r = cables / lengths[:, None]
-        vel, omega = self._velocity(v)
-        rate = -np.einsum("ij,ij->i", r, vel + _cross(omega, anchors - p)) - self.winding_rate
+        p, R = self._rotations(X)
+        arms = np.einsum("mij,cj->mci", R, ph.mobile)  # anchors from A's origin, B frame
+        cables = ph.fixed - (p[:, None, :] + arms)
+        lengths = np.sqrt(np.einsum("mci,mci->mc", cables, cables))
+        r = cables / lengths[..., None]
+        vel, omega = self._velocities(V)
+        rate = -np.einsum("mci,mci->mc", r, vel[:, None, :] + _cross(omega[:, None, :], arms)) - self.winding_rate
         elastic = self.mech.preload + ph.k_series * (lengths - ph.rest - self.winding)
         tensions = np.maximum(elastic + self.damping * rate, 0.0)
-        pulls = r * tensions[:, None]
+        pulls = r * tensions[..., None]
         load = np.concatenate([load, np.zeros(3 - len(load))])
         com, tip = R @ ph.com, R @ ph.point_p
-        f = pulls.sum(0) + ph.weight + load
-        m = _cross(anchors - p, pulls).sum(0) + _cross(com, ph.weight) + _cross(tip, load)
-        return ph.reduce(f, m), lengths, np.maximum(elastic, 0.0)
+        f = pulls.sum(1) + ph.weight + load
+        moment = _cross(arms, pulls).sum(1) + _cross(com, ph.weight) + _cross(tip, load)
+        if ph.joint:
+            reduced = moment[:, 2:]
+        elif self.mech.planar:
+            reduced = np.stack([f[:, 0], f[:, 1], moment[:, 2]], -1)
+        else:
+            reduced = np.concatenate([f, moment], 1)
+        return reduced, lengths, np.maximum(elastic, 0.0)
 
-    def _velocity(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _velocities(self, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P's velocity, A's angular velocity), each (m, 3), at each row of V."""
+        m = len(V)
+        vel, omega = np.zeros((m, 3)), np.zeros((m, 3))
         if self.physics.joint:
-            return np.zeros(3), np.array([0.0, 0.0, v[0]])
-        if self.mech.planar:
-            return np.array([v[0], v[1], 0.0]), np.array([0.0, 0.0, v[2]])
-        return v[:3], v[3:]
+            omega[:, 2] = V[:, 0]
+        elif self.mech.planar:
+            vel[:, :2], omega[:, 2] = V[:, :2], V[:, 2]
+        else:
+            vel, omega = V[:, :3], V[:, 3:]
+        return vel, omega
 
     def jacobians(self, x: np.ndarray, v: np.ndarray, load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """K = -df/dx and C = -df/dv, central differences."""
+        """K = -df/dx and C = -df/dv, central differences (the 4 n forces in one batch)."""
         n = len(x)
-        K, C = np.empty((n, n)), np.empty((n, n))
-        for j in range(n):
-            e = np.zeros(n)
-            e[j] = FD
-            K[:, j] = -(self.forces(x + e, v, load)[0] - self.forces(x - e, v, load)[0]) / (2 * FD)
-            C[:, j] = -(self.forces(x, v + e, load)[0] - self.forces(x, v - e, load)[0]) / (2 * FD)
+        e = FD * np.eye(n)
+        X = np.concatenate([x + e, x - e, np.broadcast_to(x, (2 * n, n))])
+        V = np.concatenate([np.broadcast_to(v, (2 * n, n)), v + e, v - e])
+        f = self._forces(X, V, load)[0]
+        K = -(f[:n] - f[n : 2 * n]).T / (2 * FD)
+        C = -(f[2 * n : 3 * n] - f[3 * n :]).T / (2 * FD)
         return K, C
 
     def step(self, dt: float, load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

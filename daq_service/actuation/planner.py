@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from estimators.actuation import distribute, motor_angles, pose_for_tip
 from estimators.mechanism import Mechanism
+from estimators.statics import Model, to3
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,6 +39,8 @@ class Planner:
         self.mech = mech
         self.t_min, self.t_max = mech.tension_range_n
         self.gravity = mech.gravity if gravity is None else np.asarray(gravity, float)
+        self.model = Model(mech)  # built once: a servo stream solves a goal a setpoint
+        self.model.weight = mech.mass_kg * to3(self.gravity)
 
     def solve(
         self,
@@ -50,19 +53,19 @@ class Planner:
         P, the tensions nearest ``prefer`` (N; the middle of the range if None)."""
         mech = self.mech
         p = pose_for_tip(mech, position, rotation)
-        d = distribute(mech, p, rotation, self.t_min, self.t_max, force=force, gravity=self.gravity, prefer=prefer)
+        d = distribute(mech, p, rotation, self.t_min, self.t_max, force=force, prefer=prefer, model=self.model)
         if d.tensions is None:
             return Solution(None, None, d.reason)
-        angles, why = motor_angles(mech, d.lengths, d.tensions)
+        angles, why = motor_angles(mech, d.lengths, d.tensions, self.model)
         if angles is None:
             return Solution(None, None, why)
         return Solution(angles, d.tensions)
 
 
-def parse_cp(payload: object) -> tuple[np.ndarray, np.ndarray]:
+def parse_cp(payload: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A CRTK ``move_cp``/``servo_cp`` body: ``{"position": [x, y, z], "orientation": [x, y, z, w]}``
-    (P in B, m; A in B, a unit quaternion; orientation optional: upright) -> (position, rotation).
-    A ValueError that names what is wrong."""
+    (P in B, m; A in B, a unit quaternion; orientation optional: upright) -> (position, rotation
+    matrix, unit quaternion). A ValueError that names what is wrong."""
     if not isinstance(payload, dict) or "position" not in payload:
         raise ValueError('give {"position": [x, y, z]} (P in B, m) and optionally "orientation": [x, y, z, w]')
     position = _numbers(payload["position"], "position", (3,))
@@ -70,12 +73,13 @@ def parse_cp(payload: object) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"position {position.tolist()} m: a goal beyond a metre; give metres (P in B)")
     q = payload.get("orientation")
     if q is None:
-        return position, np.eye(3)
+        return position, np.eye(3), np.array([0.0, 0.0, 0.0, 1.0])
     quat = _numbers(q, "orientation", (4,))
     norm = float(np.linalg.norm(quat))
     if not abs(norm - 1.0) < 1e-3:
         raise ValueError(f"orientation {quat.tolist()}: not a unit quaternion [x, y, z, w] (norm {norm:.4g})")
-    return position, Rotation.from_quat(quat / norm).as_matrix()
+    quat = quat / norm
+    return position, Rotation.from_quat(quat).as_matrix(), quat
 
 
 def parse_jp(payload: object, n: int) -> np.ndarray:
