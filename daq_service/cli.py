@@ -430,6 +430,26 @@ def parser() -> argparse.ArgumentParser:
     co.add_argument("--device", default="*", help="one device id, or all (*)")
     co.add_argument("--mode", choices=["peer", "client"], default="peer")
     co.add_argument("--duration", type=positive, help="stop after S seconds")
+    cr = sub.add_parser("crtk", help="CRTK commands to an actuated device over zenoh (it runs with --accept-commands)")
+    cr.add_argument("--connect", action="append", metavar="EP", help="zenoh endpoint (repeatable)")
+    cr.add_argument("--device", default="bench", help="the device id")
+    cr.add_argument("--mode", choices=["peer", "client"], default="peer")
+    cr.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a zenoh configuration (TLS, credentials)")
+    cr.add_argument("--timeout", type=positive, default=30.0, help="s to wait for the device's answer")
+    crs = cr.add_subparsers(dest="action", required=True)
+    st = crs.add_parser("state", help="state_command: enable, disable, home, pause, resume")
+    st.add_argument("what", choices=["enable", "disable", "home", "pause", "resume"])
+    mc = crs.add_parser("move-cp", help="move_cp: P to X Y Z (m, B frame), A upright unless --orientation")
+    mc.add_argument("position", type=finite, nargs=3, metavar="X")
+    mc.add_argument("--orientation", type=finite, nargs=4, metavar="Q", help="A in B, x y z w")
+    mc.add_argument("--relative", action="store_true", help="X Y Z from P's setpoint now (else where P is)")
+    mj = crs.add_parser("move-jp", help="move_jp: the motors to these angles (rad, in cable order)")
+    mj.add_argument("position", type=finite, nargs="+", metavar="RAD")
+    ci = crs.add_parser("circle", help="servo_cp on a circle in B's x-y plane, starting where P is")
+    ci.add_argument("--radius", type=positive, default=1e-3, help="m")
+    ci.add_argument("--hz", type=positive, default=1.0, help="turns a second")
+    ci.add_argument("--rate", type=positive, default=1000.0, help="setpoints a second")
+    ci.add_argument("--duration", type=positive, default=5.0, help="s")
     so = sub.add_parser("soak", help="the whole pipeline for a while, under load: lost samples, memory, latency")
     so.add_argument("--duration", type=positive, default=60.0, help="s, after 5 s of warm-up")
     so.add_argument("--rate", type=positive, default=1000.0, help="Hz")
@@ -1139,6 +1159,29 @@ def cmd_console(a: argparse.Namespace) -> int:
     return run_console(a.connect or ["tcp/127.0.0.1:7447"], a.device, a.duration, a.mode)
 
 
+def cmd_crtk(a: argparse.Namespace) -> int:
+    from daq_service.tools.crtk_client import Client, circle, send
+
+    client = Client(a.connect or ["tcp/127.0.0.1:7447"], a.device, a.zenoh_config, a.mode)
+    try:
+        if a.action == "state":
+            return send(client, "state_command", {"command": a.what}, a.timeout)
+        if a.action == "move-jp":
+            return send(client, "move_jp", {"position": a.position}, a.timeout)
+        if a.action == "circle":
+            return circle(client, a.radius, a.hz, a.rate, a.duration)
+        position = a.position
+        if a.relative:
+            now = client.latest("setpoint_cp") or client.latest("measured_cp")
+            if now is None:
+                raise CliError(f"crtk move-cp --relative: no setpoint_cp nor measured_cp from {a.device}: is it up?")
+            position = [p + d for p, d in zip(now["position"], a.position, strict=True)]
+        body = {"position": position, "orientation": a.orientation or [0.0, 0.0, 0.0, 1.0]}
+        return send(client, "move_cp", body, a.timeout)
+    finally:
+        client.close()
+
+
 def cmd_soak(a: argparse.Namespace) -> int:
     import json
 
@@ -1172,6 +1215,7 @@ COMMANDS = {
     "analyze": cmd_analyze,
     "reproduce": cmd_reproduce,
     "console": cmd_console,
+    "crtk": cmd_crtk,
     "soak": cmd_soak,
     "bench": cmd_bench,
 }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -23,6 +24,15 @@ NO_DYNAMICS = "the simulated bench with dynamics cannot be turned yet: run it wi
 # A bench with motors moves (its dynamics): each cable damped this much unless said (N s/m; assumed,
 # about a fifth of critical for bench II, so that a move rings little and a servoed circle lags little).
 MOTOR_BENCH_DAMPING = 0.5
+
+
+class Truth(NamedTuple):
+    """The simulated bench at one sample, for tests and consoles to check the service against."""
+
+    tip: np.ndarray  # P in B, m
+    tensions: np.ndarray  # each cable's elastic tension, N
+    motors: np.ndarray | None  # each motor's shaft angle, rad (None: no motors)
+    seq: int  # the sample it is at (-1: none measured yet)
 
 
 @dataclass(frozen=True)
@@ -105,6 +115,9 @@ class SimulatedBench:
         self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
         # The motors of an actuated mechanism (the drives' side: simulated_hw.motors), stepped at each tick.
         self.motors = SimulatedMotors(mech.motors) if mech.motors is not None else None
+        if self.dynamics is not None:  # swapped whole after each step, so that a reader gets one sample's
+            angles = None if self.motors is None else self.motors.angles.copy()
+            self._truth = Truth(self.dynamics.tip.copy(), self.dynamics.tensions.copy(), angles, -1)
 
     def _pose(self, gravity: np.ndarray, rotation: Rotation | None) -> _Pose:
         """The bench under gravity (m/s^2, B frame, 3), its load schedule's balances solved."""
@@ -224,14 +237,14 @@ class SimulatedBench:
         override = self._override
         return None if override is None else override[0].copy()
 
-    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """The bench now: (P in B, m; each cable's elastic tension, N; each motor's angle, rad, or None)."""
+    def truth(self) -> Truth:
+        """The bench at its newest sample: P in B (m), each cable's elastic tension (N), each motor's
+        angle (rad, or None) and that sample's number (-1: none yet), taken together."""
         if self.dynamics is not None:
-            tip, tensions = self.dynamics.tip.copy(), self.dynamics.tensions.copy()
-        else:
-            balance = self.balance_at(self.seq / self.rate_hz)
-            tip, tensions = balance.tip.copy(), balance.tensions.copy()
-        return tip, tensions, None if self.motors is None else self.motors.angles.copy()
+            return self._truth
+        seq = self.seq - 1
+        balance = self.balance_at(max(seq, 0) / self.rate_hz)
+        return Truth(balance.tip.copy(), balance.tensions.copy(), None, seq)
 
     def measure(self) -> tuple[int, float, np.ndarray]:
         """The next tick of the device clock: (sequence number, time s, noisy spring stretch m)."""
@@ -242,6 +255,8 @@ class SimulatedBench:
                 self.dynamics.winding = self.motors.winding()
                 self.dynamics.winding_rate = self.motors.radius * self.motors.velocities / self.motors.gear
             stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self._dim])
+            motors = None if self.motors is None else self.motors.angles.copy()
+            self._truth = Truth(self.dynamics.tip.copy(), self.dynamics.tensions.copy(), motors, seq)
         else:
             stretch = self.balance_at(t).spring_stretch
         if self.noise_m:

@@ -57,6 +57,8 @@ commands_log = logging.getLogger("daq_service.actuation.commands")  # every comm
 SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 1000th, is logged
 REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
+SERVO_AHEAD_S = 0.003  # a servo stream is carried on at its rate this long past its newest setpoint ...
+SERVO_RATE_GAP_S = 0.02  # ... its rate taken from two setpoints at most this far apart (else none)
 MOVE_KNOTS = 50  # a move_cp is solved at this many points along its path when it is accepted
 SERVO_DRIFT = 0.002  # each servo_cp's tensions move this fraction toward the middle of the range
 # The load the motors carry: the springs' valid readings, low-passed over about 170 samples (1 Hz at 1 kHz).
@@ -87,7 +89,10 @@ class Safety:
     disagreement_false_alarm: float = 1e-6  # the lengths' chi-square beyond this test's (encoders + springs) ...
     disagreement_samples: int = 20  # ... for this many samples in a row: FAULT
     unusable_samples: int = 20  # spring sensors unusable this many samples in a row: FAULT
-    servo_step_rad: float = 1.0  # a servo setpoint this far (any motor) from the present one is refused
+    # A servo setpoint further (any motor) from the present target than this is refused. None: as
+    # far as the servo follows in the watchdog's time (servo_speed x top speed x watchdog_s; 3 rad
+    # on bench II's motors), so that a stream whose gaps the watchdog lets by is never refused.
+    servo_step_rad: float | None = None
     servo_speed: float = 0.5  # servo targets are followed no faster than this fraction of each motor's top speed
     move_speed_m_s: float = 5e-3  # a move_cp's P, at its fastest
     move_joint_speed: float = 0.25  # a move_jp's (and home's) fastest, as a fraction of each motor's top speed
@@ -154,6 +159,12 @@ class Actuator:
         self._lo = np.array([m.angle_min_rad for m in mech.motors])
         self._hi = np.array([m.angle_max_rad for m in mech.motors])
         self.t_min, self.t_max = self.planner.t_min, self.planner.t_max
+        s = self.safety
+        self._servo_step = (
+            s.servo_speed * self._speed * s.watchdog_s
+            if s.servo_step_rad is None
+            else np.full(mech.n_cables, s.servo_step_rad)
+        )
         redundancy = mech.n_cables - mech.dof
         self._chi2_limit = float(chi2.isf(self.safety.disagreement_false_alarm, redundancy)) if redundancy else math.inf
         self._mid = np.full(mech.n_cables, (self.t_min + self.t_max) / 2)
@@ -171,10 +182,13 @@ class Actuator:
         self.drive_state: DriveState = drives.state()
         self.load = np.zeros(3)  # N at P, B frame: the springs' valid readings, low-passed
         self.cycles = 0
+        self._seq = -1  # the sample of the newest control cycle (events say it)
         self._trajectory: _Trajectory | None = None
         self._settle_since: float | None = None
         self._servo: np.ndarray | None = None  # the newest servo target (rad)
         self._servo_at = 0.0  # host monotonic time it came
+        self._servo_t = 0.0  # device time (s) of the cycle that took it
+        self._servo_rate = np.zeros(mech.n_cables)  # rad/s, the stream's between its last two setpoints
         self._disagree = 0
         self._unusable = 0
         self._measured_tip: np.ndarray | None = None  # P, m, B frame: the newest valid reading's
@@ -185,6 +199,7 @@ class Actuator:
         self._refusals = 0  # servo setpoints refused since the last said
         self._refusal_said = -math.inf
         self._lock = threading.Lock()  # one command checked at a time
+        self._stopping = False  # a disable or halt is queued (set by any thread, cleared by the loop's)
 
     # --- What the loop and every consumer read -------------------------------------------------
 
@@ -270,7 +285,7 @@ class Actuator:
                 self._check_step(command, angles)
                 self._commands.append((command, angles, source))
                 return
-            position, rotation = parse_cp(payload)
+            position, rotation, quat = parse_cp(payload)
         except ValueError as exc:
             if isinstance(exc, Refused):
                 raise
@@ -283,7 +298,7 @@ class Actuator:
                 raise Refused(f"servo_cp to {_mm(position)}: {sol.reason}")
             self._check_step(command, sol.angles)
             self._plan = sol.tensions
-            self._commands.append((command, (sol.angles, position, rotation), source))
+            self._commands.append((command, (sol.angles, position, quat), source))
             return
         self._commands.append((command, self._plan_cp(position, rotation, load, plan), source))
 
@@ -293,11 +308,12 @@ class Actuator:
         if not command.startswith("servo_"):
             return
         step = np.abs(angles - self.target)
-        if float(step.max()) > self.safety.servo_step_rad:
-            i = int(np.argmax(step))
+        beyond = np.flatnonzero(step > self._servo_step)
+        if beyond.size:
+            i = int(beyond[np.argmax(step[beyond])])
             raise Refused(
                 f"{command}: cable {self.mech.cable_names[i]}'s motor {step[i]:.3g} rad from its present setpoint, "
-                f"beyond {self.safety.servo_step_rad:g} rad a setpoint: servo setpoints must be continuous; "
+                f"beyond {self._servo_step[i]:.3g} rad a setpoint: servo setpoints must be continuous; "
                 "use move_cp or move_jp to get there"
             )
 
@@ -359,6 +375,7 @@ class Actuator:
     def disable(self, source: str = "local") -> None:
         """Disable the drives now, from this thread; the loop holds from its next sample (queued
         behind what came before it, so that an enable sent earlier cannot undo it)."""
+        self._stopping = True  # the drives are off on purpose: not a fault of theirs
         self.drives.disable()
         self._commands.append(("disable", None, source))
         commands_log.info("disable from %s", source)
@@ -366,6 +383,7 @@ class Actuator:
     def halt(self, reason: str) -> None:
         """Stop the motors now, from this thread, and FAULT with ``reason`` at the loop's next sample
         (the acquisition's own fault, or its end)."""
+        self._stopping = True
         self.drives.disable()
         self._commands.append(("fault", reason, "service"))
         if self.state is not State.FAULT:
@@ -381,6 +399,7 @@ class Actuator:
     def step(self, reading: Reading) -> None:
         """One control cycle at one sample, on the loop's thread."""
         self.cycles += 1
+        self._seq = reading.seq
         now_device = reading.sample.t_device
         e = reading.estimate
         if not reading.sample.status.unusable:
@@ -398,6 +417,8 @@ class Actuator:
             self.drives.command(self.target)
 
     def _check(self, reading: Reading) -> None:
+        if self._stopping:  # a disable or a halt is queued: it says why the drives are off
+            return
         ds, s, e = self.drive_state, self.safety, reading.estimate
         names = self.mech.cable_names
         if ds.fault:
@@ -478,14 +499,25 @@ class Actuator:
             self._trajectory = arg
             self.mode, self.busy = "move_cp", True
         elif command == "servo_jp":
-            self._servo, self._servo_at = arg, time.monotonic()
+            self._take_servo(arg, now, "servo_jp")
+            self._servo_at = time.monotonic()
             self.mode, self.busy, self._trajectory, self.setpoint_cp = "servo_jp", False, None, None
         elif command == "servo_cp":
-            angles, position, rotation = arg
-            self._servo, self._servo_at = angles, time.monotonic()
-            self.setpoint_cp = (position, Rotation.from_matrix(rotation).as_quat())
+            angles, position, quat = arg
+            self._take_servo(angles, now, "servo_cp")
+            self._servo_at = time.monotonic()
+            self.setpoint_cp = (position, quat)
             self.mode, self.busy, self._trajectory = "servo_cp", False, None
         self._settle_since = None
+
+    def _take_servo(self, angles: np.ndarray, now: float, mode: str) -> None:
+        """A servo setpoint taken at device time ``now``: the stream's rate from the one before it."""
+        dt = now - self._servo_t
+        if self._servo is not None and self.mode == mode and 0.0 < dt <= SERVO_RATE_GAP_S:
+            self._servo_rate = (angles - self._servo) / dt
+        else:
+            self._servo_rate = np.zeros_like(angles)
+        self._servo, self._servo_t = angles, now
 
     def _joint_path(self, goal: np.ndarray, kind: str) -> _Trajectory:
         start = self.target.copy()
@@ -512,12 +544,17 @@ class Actuator:
                 self._event(
                     "watchdog",
                     reason=f"no {self.mode} setpoint for {self.safety.watchdog_s:g} s: holding",
-                    seq=reading.seq,
                 )
                 self.mode, self._servo = "hold", None
             else:  # at most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to
                 step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
-                self.target = self.target + np.clip(self._servo - self.target, -step, step)
+                # Between setpoints the stream is carried on at its rate, for SERVO_AHEAD_S: setpoints
+                # that come two or three to a cycle (a USB device's frames, a busy host) make a ramp,
+                # not a staircase, of the drives' targets. Later than that the stream has stopped (or
+                # stalls) and the target is its newest setpoint: where the watchdog holds.
+                ahead = now - self._servo_t
+                goal = self._servo + self._servo_rate * ahead if ahead <= SERVO_AHEAD_S else self._servo
+                self.target = self.target + np.clip(goal - self.target, -step, step)
         self._last_t = now
         self.drives.command(self.target)
 
@@ -542,18 +579,18 @@ class Actuator:
                 "unsettled",
                 command=traj.kind,
                 reason=f"not settled {s.settle_s:g} s after its trajectory",
-                seq=reading.seq,
             )
         if traj.kind == "home":
             self.homed = True
-            self._event("homed", seq=reading.seq)
+            self._event("homed")
         self._trajectory, self.busy, self.mode, self._settle_since = None, False, "hold", None
-        self._event("reached", command=traj.kind, seq=reading.seq)
+        self._event("reached", command=traj.kind)
 
     def _fault(self, reason: str) -> None:
         self._stop(State.FAULT, reason, "fault")
 
     def _stop(self, state: State, reason: str, event: str) -> None:
+        self._stopping = False
         self.drives.disable()
         self.state, self.fault = state, reason
         self.mode, self.busy, self._trajectory, self._servo = "hold", False, None, None
@@ -564,7 +601,7 @@ class Actuator:
 
     def _event(self, kind: str, **fields: Any) -> None:
         if self.on_event is not None:
-            self.on_event({"type": "actuation", "event": kind, "t": time.time(), **fields})
+            self.on_event({"type": "actuation", "event": kind, "t": time.time(), "seq": self._seq, **fields})
 
 
 def _listed(message: dict[str, np.ndarray]) -> dict[str, list[float]]:

@@ -70,6 +70,7 @@ from estimators.statics import to3
 if TYPE_CHECKING:
     from daq_service.sinks.base import Sink
     from estimators.estimator import Reference
+    from simulated_hw.bench import Truth
     from simulated_hw.physics import Balance, BenchPhysics
 
 STALL_S = 5.0  # an average fails when no sample arrives for this long, however many it wants
@@ -136,8 +137,8 @@ class SimControl(Protocol):
         """The simulated bench's own physics (its unloaded balance among them)."""
         ...
 
-    def truth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(P in B m, each cable's elastic tension N, each motor's angle rad or None) now."""
+    def truth(self) -> Truth:
+        """The newest sample's (P in B m, each cable's elastic tension N, each motor's angle rad or None, seq)."""
         ...
 
     def set_gravity(self, gravity: np.ndarray | None) -> None:

@@ -129,6 +129,28 @@ def test_servo_cp_tracks_a_1_mm_circle_at_1_hz():
     assert rms < 20e-6
 
 
+def test_servo_setpoints_that_come_in_bursts_are_carried_on_at_their_rate():
+    """The same circle with the setpoints of 1 to 3 samples taken at once (a USB device's frames, a
+    busy host: the newest of each burst): the drives' targets ramp on between them, and P tracks
+    about as well as with a setpoint each cycle (12 um; a staircase of targets instead: 16 um)."""
+    rig = Rig()
+    rig.ready()
+    rng = np.random.default_rng(1)
+    start = rig.bench.truth()[0]
+    centre, errors, wait = start - np.array([1e-3, 0.0, 0.0]), [], 0
+    for k in range(3000):
+        setpoint = centre + 1e-3 * np.array([np.cos(2 * np.pi * k / 1000), np.sin(2 * np.pi * k / 1000), 0.0])
+        if wait == 0:
+            rig.command("servo_cp", {"position": setpoint.tolist()})
+            wait = int(rng.integers(1, 4))
+        wait -= 1
+        rig.run(1)
+        errors.append(np.linalg.norm(rig.bench.truth()[0] - setpoint))
+    rms = float(np.sqrt(np.mean(np.square(errors[1000:]))))
+    print(f"servo_cp circle, setpoints in bursts of 1-3 samples: RMS error {rms * 1e6:.2f} um (truth)")
+    assert rig.act.state is State.ENABLED and rms < 13e-6
+
+
 def test_a_goal_outside_the_workspace_is_refused_and_nothing_moves():
     rig = Rig()
     rig.ready()
@@ -159,6 +181,7 @@ def test_disable_stops_the_motors_at_the_next_cycle_whatever_else_is_going_on():
     rig.run(1)  # one control cycle
     np.testing.assert_array_equal(rig.bench.motors.angles, held)
     assert rig.act.state is State.DISABLED and not rig.act.busy
+    assert kinds(rig.events)[-1] == "disabled" and "fault" not in kinds(rig.events)  # off on purpose
     rig.run(300)
     np.testing.assert_array_equal(rig.bench.motors.angles, held)
     # An enable queued after the disable is taken after it, and holds where the motors are.
@@ -217,12 +240,15 @@ def test_a_motor_that_cannot_follow_faults():
 
 
 def test_a_servo_setpoint_that_jumps_is_refused():
+    """Further than the servo follows in the watchdog's time (half of 60 rad/s for 0.1 s: 3 rad)."""
     rig = Rig()
     rig.ready()
-    with pytest.raises(Refused, match="servo setpoints must be continuous"):
-        rig.command("servo_jp", {"position": [1.5] + [0.0] * 7})
-    with pytest.raises(Refused, match="servo setpoints must be continuous"):
-        rig.command("servo_cp", {"position": (rig.bench.truth()[0] + np.array([4e-3, 0, 0])).tolist()})
+    with pytest.raises(Refused, match=r"3\.5 rad from its present setpoint, beyond 3 rad"):
+        rig.command("servo_jp", {"position": [3.5] + [0.0] * 7})
+    quick = Rig(Safety(watchdog_s=0.05))  # 1.5 rad; P 4 mm away needs 2.4 rad of some motor
+    quick.ready()
+    with pytest.raises(Refused, match=r"beyond 1\.5 rad a setpoint: servo setpoints must be continuous"):
+        quick.command("servo_cp", {"position": (quick.bench.truth()[0] + np.array([4e-3, 0, 0])).tolist()})
     rig.command("servo_jp", {"position": [0.5] + [0.0] * 7})  # within the limit: taken, at half the top speed
     rig.run(5)
     assert 0.0 < rig.act.target[0] <= 5 * 0.5 * 60.0 * 1e-3 + 1e-12  # 30 mrad a cycle at most

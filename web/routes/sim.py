@@ -73,6 +73,7 @@ class TruthOut(BaseModel):
     tip: list[float] = Field(description="P in B now, m: the simulator's truth")
     tensions: list[float] = Field(description="each cable's elastic tension now, N")
     motors: list[float] | None = Field(description="each motor's shaft angle now, rad (null: no motors)")
+    seq: int = Field(description="the sample these are at (the readings' seq; -1: none yet)")
 
 
 @router.get("/truth", response_model=TruthOut, responses=errors(409), summary="The simulated bench's truth now")
@@ -80,5 +81,7 @@ def get_truth(service: ServiceDep) -> TruthOut:
     _describe(service)  # 409 when the driver is not the simulator
     sim = service.bench.sim
     assert sim is not None
-    tip, tensions, motors = sim.truth()
-    return TruthOut(tip=tip.tolist(), tensions=tensions.tolist(), motors=None if motors is None else motors.tolist())
+    tip, tensions, motors, seq = sim.truth()
+    return TruthOut(
+        tip=tip.tolist(), tensions=tensions.tolist(), motors=None if motors is None else motors.tolist(), seq=seq
+    )
