@@ -197,6 +197,12 @@ def _add_run(sub: Subparsers[Parser]) -> None:
         help="a mechanism with motors: take CRTK commands on zenoh (they move hardware: off unless said)",
     )
     p.add_argument(
+        "--drives",
+        choices=["sim", "canopen", "sim-canopen", "sim-socketcand"],
+        help="a mechanism with motors: its drives ('canopen' on [actuation] canopen_bus; 'sim-canopen' and "
+        "'sim-socketcand': the simulator's drives as CANopen nodes, on the virtual bus or over socketcand)",
+    )
+    p.add_argument(
         "--stiffness-uncertainty",
         type=finite,
         metavar="U",
@@ -521,8 +527,13 @@ def _run_overrides(a: argparse.Namespace) -> dict:
         gravity["max_age_s"] = a.arm_max_age
     if gravity:
         o["gravity"] = gravity
+    actuation: dict = {}
     if a.accept_commands:
-        o["actuation"] = {"accept_commands": True}
+        actuation["accept_commands"] = True
+    if a.drives:
+        actuation["drives"] = a.drives
+    if actuation:
+        o["actuation"] = actuation
     if a.stiffness_uncertainty is not None:
         driver["stiffness_uncertainty"] = a.stiffness_uncertainty
     if a.sensor_noise is not None:

@@ -31,6 +31,7 @@ from estimators.mechanism import Mechanism, load_mechanism
 if TYPE_CHECKING:
     from daq_service.actuation.controller import Actuator
     from daq_service.actuation.crtk import CrtkCommands
+    from daq_service.actuation.drives import Drives
     from daq_service.recording.process import RecorderProcess
     from daq_service.ros2.rmw_zenoh import Ros2Node
     from daq_service.sinks.rerun_sink import RerunSink
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
     from drivers.can.driver import CanDriver
     from simulated_hw.bench import SimulatedBench
     from simulated_hw.can_device import VirtualCanDevice
+    from simulated_hw.canopen_drives import CanopenDriveSimulator
 
 log = logging.getLogger(__name__)
 
@@ -214,6 +216,7 @@ class Service:
         )
         # The actuated mode: a mechanism with motors, their drives, and the controller the loop steps.
         self._event_sinks: list[Callable[[dict[str, Any]], None]] = []
+        self.drive_sim: CanopenDriveSimulator | None = None  # the simulator's drives as CANopen nodes
         self.actuator: Actuator | None = self._actuator(settings) if self.mechanism.motors is not None else None
         self.pipeline.actuator = self.actuator
         self.crtk: CrtkCommands | None = None
@@ -400,22 +403,60 @@ class Service:
 
     def _actuator(self, settings: Settings) -> Actuator:
         from daq_service.actuation.controller import Actuator, Safety
-        from daq_service.actuation.drives import SimulatedDrives
 
         if settings.model != "exact":
             raise ValueError(
                 f"mechanism {self.mechanism.name!r} has motors: the paper's model (eq. 5) is linear about the "
                 "reference's pose and cannot follow them; run it with the exact model (--model exact)"
             )
-        bench = self.sim_bench
-        if bench is None or bench.motors is None:
-            raise ValueError(
-                f"mechanism {self.mechanism.name!r} has motors, and their drives are the simulator's here: run it "
-                "with --sim (CANopen drives on a bus are not yet wired into the service)"
-            )
         a = settings.actuation
         safety = Safety(watchdog_s=a.watchdog_s, move_speed_m_s=a.move_speed_m_s)
-        return Actuator(self.mechanism, SimulatedDrives(bench.motors), safety, on_event=self._actuation_event)
+        return Actuator(self.mechanism, self._drives(settings), safety, on_event=self._actuation_event)
+
+    def _drives(self, settings: Settings) -> Drives:
+        """The motors' drives the settings say: the simulator's in this process, or CiA 402 drives
+        on CANopen (hardware's, or the simulator's served as nodes)."""
+        from daq_service.actuation.drives import SimulatedDrives
+
+        a, mech = settings.actuation, self.mechanism
+        bench = self.sim_bench
+        if a.drives != "canopen" and (bench is None or bench.motors is None):
+            raise ValueError(
+                f"actuation.drives {a.drives!r}: the simulator's drives need the simulated bench (--sim); "
+                "for drives on a CAN bus give actuation.drives = 'canopen' and actuation.canopen_bus"
+            )
+        if a.drives == "sim":
+            assert bench is not None and bench.motors is not None
+            return SimulatedDrives(bench.motors)
+        from drivers.canopen.cia402 import CanopenDrives
+
+        ids = a.node_ids or list(range(1, mech.n_cables + 1))
+        if len(ids) != mech.n_cables:
+            raise ValueError(
+                f"actuation.node_ids {ids}: {len(ids)} ids for {mech.n_cables} cables; give one per cable, in "
+                f"cable order ({', '.join(mech.cable_names)})"
+            )
+        bus: dict[str, Any] = dict(a.canopen_bus)
+        if a.drives != "canopen":
+            from simulated_hw.canopen_drives import CanopenDriveSimulator
+
+            assert bench is not None and bench.motors is not None
+            self.drive_sim = CanopenDriveSimulator(
+                bench.motors, ids, channel=f"miri-drives-{os.getpid()}", socketcand=a.drives == "sim-socketcand"
+            )
+            bus = self.drive_sim.bus_config
+        elif not bus:
+            raise ValueError(
+                "actuation.drives 'canopen' needs actuation.canopen_bus: the CAN bus as can.Bus takes it, for "
+                'example {interface = "socketcan", channel = "can0"} or {interface = "socketcand", host = '
+                '"192.168.1.10", port = 29536, channel = "can0"}'
+            )
+        try:
+            return CanopenDrives(bus, ids, sync_period_s=a.sync_period_s, heartbeat_timeout_s=a.heartbeat_timeout_s)
+        except BaseException:
+            if self.drive_sim is not None:
+                self.drive_sim.close()
+            raise
 
     def _actuation_event(self, event: dict[str, Any]) -> None:
         for publish in self._event_sinks:
@@ -460,6 +501,10 @@ class Service:
         gc.unfreeze()  # what start froze can be collected again
         if self.crtk is not None:
             self.crtk.close()
+        if self.actuator is not None:
+            self.actuator.drives.close()  # disabled by the pipeline's stop: the transport let go
+        if self.drive_sim is not None:
+            self.drive_sim.close()
         if self.session is not None:
             self.session.close()
             self.session = None

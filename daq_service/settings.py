@@ -143,6 +143,29 @@ class ActuationSettings(_Section):
     )
     watchdog_s: float = Field(default=0.1, gt=0, le=10, description="no servo setpoint for this long: hold, s")
     move_speed_m_s: float = Field(default=5e-3, gt=0, le=0.1, description="a move_cp's top speed of P, m/s")
+    drives: Literal["sim", "canopen", "sim-canopen", "sim-socketcand"] = Field(
+        default="sim",
+        description="the motors' drives: 'sim' (the simulator's, called in this process), 'canopen' (CiA 402 "
+        "drives in CSP on canopen_bus), 'sim-canopen' and 'sim-socketcand' (the simulator's drives served as "
+        "CANopen nodes, on python-can's virtual bus or over socketcand on 127.0.0.1, driven as hardware is)",
+    )
+    canopen_bus: dict[str, Any] = Field(
+        default_factory=dict,
+        description="drives = 'canopen': the bus, handed to can.Bus as it is (interface, channel, bitrate, ...)",
+    )
+    node_ids: list[Annotated[int, Field(ge=1, le=127)]] | None = Field(
+        default=None, description="each cable's drive's CANopen node id, in cable order (default 1, 2, ...)"
+    )
+    sync_period_s: float = Field(
+        default=5e-3,
+        gt=0,
+        le=0.1,
+        description="CANopen SYNC period, s: the drives take a target at each (5 ms: 8 drives' PDOs are 5,000 "
+        "frames a second, 60 % of a 1 Mbit/s bus)",
+    )
+    heartbeat_timeout_s: float = Field(
+        default=0.1, gt=0, le=10, description="a CANopen drive unheard this long is a fault, s"
+    )
 
 
 class GravitySettings(_Section):

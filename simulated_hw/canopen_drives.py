@@ -60,6 +60,7 @@ from simulated_hw.motors import COUNTS_PER_REV, SimulatedMotors
 log = logging.getLogger(__name__)
 
 ERROR_FOLLOWING = 0x8611  # CiA 402: following error
+MAX_INTERPOLATION_S = 0.05  # a SYNC later than this after the last: its targets are taken within this
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 POWERED = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 FOLLOWING = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)  # where the motor holds a load itself
@@ -136,6 +137,8 @@ class CanopenDriveSimulator:
         given = [m.torque_max_nm for m in motors.motors] if rated_torque_nm is None else rated_torque_nm
         self.rated_torque_nm = np.broadcast_to(np.asarray(given, dtype=float), (motors.n,)).copy()
         self.syncs = 0  # SYNCs received
+        self._last_sync: float | None = None  # host monotonic time of the last SYNC
+        self._period = 0.0  # s between the last two SYNCs: each SYNC's targets are interpolated over it
         self._rad_per_count = 2.0 * math.pi / COUNTS_PER_REV
         self._sampled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._closed = False
@@ -259,6 +262,10 @@ class CanopenDriveSimulator:
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.syncs += 1
+        now = time.monotonic()
+        if self._last_sync is not None:  # the targets taken now are reached over one SYNC period
+            self._period = min(now - self._last_sync, MAX_INTERPOLATION_S)
+        self._last_sync = now
         limited = self.motors.torque_limited.copy()
         for d in self._drives:
             if d.pdo_changed:
@@ -294,7 +301,7 @@ class CanopenDriveSimulator:
         if all(d.state is State.OPERATION_ENABLED and d.mode == MODE_CSP for d in self._drives):
             if not m.enabled:
                 m.enable()
-            m.command(np.array([d.target for d in self._drives], dtype=float) * self._rad_per_count)
+            m.command(np.array([d.target for d in self._drives], dtype=float) * self._rad_per_count, self._period)
         elif m.enabled:
             m.disable()
 

@@ -45,6 +45,8 @@ class SimulatedMotors:
         self.torque_limited = np.zeros(n, dtype=bool)
         self._target = np.zeros(n)
         self._last_target = np.zeros(n)  # the target at the previous step: its rate is fed forward
+        self._ramp: tuple[np.ndarray, float] | None = None  # (rad/s, s left): a target reached over a period
+        self._goal = np.zeros(n)  # where the ramp ends
         self._enabled = False
         self._lock = threading.Lock()
 
@@ -61,6 +63,7 @@ class SimulatedMotors:
         with self._lock:
             self._target = self.angles.copy()
             self._last_target = self.angles.copy()
+            self._ramp = None
             self._enabled = True
 
     def disable(self) -> None:
@@ -68,14 +71,21 @@ class SimulatedMotors:
         with self._lock:
             self._enabled = False
 
-    def command(self, target_rad: np.ndarray) -> None:
-        """Each drive's target angle (rad), taken at the next step; ignored while disabled."""
+    def command(self, target_rad: np.ndarray, over_s: float = 0.0) -> None:
+        """Each drive's target angle (rad), taken at the next step, or reached along a straight line
+        over ``over_s`` (a CSP drive's interpolation between the targets of two SYNCs, CiA 402's
+        0x60C2); ignored while disabled."""
         target = np.asarray(target_rad, dtype=float)
         if target.shape != self.angles.shape or not np.all(np.isfinite(target)):
             raise ValueError(f"a motor target of shape {target.shape}: give {self.n} finite angles (rad)")
         with self._lock:
             if self._enabled:
-                self._target = np.clip(target, self.angle_min, self.angle_max)
+                goal = np.clip(target, self.angle_min, self.angle_max)
+                if over_s > 0.0:
+                    self._ramp = ((goal - self._target) / over_s, over_s)
+                    self._goal = goal
+                else:
+                    self._target, self._ramp = goal, None
 
     def winding(self) -> np.ndarray:
         """The cable each motor has paid out from its zero (m): r theta / G."""
@@ -87,6 +97,11 @@ class SimulatedMotors:
     def step(self, dt: float, tensions: np.ndarray) -> None:
         """Advance the shafts by dt (s) under their cables' tensions (N)."""
         with self._lock:
+            if self._ramp is not None:  # on toward the interpolated target, and no further
+                rate, left = self._ramp
+                step = min(dt, left)
+                self._target = self._goal if left <= dt else self._target + rate * step
+                self._ramp = None if left <= dt else (rate, left - dt)
             enabled, target = self._enabled, self._target
         self.torques = np.asarray(tensions, float) * self.radius / self.gear
         self.torque_limited = self.torques > self.torque_max

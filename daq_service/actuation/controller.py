@@ -219,6 +219,7 @@ class Actuator:
             "setpoint_js": _listed(setpoint_js),
             "setpoint_cp": None if setpoint_cp is None else _listed(setpoint_cp),
             "motors": {**_listed(self.motors_message()), "enabled": self.drive_state.enabled},
+            "drives": self.drives.label,
             "tension_range_n": [self.t_min, self.t_max],
             "watchdog_s": self.safety.watchdog_s,
         }

@@ -41,6 +41,11 @@ class Drives(Protocol):
     @property
     def n(self) -> int: ...
 
+    @property
+    def label(self) -> str:
+        """What the drives are and where, for people (REST's status)."""
+        ...
+
     def enable(self) -> None:
         """Bring every drive to operation enabled, its target where its shaft is."""
 
@@ -66,6 +71,10 @@ class SimulatedDrives:
     @property
     def n(self) -> int:
         return self._m.n
+
+    @property
+    def label(self) -> str:
+        return "the simulator's motors, called in this process"
 
     def enable(self) -> None:
         self._m.enable()

@@ -63,6 +63,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -95,6 +96,8 @@ CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80  # on its rising edge
 SW_FAULT = 0x0008  # statusword bit 3
 MODE_CSP = 8  # 0x6060: cyclic synchronous position
+COMMAND_SHARE = 0.8  # targets are sent at most once in this share of a SYNC period
+SYNC_GUARD_S = 2e-4  # a TPDO comes at least this long after its SYNC (transmission of SYNC and TPDO)
 NMT_OPERATIONAL = 5
 
 RPDO1 = struct.Struct("<Hi")  # controlword, target position: the layout written at start
@@ -266,12 +269,17 @@ class CanopenDrives:
         self._tpdo2_count = np.zeros(n, dtype=np.int64)
         now = time.monotonic()
         self._tpdo_at = np.full(n, now)  # a silence is counted from the start
+        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=16)  # (host time, counts) of targets sent
+        self._taken = np.zeros(n, dtype=np.int64)  # counts: the target each drive took at its last SYNC
+        self._taken_known = np.zeros(n, dtype=bool)
+        self._ramp = np.zeros(n, dtype=np.int64)  # counts: that target less the one of the SYNC before
         self._heartbeat_at = np.full(n, now)
         self._nmt = [0] * n
         self._emcy: list[EmcyError | None] = [None] * n
         self._op_lock = threading.RLock()  # one enable or disable at a time
         self._tx_lock = threading.Lock()  # _enabled, _controlword and the RPDOs sent with them
         self._enabled = False
+        self._commanded_at = -math.inf  # host monotonic time of the last target sent
         self._controlword = [CW_DISABLE_VOLTAGE] * n
         self._closed = False
         self._network = canopen.Network(open_bus(bus))
@@ -414,10 +422,17 @@ class CanopenDrives:
 
     def _on_tpdo1(self, k: int, pdo_map: PdoMap) -> None:
         statusword, position = TPDO1.unpack_from(pdo_map.data)
+        now = time.monotonic()
         with self._lock:
             self._statusword[k], self._position[k] = statusword, position
             self._tpdo1_count[k] += 1
-            self._tpdo_at[k] = time.monotonic()
+            self._tpdo_at[k] = now
+            # The target this SYNC gave the drive: the last sent before it (SYNC_GUARD_S before this
+            # TPDO, which follows its SYNC); the drive goes from the one before to it over a period.
+            taken = next((c[k] for t, c in reversed(self._sent) if t < now - SYNC_GUARD_S), None)
+            if taken is not None:
+                self._ramp[k] = taken - self._taken[k] if self._taken_known[k] else 0
+                self._taken[k], self._taken_known[k] = taken, True
             self._received.notify_all()
 
     def _on_tpdo2(self, k: int, pdo_map: PdoMap) -> None:
@@ -446,6 +461,12 @@ class CanopenDrives:
     @property
     def n(self) -> int:
         return len(self._ids)
+
+    @property
+    def label(self) -> str:
+        return f"CiA 402 drives in CSP, nodes {', '.join(map(str, self._ids))} on {self._where}, SYNC every " + (
+            f"{self._sync_period * 1e3:g} ms"
+        )
 
     @property
     def node_ids(self) -> tuple[int, ...]:
@@ -505,22 +526,30 @@ class CanopenDrives:
 
     def command(self, position_rad: np.ndarray) -> None:
         """Each drive's next target angle (rad), sent now in its RPDO1 and taken at the next SYNC;
-        nothing is sent while the drives are not enabled."""
+        nothing is sent while the drives are not enabled, nor sooner than ``COMMAND_SHARE`` of a SYNC
+        period after the last sent (a caller at the sample rate sends about once a SYNC)."""
         target = np.asarray(position_rad, dtype=float)
         if target.shape != (self.n,) or not np.all(np.isfinite(target)):
             raise ValueError(f"a drive target of shape {target.shape}: give {self.n} finite angles (rad)")
         self._check_open()
+        now = time.monotonic()
+        if now - self._commanded_at < COMMAND_SHARE * self._sync_period:
+            return  # called faster than SYNC (a control loop at the sample rate): the bus is not loaded for it
         counts = np.clip(np.rint(target / self._rad_per_count), *INT32).astype(np.int64)
         with self._tx_lock:
             if self._enabled:
                 self._send(self._controlword, counts)
+                self._commanded_at = now
 
     def state(self) -> DriveState:
-        """The last TPDOs in SI, and a fault naming each node in fault, silent, or not OPERATIONAL."""
+        """The last TPDOs in SI (the angle carried on to now along the drive's interpolation), and a fault
+        naming each node in fault, silent, or not OPERATIONAL."""
         now = time.monotonic()
         with self._lock:
             statuswords = self._statusword.tolist()
             position, velocity, torque = self._position.copy(), self._velocity.copy(), self._torque.copy()
+            age = now - self._tpdo_at
+            ramp = self._ramp.copy()
             emcy = list(self._emcy)
         faults = self._link_faults(now)
         failing = {f.split(":", 1)[0] for f in faults}
@@ -528,8 +557,14 @@ class CanopenDrives:
             if sw & SW_FAULT and f"node {self._ids[k]}" not in failing:
                 faults.append(f"node {self._ids[k]}: in fault ({_fault_reason(emcy[k], sw)})")
         enabled = not faults and all(drive_state(sw) is State.OPERATION_ENABLED for sw in statuswords)
+        # A TPDO is the drive sampled at a SYNC, up to a period (and the transport) ago. In CSP the
+        # drive then goes on from the target it had toward the one that SYNC gave it, along a line
+        # over the period (its interpolation, 0x60C2): the angle now is the TPDO's carried on along
+        # that line, which this master knows, having sent both (a caller at the sample rate, between
+        # SYNCs, gets where the shaft is, not a staircase of where it was).
+        ahead = np.clip(age / self._sync_period, 0.0, 1.0) if enabled else 0.0
         return DriveState(
-            position * self._rad_per_count,
+            (position + ramp * ahead) * self._rad_per_count,
             velocity * self._velocity_unit,
             torque * (self._rated_nm / 1000.0),
             enabled,
@@ -562,6 +597,8 @@ class CanopenDrives:
             for k, pdo_map in enumerate(self._rpdo):
                 pdo_map.data[:] = RPDO1.pack(controlwords[k], int(counts[k]))
                 pdo_map.transmit()
+            with self._lock:
+                self._sent.append((time.monotonic(), np.array(counts, dtype=np.int64)))
         except (can.CanError, OSError) as e:
             raise CanopenDriveError(f"{self._where}: sending RPDOs failed ({_one_line(e)}): check the bus") from None
 

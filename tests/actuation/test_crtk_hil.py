@@ -277,3 +277,52 @@ def test_disable_stops_the_motors_within_one_control_cycle(console):
     after = [s for s in v if s > disabled["seq"] and np.abs(v[s]).max() != 0.0]
     assert not after, f"moving at samples {after[:5]} after the disable at {disabled['seq']}"
     assert c.state.get("state") == "DISABLED"
+
+
+def test_the_drives_on_canopen_over_socketcand_enable_home_refuse_and_disable(procs, tmp_path):
+    """``--drives sim-socketcand``: the simulator's drives served as CiA 402 nodes behind a socketcand
+    gateway on 127.0.0.1, driven through the same CANopen master as hardware (SYNC, PDOs, heartbeats),
+    each step commanded by ``daq-service crtk`` in its own process."""
+    port, api = free_port(), free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    svc = procs.start(
+        "run", "--sim", "--mechanism", "mm2_bench_ii_motors", "--accept-commands", "--drives", "sim-socketcand",
+        "--schedule", "none", "--zenoh-listen", ep, "--api-port", str(api), "--device-id", DEVICE, "--quiet",
+        "--data-dir", str(tmp_path),
+    )  # fmt: skip
+    zenoh_session_to(ep, svc).close()  # up, and listening
+    status = wait_until(lambda: _get(f"http://127.0.0.1:{api}/api/v1/actuation"), 60)
+    assert status["drives"].startswith(
+        "CiA 402 drives in CSP, nodes 1, 2, 3, 4, 5, 6, 7, 8 on bus socketcand can0 at 127.0.0.1:"
+    )
+
+    def crtk_answer(*args: str) -> tuple[int, dict]:
+        p = crtk(procs, ep, *args)
+        out, err = p.communicate(timeout=60)
+        assert out.strip(), err
+        return p.returncode, json.loads(out.splitlines()[-1])
+
+    rc, answer = crtk_answer("move-cp", "0", "0", "0.015")
+    assert rc == 1 and answer["event"] == "refused" and "DISABLED" in answer["reason"]  # nothing before enable
+    rc, answer = crtk_answer("state", "enable")
+    assert rc == 0 and answer["event"] == "state" and answer["state"] == "ENABLED", answer
+    rc, answer = crtk_answer("state", "home")
+    assert rc == 0 and answer["event"] == "homed", answer
+    rc, answer = crtk_answer("move-cp", "0", "0", "0.5")  # 0.5 m up
+    assert rc == 1 and answer["event"] == "refused" and "outside the workspace" in answer["reason"], answer
+    assert _get(f"http://127.0.0.1:{api}/api/v1/actuation")["motors"]["enabled"] is True
+    rc, answer = crtk_answer("state", "disable")
+    assert rc == 0 and answer["event"] == "disabled", answer
+    assert _get(f"http://127.0.0.1:{api}/api/v1/actuation")["motors"]["enabled"] is False  # the statuswords say so
+    svc.terminate()
+    _, err = svc.communicate(timeout=30)
+    assert svc.returncode == 0, err
+    assert "fault" not in err.lower(), err  # enabled, homed and disabled over the bus, no drive's fault
+
+
+def _get(url: str) -> dict | None:
+    try:
+        r = httpx.get(url, timeout=5)
+    except httpx.TransportError:
+        return None
+    return r.json() if r.status_code == 200 else None

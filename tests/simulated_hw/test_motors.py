@@ -127,3 +127,20 @@ def test_the_springs_still_sense_a_load_once_the_motors_have_moved_a(mech):
     # The paper's model is linear about the reference's pose: not stood behind once A has moved.
     p = paper.update(stretch - tare)
     assert not p.valid and "the motors have moved the cables" in p.reason
+
+
+def test_a_target_given_over_a_period_is_followed_along_a_line(mech):
+    """A CSP drive's interpolation between two SYNCs' targets (CiA 402's 0x60C2): 0.1 rad over 5 ms
+    is 20 mrad a 1 ms step, on the line, and there at the end; a target given at once is a step."""
+    motors = SimulatedMotors(mech.motors)
+    motors.enable()
+    motors.command(np.full(motors.n, 0.1), over_s=0.005)
+    angles = []
+    for _ in range(7):
+        motors.step(1e-3, mech.preload)
+        angles.append(motors.angles[0])
+    np.testing.assert_allclose(angles[:5], [0.02, 0.04, 0.06, 0.08, 0.1], atol=1e-12)
+    assert angles[5] == angles[6] == pytest.approx(0.1, abs=1e-12)
+    motors.command(np.full(motors.n, 0.15))
+    motors.step(1e-3, mech.preload)
+    assert motors.angles[0] == pytest.approx(0.15, abs=1e-12)  # 50 rad/s: within its 60
