@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -29,7 +30,12 @@ class SimulatedMotors:
     """The motors of every cable, stepped with the bench at each tick (``step``); the other methods
     are the drives' side, called from any thread (a command is taken at the next step)."""
 
-    def __init__(self, motors: Sequence[Motor], bandwidth_hz: float = BANDWIDTH_HZ) -> None:
+    def __init__(
+        self,
+        motors: Sequence[Motor],
+        bandwidth_hz: float = BANDWIDTH_HZ,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.motors = tuple(motors)
         n = len(self.motors)
         self.radius = np.array([m.pulley_radius_m for m in self.motors])
@@ -45,8 +51,9 @@ class SimulatedMotors:
         self.torque_limited = np.zeros(n, dtype=bool)
         self._target = np.zeros(n)
         self._last_target = np.zeros(n)  # the target at the previous step: its rate is fed forward
-        self._ramp: tuple[np.ndarray, float] | None = None  # (rad/s, s left): a target reached over a period
-        self._goal = np.zeros(n)  # where the ramp ends
+        # (from rad, to rad, clock s at its start, s long): a target reached along a line over a period
+        self._ramp: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        self._clock = clock
         self._enabled = False
         self._lock = threading.Lock()
 
@@ -73,8 +80,8 @@ class SimulatedMotors:
 
     def command(self, target_rad: np.ndarray, over_s: float = 0.0) -> None:
         """Each drive's target angle (rad), taken at the next step, or reached along a straight line
-        over ``over_s`` (a CSP drive's interpolation between the targets of two SYNCs, CiA 402's
-        0x60C2); ignored while disabled."""
+        over the next ``over_s`` of the clock (a CSP drive's interpolation between the targets of
+        two SYNCs, CiA 402's 0x60C2: the bus's time, which is the host's); ignored while disabled."""
         target = np.asarray(target_rad, dtype=float)
         if target.shape != self.angles.shape or not np.all(np.isfinite(target)):
             raise ValueError(f"a motor target of shape {target.shape}: give {self.n} finite angles (rad)")
@@ -82,8 +89,7 @@ class SimulatedMotors:
             if self._enabled:
                 goal = np.clip(target, self.angle_min, self.angle_max)
                 if over_s > 0.0:
-                    self._ramp = ((goal - self._target) / over_s, over_s)
-                    self._goal = goal
+                    self._ramp = (self._target.copy(), goal, self._clock(), over_s)
                 else:
                     self._target, self._ramp = goal, None
 
@@ -97,11 +103,12 @@ class SimulatedMotors:
     def step(self, dt: float, tensions: np.ndarray) -> None:
         """Advance the shafts by dt (s) under their cables' tensions (N)."""
         with self._lock:
-            if self._ramp is not None:  # on toward the interpolated target, and no further
-                rate, left = self._ramp
-                step = min(dt, left)
-                self._target = self._goal if left <= dt else self._target + rate * step
-                self._ramp = None if left <= dt else (rate, left - dt)
+            if self._ramp is not None:  # along the interpolation, as far as the clock has come
+                start, goal, since, over = self._ramp
+                done = min(max((self._clock() - since) / over, 0.0), 1.0)
+                self._target = start + (goal - start) * done
+                if done == 1.0:
+                    self._ramp = None
             enabled, target = self._enabled, self._target
         self.torques = np.asarray(tensions, float) * self.radius / self.gear
         self.torque_limited = self.torques > self.torque_max

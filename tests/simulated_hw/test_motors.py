@@ -130,15 +130,21 @@ def test_the_springs_still_sense_a_load_once_the_motors_have_moved_a(mech):
 
 
 def test_a_target_given_over_a_period_is_followed_along_a_line(mech):
-    """A CSP drive's interpolation between two SYNCs' targets (CiA 402's 0x60C2): 0.1 rad over 5 ms
-    is 20 mrad a 1 ms step, on the line, and there at the end; a target given at once is a step."""
-    motors = SimulatedMotors(mech.motors)
+    """A CSP drive's interpolation between two SYNCs' targets (CiA 402's 0x60C2), in the bus's time:
+    0.1 rad over 5 ms is 20 mrad a ms of it, on the line, and there at the end, however the bench's
+    steps fall (here two of 1 ms at each ms of the clock, then one); a target given at once is a step."""
+    now = [0.0]
+    motors = SimulatedMotors(mech.motors, clock=lambda: now[0])
     motors.enable()
     motors.command(np.full(motors.n, 0.1), over_s=0.005)
     angles = []
-    for _ in range(7):
+    for k in range(7):
+        now[0] = (k + 1) * 1e-3
         motors.step(1e-3, mech.preload)
         angles.append(motors.angles[0])
+        if k == 1:
+            motors.step(1e-3, mech.preload)  # a second step at the same time: the target has not moved on
+            assert motors.angles[0] == angles[-1]
     np.testing.assert_allclose(angles[:5], [0.02, 0.04, 0.06, 0.08, 0.1], atol=1e-12)
     assert angles[5] == angles[6] == pytest.approx(0.1, abs=1e-12)
     motors.command(np.full(motors.n, 0.15))
