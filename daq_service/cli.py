@@ -1173,7 +1173,9 @@ def cmd_console(a: argparse.Namespace) -> int:
 def cmd_crtk(a: argparse.Namespace) -> int:
     from daq_service.tools.crtk_client import Client, circle, send
 
-    client = Client(a.connect or ["tcp/127.0.0.1:7447"], a.device, a.zenoh_config, a.mode)
+    # The configuration file's endpoints stand unless --connect is given; without either, the default.
+    connect = a.connect or ([] if a.zenoh_config else ["tcp/127.0.0.1:7447"])
+    client = Client(connect, a.device, a.zenoh_config, a.mode)
     try:
         if a.action == "state":
             return send(client, "state_command", {"command": a.what}, a.timeout)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -15,7 +16,7 @@ import httpx
 import numpy as np
 import pytest
 
-from ..conftest import free_port, wait_until, zenoh_session_to
+from ..conftest import ROOT, free_port, wait_until, zenoh_session_to
 
 pytestmark = pytest.mark.hil
 
@@ -326,3 +327,61 @@ def _get(url: str) -> dict | None:
     except httpx.TransportError:
         return None
     return r.json() if r.status_code == 200 else None
+
+
+def test_only_the_console_the_access_control_names_may_command(procs, tmp_path):
+    """examples/zenoh_mtls_commands.json5: mutual TLS, and put on the command keys allowed only to
+    the certificate whose CN is console-1. console-2 (same CA) reads the streams, and its enable
+    goes nowhere; console-1's enables the motors. Each command from ``daq-service crtk``."""
+    from ..daq_service.test_zenoh_tls_hil import make_pki
+
+    d, port = tmp_path, free_port()
+    make_pki(d)
+    (d / "client.cnf").write_text("basicConstraints=CA:FALSE\nextendedKeyUsage=clientAuth\n")  # v3: rustls takes no v1
+    for name in ("console-1", "console-2"):
+        for args in (
+            ["req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr"],
+            ["x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial"],
+        ):
+            tail = ["-subj", f"/CN={name}"] if args[0] == "req" else ["-out", f"{name}.pem", "-extfile", "client.cnf"]
+            subprocess.run(["openssl", *args, *tail], check=True, capture_output=True, cwd=d)
+        tls = {
+            "root_ca_certificate": str(d / "ca.pem"),
+            "connect_certificate": str(d / f"{name}.pem"),
+            "connect_private_key": str(d / f"{name}.key"),
+            "enable_mtls": True,
+        }
+        config = {"connect": {"endpoints": [f"tls/localhost:{port}"]}, "transport": {"link": {"tls": tls}}}
+        (d / f"{name}.json5").write_text(json.dumps(config))
+    text = (ROOT / "examples" / "zenoh_mtls_commands.json5").read_text()
+    (d / "service.json5").write_text(
+        text.replace("/etc/miri-daq/tls", str(d)).replace("tls/localhost:7448", f"tls/localhost:{port}")
+    )
+    svc = procs.start(
+        "run", "--sim", "--mechanism", "mm2_bench_ii_motors", "--accept-commands", "--schedule", "none",
+        "--no-api", "--quiet", "--device-id", DEVICE, "--data-dir", str(d / "data"),
+        "--zenoh-config", str(d / "service.json5"),
+    )  # fmt: skip
+
+    def crtk_as(name: str, *args: str) -> tuple[int, str, str]:
+        p = procs.start("crtk", "--zenoh-config", str(d / f"{name}.json5"), "--mode", "client", "--device", DEVICE,
+                        "--timeout", "3", *args)  # fmt: skip
+        out, err = p.communicate(timeout=60)
+        return p.returncode, out, err
+
+    # console-2 is a console: it reads (its circle starts from measured_cp, got through the ACL) ...
+    def reads() -> bool:
+        assert svc.poll() is None, svc.stderr.read()
+        _, out, _ = crtk_as("console-2", "circle", "--duration", "0.2")
+        return "t0" in out
+
+    wait_until(reads, 60)
+    # ... but what it puts on a command key is never routed: no answer, and the motors stay disabled.
+    rc, out, err = crtk_as("console-2", "state", "enable")
+    assert rc == 2 and not out and "no answer" in err, (rc, out, err)
+    rc, out, err = crtk_as("console-1", "state", "enable")
+    assert rc == 0 and json.loads(out)["state"] == "ENABLED", (rc, out, err)
+    rc, out, err = crtk_as("console-2", "state", "disable")
+    assert rc == 2, (rc, out, err)  # refused by zenoh: the motors stay enabled
+    rc, out, err = crtk_as("console-1", "state", "disable")
+    assert rc == 0 and json.loads(out)["event"] == "disabled", (rc, out, err)
