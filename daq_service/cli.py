@@ -443,6 +443,7 @@ def parser() -> argparse.ArgumentParser:
     cr.add_argument("--zenoh-config", type=Path, metavar="FILE", help="a zenoh configuration (TLS, credentials)")
     cr.add_argument("--timeout", type=positive, default=30.0, help="s to wait for the device's answer")
     crs = cr.add_subparsers(dest="action", required=True)
+    crs.add_parser("status", help="the device's operating_state now (state, is_homed, is_busy)")
     st = crs.add_parser("state", help="state_command: enable, disable, home, pause, resume")
     st.add_argument("what", choices=["enable", "disable", "home", "pause", "resume"])
     mc = crs.add_parser("move-cp", help="move_cp: P to X Y Z (m, B frame), A upright unless --orientation")
@@ -1171,12 +1172,21 @@ def cmd_console(a: argparse.Namespace) -> int:
 
 
 def cmd_crtk(a: argparse.Namespace) -> int:
+    import json
+
     from daq_service.tools.crtk_client import Client, circle, send
 
     # The configuration file's endpoints stand unless --connect is given; without either, the default.
     connect = a.connect or ([] if a.zenoh_config else ["tcp/127.0.0.1:7447"])
     client = Client(connect, a.device, a.zenoh_config, a.mode)
     try:
+        if a.action == "status":
+            state = client.latest("operating_state")
+            if state is None:
+                print(f"no operating_state from {a.device}: is it up, and may this console read it?", file=sys.stderr)
+                return 2
+            print(json.dumps(state))
+            return 0
         if a.action == "state":
             return send(client, "state_command", {"command": a.what}, a.timeout)
         if a.action == "move-jp":

@@ -47,6 +47,7 @@ from scipy.stats import chi2
 
 from daq_service.actuation.drives import Drives, DriveState
 from daq_service.actuation.planner import Planner, parse_cp, parse_jp
+from drivers.base import DriverError
 from estimators.mechanism import Mechanism
 
 if TYPE_CHECKING:
@@ -58,6 +59,7 @@ SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 100
 REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
 SERVO_AHEAD_S = 0.003  # a servo stream is carried on at its rate this long past its newest setpoint ...
+SERVO_STEP_MAX_RAD = 3.0  # the servo step limit's most (15 mm of cable on bench II's drums)
 SERVO_RATE_GAP_S = 0.02  # ... its rate taken from two setpoints at most this far apart (else none)
 MOVE_KNOTS = 50  # a move_cp is solved at this many points along its path when it is accepted
 SERVO_DRIFT = 0.002  # each servo_cp's tensions move this fraction toward the middle of the range
@@ -91,7 +93,8 @@ class Safety:
     unusable_samples: int = 20  # spring sensors unusable this many samples in a row: FAULT
     # A servo setpoint further (any motor) from the present target than this is refused. None: as
     # far as the servo follows in the watchdog's time (servo_speed x top speed x watchdog_s; 3 rad
-    # on bench II's motors), so that a stream whose gaps the watchdog lets by is never refused.
+    # on bench II's motors), so that a stream whose gaps the watchdog lets by is not refused, and
+    # SERVO_STEP_MAX_RAD at most whatever the watchdog.
     servo_step_rad: float | None = None
     servo_speed: float = 0.5  # servo targets are followed no faster than this fraction of each motor's top speed
     move_speed_m_s: float = 5e-3  # a move_cp's P, at its fastest
@@ -161,7 +164,7 @@ class Actuator:
         self.t_min, self.t_max = self.planner.t_min, self.planner.t_max
         s = self.safety
         self._servo_step = (
-            s.servo_speed * self._speed * s.watchdog_s
+            np.minimum(s.servo_speed * self._speed * s.watchdog_s, SERVO_STEP_MAX_RAD)
             if s.servo_step_rad is None
             else np.full(mech.n_cables, s.servo_step_rad)
         )
@@ -188,7 +191,9 @@ class Actuator:
         self._servo: np.ndarray | None = None  # the newest servo target (rad)
         self._servo_at = 0.0  # host monotonic time it came
         self._servo_t = 0.0  # device time (s) of the cycle that took it
-        self._servo_rate = np.zeros(mech.n_cables)  # rad/s, the stream's between its last two setpoints
+        self._servo_rate = np.zeros(mech.n_cables)  # rad/s, the stream's between its last two cycles' setpoints
+        self._servo_dt = 0.0  # s between those two cycles (0: no rate)
+        self._servo_base = np.zeros(mech.n_cables)  # the earlier cycle's setpoint
         self._disagree = 0
         self._unusable = 0
         self._measured_tip: np.ndarray | None = None  # P, m, B frame: the newest valid reading's
@@ -200,6 +205,8 @@ class Actuator:
         self._refusal_said = -math.inf
         self._lock = threading.Lock()  # one command checked at a time
         self._stopping = False  # a disable or halt is queued (set by any thread, cleared by the loop's)
+        self._disable_seq = -1  # the cycle before the newest disable came
+        self._hold_goal: np.ndarray | None = None  # after the watchdog: the newest setpoint, reached then held
 
     # --- What the loop and every consumer read -------------------------------------------------
 
@@ -376,17 +383,24 @@ class Actuator:
     def disable(self, source: str = "local") -> None:
         """Disable the drives now, from this thread; the loop holds from its next sample (queued
         behind what came before it, so that an enable sent earlier cannot undo it)."""
+        self._disable_seq = self._seq  # the last cycle before it came: the "disabled" event says it
+        self._commands.append(("disable", None, source))  # first: the loop's _stop clears _stopping
         self._stopping = True  # the drives are off on purpose: not a fault of theirs
-        self.drives.disable()
-        self._commands.append(("disable", None, source))
         commands_log.info("disable from %s", source)
+        try:
+            self.drives.disable()
+        except DriverError as exc:  # not confirmed: the loop's _stop tries again, and FAULTs saying so
+            log.error("motors: the drives did not confirm their disable: %s", exc)
 
     def halt(self, reason: str) -> None:
         """Stop the motors now, from this thread, and FAULT with ``reason`` at the loop's next sample
         (the acquisition's own fault, or its end)."""
-        self._stopping = True
-        self.drives.disable()
         self._commands.append(("fault", reason, "service"))
+        self._stopping = True
+        try:
+            self.drives.disable()
+        except DriverError as exc:  # the loop's _stop tries again, and says it
+            log.error("motors: the drives did not confirm their disable: %s", exc)
         if self.state is not State.FAULT:
             self.state, self.fault, self.busy = State.FAULT, reason, False  # said at once: no sample may come
         log.error("motors stopped: %s", reason)
@@ -458,7 +472,7 @@ class Actuator:
 
     def _apply(self, command: str, arg: Any, source: str, now: float) -> None:
         if command == "disable":
-            self._stop(State.DISABLED, "", "disabled")
+            self._stop(State.DISABLED, "", "disabled", came_after_seq=self._disable_seq)
             return
         if command == "fault":
             self._stop(State.FAULT, arg, "fault")
@@ -488,6 +502,7 @@ class Actuator:
         if self.state is not State.ENABLED:  # came while the motors were being stopped
             self._event("refused", command=command, source=source, reason=f"the motors are {self.state.value}")
             return
+        self._hold_goal = None
         if command in ("home", "move_jp", "servo_jp"):
             self._plan = None  # the tensions are what the joints make them: measured from here
         if command == "home":
@@ -514,11 +529,19 @@ class Actuator:
     def _take_servo(self, angles: np.ndarray, now: float, mode: str) -> None:
         """A servo setpoint taken at device time ``now``: the stream's rate from the one before it."""
         dt = now - self._servo_t
-        if self._servo is not None and self.mode == mode and 0.0 < dt <= SERVO_RATE_GAP_S:
-            self._servo_rate = (angles - self._servo) / dt
+        last = self._servo
+        same = last is not None and self.mode == mode
+        if last is not None and same and 0.0 < dt <= SERVO_RATE_GAP_S:
+            self._servo_rate, self._servo_dt = (angles - last) / dt, dt
+            self._servo_base = last
+        elif same and dt == 0.0 and self._servo_dt > 0.0:  # another in the same cycle: from the last cycle's
+            self._servo_rate = (angles - self._servo_base) / self._servo_dt
         else:
-            self._servo_rate = np.zeros_like(angles)
-        self._servo, self._servo_t = angles, now
+            self._servo_rate, self._servo_dt = np.zeros_like(angles), 0.0
+            self._servo_base = angles
+        if dt != 0.0 or not same:
+            self._servo_t = now
+        self._servo = angles
 
     def _joint_path(self, goal: np.ndarray, kind: str) -> _Trajectory:
         start = self.target.copy()
@@ -529,6 +552,8 @@ class Actuator:
 
     def _follow(self, reading: Reading, now: float) -> None:
         traj = self._trajectory
+        # At most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to.
+        step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
         if traj is not None:
             if math.isnan(traj.started):
                 traj.started = now
@@ -544,18 +569,24 @@ class Actuator:
             if time.monotonic() - self._servo_at > self.safety.watchdog_s:
                 self._event(
                     "watchdog",
-                    reason=f"no {self.mode} setpoint for {self.safety.watchdog_s:g} s: holding",
+                    reason=f"no {self.mode} setpoint for {self.safety.watchdog_s:g} s: holding at the newest",
                 )
-                self.mode, self._servo = "hold", None
-            else:  # at most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to
-                step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
-                # Between setpoints the stream is carried on at its rate, for SERVO_AHEAD_S: setpoints
-                # that come two or three to a cycle (a USB device's frames, a busy host) make a ramp,
-                # not a staircase, of the drives' targets. Later than that the stream has stopped (or
-                # stalls) and the target is its newest setpoint: where the watchdog holds.
-                ahead = now - self._servo_t
-                goal = self._servo + self._servo_rate * ahead if ahead <= SERVO_AHEAD_S else self._servo
+                # Held where the newest setpoint is (reached at the servo's speed, if the target lags),
+                # which is what setpoint_cp says.
+                self.mode, self._hold_goal, self._servo = "hold", self._servo, None
+                self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
+            else:
+                # Between setpoints the stream is carried on at its rate, as far ahead as its setpoints
+                # come apart and SERVO_AHEAD_S at most, then held there until the next: setpoints that
+                # come two or three to a cycle (a USB device's frames, a busy host) make a ramp, not a
+                # staircase, of the drives' targets, and a slower stream never makes them turn back.
+                ahead = min(max(now - self._servo_t, 0.0), self._servo_dt, SERVO_AHEAD_S)
+                goal = np.clip(self._servo + self._servo_rate * ahead, self._lo, self._hi)
                 self.target = self.target + np.clip(goal - self.target, -step, step)
+        elif self.mode == "hold" and self._hold_goal is not None:
+            self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
+            if np.array_equal(self.target, self._hold_goal):
+                self._hold_goal = None
         self._last_t = now
         self.drives.command(self.target)
 
@@ -590,15 +621,20 @@ class Actuator:
     def _fault(self, reason: str) -> None:
         self._stop(State.FAULT, reason, "fault")
 
-    def _stop(self, state: State, reason: str, event: str) -> None:
+    def _stop(self, state: State, reason: str, event: str, **fields: Any) -> None:
         self._stopping = False
-        self.drives.disable()
+        try:
+            self.drives.disable()
+        except DriverError as exc:  # not confirmed: whatever was asked, this is a fault
+            state, event = State.FAULT, "fault"
+            reason = (reason + "; " if reason else "") + f"the drives did not confirm their disable ({exc})"
         self.state, self.fault = state, reason
         self.mode, self.busy, self._trajectory, self._servo = "hold", False, None, None
         self.target = self.drive_state.position_rad.copy()
         if reason:
             log.error("motors stopped: %s", reason)
-        self._event(event, state=state.value, **({"reason": reason} if reason else {}))
+        self._hold_goal = None
+        self._event(event, state=state.value, **({"reason": reason} if reason else {}), **fields)
 
     def _event(self, kind: str, **fields: Any) -> None:
         if self.on_event is not None:

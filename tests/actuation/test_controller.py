@@ -4,6 +4,7 @@ order): the goals it takes and refuses, and its safety, against the simulator's 
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
@@ -13,7 +14,7 @@ import pytest
 from daq_service.actuation.controller import Actuator, Refused, Safety, State
 from daq_service.actuation.drives import DriveState, SimulatedDrives, winding_resolution_m
 from daq_service.pipeline import Pipeline
-from drivers.base import Sample, Status
+from drivers.base import DriverError, Sample, Status
 from drivers.sim import SimDriver
 from estimators.estimator import Estimator
 from estimators.mechanism import load_mechanism
@@ -254,6 +255,35 @@ def test_a_servo_setpoint_that_jumps_is_refused():
     assert 0.0 < rig.act.target[0] <= 5 * 0.5 * 60.0 * 1e-3 + 1e-12  # 30 mrad a cycle at most
     rig.run(100)
     assert rig.act.state is State.ENABLED and abs(rig.bench.motors.angles[0] - 0.5) < 1e-3
+
+
+class UnconfirmedDisable(SimulatedDrives):
+    """The simulator's drives, whose disable is not confirmed (a CiA 402 drive whose statusword never
+    leaves operation enabled) once asked."""
+
+    failing = False
+
+    def disable(self) -> None:
+        super().disable()
+        if self.failing:
+            raise DriverError("node 3 is still in operation enabled 1 s after 'disable operation'")
+
+
+def test_a_disable_the_drives_do_not_confirm_is_a_fault_and_the_checks_go_on():
+    rig = Rig(drives=UnconfirmedDisable)
+    rig.ready()
+    rig.drives.failing = True
+    rig.act.disable("test")  # said in the log, not raised to the caller
+    rig.run(1)
+    assert rig.act.state is State.FAULT and "did not confirm their disable" in rig.act.fault, rig.act.fault
+    # Enabled again, the safety checks are back: a load beyond the range faults on its tension.
+    rig.drives.failing = False
+    rig.command("state_command", {"command": "enable"})
+    rig.run(2)
+    assert rig.act.state is State.ENABLED
+    rig.bench.set_load(np.array([0.0, 0.0, -60.0]))
+    rig.run(2000, until=lambda: rig.act.state is State.FAULT)
+    assert rig.act.state is State.FAULT and re.search(r"N, (above its maximum|below its minimum)", rig.act.fault)
 
 
 class SlippingEncoder(SimulatedDrives):

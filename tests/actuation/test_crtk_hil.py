@@ -204,12 +204,14 @@ def test_servo_cp_tracks_a_1_mm_circle_and_the_force_reads_through_it(console, p
     summary = json.loads(out.splitlines()[-1])
     hold = c.wait_event("watchdog", n_events, timeout=10)
     held = c.actuation()
+    time.sleep(0.3)
+    held_at = np.array(c.truth()["tip"])  # before the load comes off
     c.http.post(f"{c.url}/api/v1/sim/load", json={"force": None}, headers={"Authorization": f"Bearer {TOKEN}"})
     with c.lock:
         sp, cf = dict(c.setpoint_cp), dict(c.cf)
         events = c.events[n_events:]
     assert not [e for e in events if e["event"] in ("fault", "refused")], events
-    assert summary["sent"] == SECONDS * RATE and not summary["refused_or_fault"]
+    assert summary["sent"] == SECONDS * RATE and not summary["stopped_by"]
     # Tracking over the turns after the first (its first setpoints are caught up from where P was):
     # P at a sample against the setpoint its drives were following then (taken the cycle before:
     # one cycle of any sampled loop's delay), and against the console's circle at that sample's
@@ -245,8 +247,10 @@ def test_servo_cp_tracks_a_1_mm_circle_and_the_force_reads_through_it(console, p
     assert np.linalg.norm(mean_after - load) < 0.01 * np.linalg.norm(load)
     # The watchdog held: after its event, the drives' targets stay where they were.
     later = c.actuation()
-    assert hold["reason"] == "no servo_cp setpoint for 0.1 s: holding"
+    assert hold["reason"] == "no servo_cp setpoint for 0.1 s: holding at the newest"
     assert held["mode"] == later["mode"] == "hold" and held["setpoint_js"] == later["setpoint_js"]
+    last = sp[max(sp)]  # P is held at the newest setpoint, as setpoint_cp says
+    assert np.linalg.norm(held_at - last) < 20e-6, (held_at, last)
 
 
 def test_a_goal_outside_the_workspace_is_refused_and_nothing_moves(console):
@@ -273,10 +277,11 @@ def test_disable_stops_the_motors_within_one_control_cycle(console):
     wait_until(lambda: max(c.motor_velocity) > disabled["seq"] + 5, 10)
     with c.lock:
         v = dict(c.motor_velocity)
-    moving = [s for s in v if s < disabled["seq"] and np.abs(v[s]).max() > 0.1]
+    came = disabled["came_after_seq"]  # the last cycle before the disable came
+    moving = [s for s in v if s <= came and np.abs(v[s]).max() > 0.1]
     assert moving, "the motors were not moving before the disable"
-    after = [s for s in v if s > disabled["seq"] and np.abs(v[s]).max() != 0.0]
-    assert not after, f"moving at samples {after[:5]} after the disable at {disabled['seq']}"
+    after = [s for s in v if s > came + 1 and np.abs(v[s]).max() != 0.0]  # one control cycle
+    assert not after, f"moving at samples {after[:5]}: the disable came after sample {came}"
     assert c.state.get("state") == "DISABLED"
 
 
@@ -369,11 +374,11 @@ def test_only_the_console_the_access_control_names_may_command(procs, tmp_path):
         out, err = p.communicate(timeout=60)
         return p.returncode, out, err
 
-    # console-2 is a console: it reads (its circle starts from measured_cp, got through the ACL) ...
+    # console-2 is a console: it reads (the operating state, through the access control) ...
     def reads() -> bool:
         assert svc.poll() is None, svc.stderr.read()
-        _, out, _ = crtk_as("console-2", "circle", "--duration", "0.2")
-        return "t0" in out
+        rc, out, _ = crtk_as("console-2", "status")
+        return rc == 0 and json.loads(out)["state"] == "DISABLED"
 
     wait_until(reads, 60)
     # ... but what it puts on a command key is never routed: no answer, and the motors stay disabled.
