@@ -127,6 +127,7 @@ def screenshot_path(tmp_path: Path, suffix: str = "") -> Path:
 def test_the_dashboard_live_tare_and_calibration(service, tmp_path):
     with dashboard(service, viewport={"width": 1400, "height": 1000}) as (page, errors):
         wait_until(lambda: text(page, "state") == "ENABLED", timeout=20)
+        assert page.get_by_test_id("motors").is_hidden()  # a sensing bench: no motors card
         assert "mm2_bench_ii" in text(page, "mechanism")
 
         # Springs 10 % stiffer than the file says: untared, the estimate is invalid; the tare

@@ -101,6 +101,7 @@ class MechanismOut(BaseModel):
     preload_n: list[float] = Field(description="each cable's preload, N")
     simulated: bool = Field(description="the driver is the simulated bench")
     protocols: list[str] = Field(description="packaged experiment protocols for this mechanism")
+    actuated: bool = Field(description="the service drives motors on its cables (/api/v1/actuation)")
 
 
 @router.get(
@@ -121,6 +122,7 @@ def mechanism(service: ServiceDep) -> MechanismOut:
         preload_n=m.preload.tolist(),
         simulated=service.sim_bench is not None,
         protocols=[p for p, proto in _protocols_for(m.name)],
+        actuated=service.actuator is not None,
     )
 
 

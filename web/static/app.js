@@ -534,6 +534,50 @@ async function loadCalibration() {
     "no calibration active");
 }
 
+// ---- the motors (a mechanism with motors only) -----------------------------------------------------
+const act = { status: null };
+const ACTUATION_MS = 500;
+async function loadActuation() {
+  let d;
+  try { d = await call("GET", "/actuation"); }
+  catch (e) {
+    put($("act-status"), `motors: not known just now (${e.message})`);
+    return setTimeout(loadActuation, ACTUATION_MS);
+  }
+  act.status = d;
+  $("motors-card").hidden = false;
+  put($("act-state"), d.state + (d.fault ? ` (${d.fault})` : ""));
+  put($("act-homed"), d.is_homed ? "homed" : "not homed");
+  put($("act-busy"), d.is_busy ? "busy" : "idle");
+  put($("act-mode"), d.mode);
+  put($("act-goal"), d.setpoint_cp ? d.setpoint_cp.position.map((v) => fmt(v * 1e3, 3)).join(", ") : "–");
+  put($("act-drives"), `drives: ${d.drives}; tensions kept within ${d.tension_range_n.join("–")} N; watchdog ${d.watchdog_s} s`);
+  const m = d.motors, names = (live.mech && live.mech.cables) || m.position.map((_, i) => `${i + 1}`);
+  $("motors-table").tBodies[0].innerHTML = m.position.map((p, i) => `<tr><th scope="row">${names[i]}</th>` +
+    `<td>${fmt(p, 4)}</td><td>${fmt(d.setpoint_js.position[i], 4)}</td><td>${fmt(m.velocity[i], 3)}</td>` +
+    `<td>${fmt(m.effort[i] * 1e3, 1)}</td></tr>`).join("");
+  setTimeout(loadActuation, ACTUATION_MS);
+}
+async function actuate(command, body, said) {
+  try {
+    await call("POST", `/actuation/${command}`, body);
+    put($("act-status"), said);
+  } catch (e) { put($("act-status"), `${command} refused: ${e.message}`); }
+}
+for (const what of ["enable", "home", "pause", "resume", "disable"]) {
+  $(`act-${what}`).onclick = () => actuate("state_command", { command: what }, `${what}: sent`);
+}
+$("move-go").onclick = () => {
+  const d = ["x", "y", "z"].map((a) => parseFloat($(`move-${a}`).value));
+  if (!d.every(Number.isFinite)) return put($("act-status"), "give x, y and z in mm (0 for none)");
+  const s = act.status, r = live.last && live.last.reading;
+  const from = s && s.setpoint_cp ? s.setpoint_cp.position : r && r.valid ? r.position : null;
+  if (!from) return put($("act-status"), "P's position is not known yet: enable, home, and wait for a valid reading");
+  const goal = from.map((v, i) => v + d[i] * 1e-3);
+  actuate("move_cp", { position: goal, orientation: [0, 0, 0, 1] },
+    `move_cp to ${goal.map((v) => fmt(v * 1e3, 3)).join(", ")} mm: sent`);
+};
+
 // ---- gravity and A's mass ------------------------------------------------------------------------
 const grav = { tare: null, session: null };
 const angleDeg = (a, b) => {
@@ -806,6 +850,7 @@ async function start() {
   loadMass().catch((e) => massMessage(`A's mass in use: not known (${e.message})`));
   const gravityLoop = () => loadGravity().catch((e) => put($("grav-source"), `not known (${e.message})`)).finally(() => setTimeout(gravityLoop, 1000));
   gravityLoop();
+  if (mech.actuated) loadActuation();
   followLiveRun();
 }
 
