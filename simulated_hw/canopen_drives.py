@@ -197,7 +197,12 @@ class CanopenDriveSimulator:
     def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position (counts), velocity (counts/s), torque (per thousand of rated) of every motor, now."""
         m = self.motors
-        counts = np.clip(m.encoder_counts(), *INT32)
+        # A drive's servo runs in real time; the bench's steps may come late (the loop behind on a
+        # busy host, then catching up): the shaft is where its last step left it, carried on at its
+        # velocity to now, as the drive would have it.
+        late = min(max(time.monotonic() - m.stepped_at, 0.0), MAX_INTERPOLATION_S) if m.enabled else 0.0
+        angles = m.angles + m.velocities * late
+        counts = np.clip(np.rint(angles * (COUNTS_PER_REV / (2.0 * math.pi))), *INT32).astype(np.int64)
         velocity = np.clip(np.rint(m.velocities / self._rad_per_count), *INT32).astype(np.int64)
         torque = np.clip(np.rint(m.torques / self.rated_torque_nm * 1000.0), -32768, 32767).astype(np.int64)
         return counts, velocity, torque

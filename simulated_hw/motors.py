@@ -54,6 +54,7 @@ class SimulatedMotors:
         # (from rad, to rad, clock s at its start, s long): a target reached along a line over a period
         self._ramp: tuple[np.ndarray, np.ndarray, float, float] | None = None
         self._clock = clock
+        self.stepped_at = clock()  # the clock at the last step
         self._enabled = False
         self._lock = threading.Lock()
 
@@ -102,6 +103,7 @@ class SimulatedMotors:
 
     def step(self, dt: float, tensions: np.ndarray) -> None:
         """Advance the shafts by dt (s) under their cables' tensions (N)."""
+        self.stepped_at = self._clock()
         with self._lock:
             if self._ramp is not None:  # along the interpolation, as far as the clock has come
                 start, goal, since, over = self._ramp

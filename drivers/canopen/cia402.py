@@ -63,7 +63,6 @@ import socket
 import struct
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -96,8 +95,6 @@ CW_ENABLE_OPERATION = 0x0F
 CW_FAULT_RESET = 0x80  # on its rising edge
 SW_FAULT = 0x0008  # statusword bit 3
 MODE_CSP = 8  # 0x6060: cyclic synchronous position
-COMMAND_SHARE = 0.8  # targets are sent at most once in this share of a SYNC period
-SYNC_GUARD_S = 2e-4  # a TPDO comes at least this long after its SYNC (transmission of SYNC and TPDO)
 NMT_OPERATIONAL = 5
 
 RPDO1 = struct.Struct("<Hi")  # controlword, target position: the layout written at start
@@ -269,17 +266,17 @@ class CanopenDrives:
         self._tpdo2_count = np.zeros(n, dtype=np.int64)
         now = time.monotonic()
         self._tpdo_at = np.full(n, now)  # a silence is counted from the start
-        self._sent: deque[tuple[float, np.ndarray]] = deque(maxlen=16)  # (host time, counts) of targets sent
-        self._taken = np.zeros(n, dtype=np.int64)  # counts: the target each drive took at its last SYNC
-        self._taken_known = np.zeros(n, dtype=bool)
-        self._ramp = np.zeros(n, dtype=np.int64)  # counts: that target less the one of the SYNC before
+        self._cycle = 0  # the newest SYNC cycle seen (the highest TPDO1 count)
+        self._last_sent: np.ndarray | None = None  # counts: the targets sent last (taken at the next SYNC)
+        self._taken: dict[int, np.ndarray | None] = {}  # SYNC cycle -> the targets the drives took at it
+        self._ramp = np.zeros(n, dtype=np.int64)  # counts: each drive's target at its last SYNC less the one before
+        self._next: np.ndarray | None = None  # counts: the newest target given, sent at the next cycle
         self._heartbeat_at = np.full(n, now)
         self._nmt = [0] * n
         self._emcy: list[EmcyError | None] = [None] * n
         self._op_lock = threading.RLock()  # one enable or disable at a time
         self._tx_lock = threading.Lock()  # _enabled, _controlword and the RPDOs sent with them
         self._enabled = False
-        self._commanded_at = -math.inf  # host monotonic time of the last target sent
         self._controlword = [CW_DISABLE_VOLTAGE] * n
         self._closed = False
         self._network = canopen.Network(open_bus(bus))
@@ -427,13 +424,18 @@ class CanopenDrives:
             self._statusword[k], self._position[k] = statusword, position
             self._tpdo1_count[k] += 1
             self._tpdo_at[k] = now
-            # The target this SYNC gave the drive: the last sent before it (SYNC_GUARD_S before this
-            # TPDO, which follows its SYNC); the drive goes from the one before to it over a period.
-            taken = next((c[k] for t, c in reversed(self._sent) if t < now - SYNC_GUARD_S), None)
-            if taken is not None:
-                self._ramp[k] = taken - self._taken[k] if self._taken_known[k] else 0
-                self._taken[k], self._taken_known[k] = taken, True
+            cycle = int(self._tpdo1_count[k])
+            new_cycle = cycle > self._cycle
+            if new_cycle:  # this SYNC's first TPDO1: the drives took the targets sent since the last
+                self._cycle = cycle
+                self._taken[cycle] = self._last_sent
+                self._taken.pop(cycle - 4, None)
+            # The drive goes from the target of the SYNC before toward this SYNC's, over a period.
+            taken, before = self._taken.get(cycle), self._taken.get(cycle - 1)
+            self._ramp[k] = taken[k] - before[k] if taken is not None and before is not None else 0
             self._received.notify_all()
+        if new_cycle:
+            self._send_next()
 
     def _on_tpdo2(self, k: int, pdo_map: PdoMap) -> None:
         velocity, torque = TPDO2.unpack_from(pdo_map.data)
@@ -496,7 +498,7 @@ class CanopenDrives:
                 self._await_tpdos(2, deadline)
             with self._tx_lock:  # what every later RPDO carries (the loop may not have run at all)
                 self._controlword = [CW_ENABLE_OPERATION] * self.n
-                self._enabled = True
+                self._enabled, self._next = True, None
 
     def disable(self) -> None:
         """Every drive to disable operation (switched on: holding, see the module) at the next SYNC;
@@ -525,21 +527,27 @@ class CanopenDrives:
                 self._await_tpdos(2, deadline)
 
     def command(self, position_rad: np.ndarray) -> None:
-        """Each drive's next target angle (rad), sent now in its RPDO1 and taken at the next SYNC;
-        nothing is sent while the drives are not enabled, nor sooner than ``COMMAND_SHARE`` of a SYNC
-        period after the last sent (a caller at the sample rate sends about once a SYNC)."""
+        """Each drive's next target angle (rad): the newest given is sent once a SYNC, in each drive's
+        RPDO1 right after that SYNC's first TPDO1, and taken at the SYNC after (a caller at the
+        sample rate loads the bus no more than one at the SYNC's); nothing while not enabled."""
         target = np.asarray(position_rad, dtype=float)
         if target.shape != (self.n,) or not np.all(np.isfinite(target)):
             raise ValueError(f"a drive target of shape {target.shape}: give {self.n} finite angles (rad)")
         self._check_open()
-        now = time.monotonic()
-        if now - self._commanded_at < COMMAND_SHARE * self._sync_period:
-            return  # called faster than SYNC (a control loop at the sample rate): the bus is not loaded for it
         counts = np.clip(np.rint(target / self._rad_per_count), *INT32).astype(np.int64)
         with self._tx_lock:
             if self._enabled:
-                self._send(self._controlword, counts)
-                self._commanded_at = now
+                self._next = counts
+
+    def _send_next(self) -> None:
+        """The newest target, once a SYNC (from the network's thread, at the SYNC's first TPDO1)."""
+        with self._tx_lock:
+            if not self._enabled or self._next is None or self._closed:
+                return
+            try:
+                self._send(self._controlword, self._next)
+            except CanopenDriveError as e:  # said by the silence that follows (state's link faults)
+                log.warning("%s", e)
 
     def state(self) -> DriveState:
         """The last TPDOs in SI (the angle carried on to now along the drive's interpolation), and a fault
@@ -598,7 +606,7 @@ class CanopenDrives:
                 pdo_map.data[:] = RPDO1.pack(controlwords[k], int(counts[k]))
                 pdo_map.transmit()
             with self._lock:
-                self._sent.append((time.monotonic(), np.array(counts, dtype=np.int64)))
+                self._last_sent = np.array(counts, dtype=np.int64)
         except (can.CanError, OSError) as e:
             raise CanopenDriveError(f"{self._where}: sending RPDOs failed ({_one_line(e)}): check the bus") from None
 
