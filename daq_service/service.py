@@ -30,7 +30,7 @@ from estimators.mechanism import Mechanism, load_mechanism
 
 if TYPE_CHECKING:
     from daq_service.actuation.controller import Actuator
-    from daq_service.actuation.crtk import CrtkCommands
+    from daq_service.actuation.crtk import CrtkCommands, Dispatch
     from daq_service.actuation.drives import Drives
     from daq_service.recording.process import RecorderProcess
     from daq_service.ros2.rmw_zenoh import Ros2Node
@@ -220,6 +220,7 @@ class Service:
         self.actuator: Actuator | None = self._actuator(settings) if self.mechanism.motors is not None else None
         self.pipeline.actuator = self.actuator
         self.crtk: CrtkCommands | None = None
+        self.dispatch: Dispatch | None = None  # commands from zenoh's keys and ROS 2's topics, to the actuator
         if settings.actuation.accept_commands and self.actuator is None:
             raise ValueError(
                 f"actuation.accept_commands (--accept-commands): mechanism {self.mechanism.name!r} has no motors; "
@@ -288,11 +289,16 @@ class Service:
             self.pipeline.sinks.append(InlineRunner(zsink))
             self._event_sinks.append(zsink.event)
             if self.actuator is not None and settings.actuation.accept_commands:
-                from daq_service.actuation.crtk import CrtkCommands
+                from daq_service.actuation.crtk import CrtkCommands, Dispatch
 
-                self.crtk = CrtkCommands(self.session, settings.device_id, self.actuator)
+                self.dispatch = Dispatch(self.actuator)
+                self.crtk = CrtkCommands(self.session, settings.device_id, self.dispatch)
             if self.ros_domain_id is not None:
                 self._add_ros2(self.ros_domain_id)
+                if self.dispatch is not None and self.ros2_node is not None:  # the same commands, as ROS 2 topics
+                    from daq_service.ros2.commands import Ros2Commands
+
+                    Ros2Commands(self.ros2_node, self.dispatch)
             if self.gravity_source == "arm":
                 g = settings.gravity
                 assert g.arm_key is not None  # the settings refuse an arm without its key
@@ -501,6 +507,8 @@ class Service:
         gc.unfreeze()  # what start froze can be collected again
         if self.crtk is not None:
             self.crtk.close()
+        if self.dispatch is not None:
+            self.dispatch.close()
         if self.actuator is not None:
             self.actuator.drives.close()  # disabled by the pipeline's stop: the transport let go
         if self.drive_sim is not None:

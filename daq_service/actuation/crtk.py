@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from typing import Any
 
 import orjson
 import zenoh
@@ -33,33 +34,31 @@ from daq_service.sinks.zenoh_sink import key
 log = logging.getLogger(__name__)
 
 
-class CrtkCommands:
-    """The command keys' subscribers, feeding one ``Actuator``."""
+class Dispatch:
+    """Commands to one ``Actuator`` from any transport: servo setpoints newest-wins, on a thread of
+    their own; the others in order, as they come. Each comes with a ``decode`` that makes its body
+    (JSON, CDR) only when it is taken, so that a setpoint overtaken costs nothing to decode."""
 
-    def __init__(self, session: zenoh.Session, device_id: str, actuator: Actuator) -> None:
+    def __init__(self, actuator: Actuator) -> None:
         self.actuator = actuator
         self.received = 0
         self.refused = 0
         self.superseded = 0  # servo setpoints overtaken by a newer one before they were taken
-        self._newest: dict[str, tuple[bytes, str]] = {}  # servo key -> its newest (body, source)
+        self._newest: dict[str, tuple[Callable[[], Any], str]] = {}  # servo key -> its newest (decode, source)
         self._ready = threading.Event()
         self._stop = False
         self._servo_thread = threading.Thread(target=self._serve, name="crtk-servo", daemon=True)
         self._servo_thread.start()
-        self._subs = [session.declare_subscriber(key(device_id, c), self._handler(c)) for c in COMMANDS]
 
-    def _handler(self, command: str) -> Callable[[zenoh.Sample], None]:
-        def on(sample: zenoh.Sample) -> None:
-            self.received += 1
-            if command.startswith("servo_"):
-                if self._newest.get(command) is not None:
-                    self.superseded += 1
-                self._newest[command] = (sample.payload.to_bytes(), _source(sample))
-                self._ready.set()
-                return
-            self._take(command, sample.payload.to_bytes(), _source(sample))
-
-        return on
+    def offer(self, command: str, decode: Callable[[], Any], source: str) -> None:
+        self.received += 1
+        if command.startswith("servo_"):
+            if self._newest.get(command) is not None:
+                self.superseded += 1
+            self._newest[command] = (decode, source)
+            self._ready.set()
+            return
+        self._take(command, decode, source)
 
     def _serve(self) -> None:
         while True:
@@ -72,12 +71,12 @@ class CrtkCommands:
                 if item is not None:
                     self._take(command, *item)
 
-    def _take(self, command: str, raw: bytes, source: str) -> None:
+    def _take(self, command: str, decode: Callable[[], Any], source: str) -> None:
         try:
-            body = orjson.loads(raw)
-        except orjson.JSONDecodeError as exc:
+            body = decode()
+        except ValueError as exc:
             self.refused += 1
-            why = f"{command}: the body is not JSON ({exc}): give a JSON object"
+            why = f"{command}: {exc}"
             log.warning("refused %s from %s: %s", command, source, why)
             self.actuator.refuse(command, source, why)
             return
@@ -89,11 +88,35 @@ class CrtkCommands:
             self.refused += 1  # the actuator published the event with the reason
 
     def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
         self._stop = True
         self._ready.set()
         self._servo_thread.join(2.0)
+
+
+class CrtkCommands:
+    """The command keys' subscribers (JSON), feeding a ``Dispatch``."""
+
+    def __init__(self, session: zenoh.Session, device_id: str, dispatch: Dispatch) -> None:
+        self.dispatch = dispatch
+        self._subs = [session.declare_subscriber(key(device_id, c), self._handler(c)) for c in COMMANDS]
+
+    def _handler(self, command: str) -> Callable[[zenoh.Sample], None]:
+        def on(sample: zenoh.Sample) -> None:
+            raw = sample.payload.to_bytes()
+            self.dispatch.offer(command, lambda: _json(raw), _source(sample))
+
+        return on
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def _json(raw: bytes) -> Any:
+    try:
+        return orjson.loads(raw)
+    except orjson.JSONDecodeError as exc:
+        raise ValueError(f"the body is not JSON ({exc}): give a JSON object") from None
 
 
 def _source(sample: zenoh.Sample) -> str:

@@ -5,7 +5,8 @@
     measured_cp            geometry_msgs/msg/PoseStamped     P's position in B, A's orientation in B
     measured_js            sensor_msgs/msg/JointState        cables as joints: length (m) as position,
                                                              its rate (m/s) as velocity, tension (N) as effort
-    operating_state        crtk_msgs/msg/OperatingState      DISABLED, ENABLED or FAULT; is_homed true, is_busy false
+    operating_state        crtk_msgs/msg/OperatingState      DISABLED, ENABLED or FAULT; is_homed, is_busy (a
+                                                             sensor's: true, false)
 
 Every header's ``frame_id`` is the mechanism's base frame (its file's ``frame_id``, "B" unless it
 says). The stamp is the host's time of the frame's arrival (the JSON streams' ``t``); an invalid
@@ -112,8 +113,8 @@ class RosEncoder:
             effort=np.asarray(e.tensions, float),
         )
 
-    def operating_state(self, state: str, t: float) -> Any:
-        return self._operating_state(header=self.header(t), state=state, is_homed=True, is_busy=False)
+    def operating_state(self, state: str, t: float, is_homed: bool = True, is_busy: bool = False) -> Any:
+        return self._operating_state(header=self.header(t), state=state, is_homed=is_homed, is_busy=is_busy)
 
     @staticmethod
     def cdr(message: Any) -> bytes:

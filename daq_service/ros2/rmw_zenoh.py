@@ -110,6 +110,7 @@ class Ros2Node:
         if lowpass is not None:
             topics.insert(1, "measured_cf_filtered")
         self._pub: dict[str, tuple[Any, bytes, list[int]]] = {}
+        self._subs: list[Any] = []  # subscribe's
         for topic in topics:
             self._pub[topic] = self._declare_publisher(topic, TYPES[topic])
         self.tare_service = None
@@ -146,6 +147,13 @@ class Ros2Node:
         self._tokens.append(self.session.liveliness().declare_token(token))
         return pub, gid(token), [0]
 
+    def subscribe(self, topic: str, type_name: str, handler: Callable[[zenoh.Sample], None]) -> None:
+        """A subscription of this node to ``<namespace>/<topic>`` (what ``ros2 topic info`` lists):
+        its data key's subscriber and its liveliness token (kind MS), both undeclared at close."""
+        entity_id, name = self._entity_id(), self.topic(topic)
+        self._subs.append(self.session.declare_subscriber(data_key(self.domain_id, name, type_name), handler))
+        self._tokens.append(self.session.liveliness().declare_token(self._token(entity_id, "MS", name, type_name)))
+
     def _declare_service(self, service: str, type_name: str, handler: Callable[[zenoh.Query], None]) -> Any:
         entity_id, name = self._entity_id(), self.topic(service)
         token = self._token(entity_id, "SS", name, type_name)
@@ -178,10 +186,12 @@ class Ros2Node:
             return
         last, last_t = None, 0.0
         while not self._stop.wait(0.05):
-            state = state_fn()["state"]
+            s = state_fn()
+            state = (s["state"], bool(s.get("is_homed", True)), bool(s.get("is_busy", False)))
             now = time.monotonic()
             if state != last or now - last_t > STATE_PERIOD_S:
-                self._publish("operating_state", serialize(self.encoder.operating_state(state, time.time())))
+                message = self.encoder.operating_state(state[0], time.time(), is_homed=state[1], is_busy=state[2])
+                self._publish("operating_state", serialize(message))
                 last, last_t = state, now
 
     def _on_tare(self, query: zenoh.Query) -> None:
@@ -221,5 +231,7 @@ class Ros2Node:
             self.tare_service.undeclare()
         for pub, _, _ in self._pub.values():
             pub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
         for token in self._tokens:
             token.undeclare()
