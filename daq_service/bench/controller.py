@@ -86,6 +86,7 @@ TARE_MAX_SIGMAS = 5.0
 # (daq-service experiment --protocol bench_ii --model paper).
 PLAUSIBLE_RELATIVE = {"exact": 0.25, "paper": 0.75}
 MAX_TARE_HISTORY = 100  # zeros kept for rollback
+HOME_TOLERANCE_RAD = 1e-3  # motors this near their zero are home for a tare (2.6 counts of 16,384 a turn)
 MAX_POINTS = 100  # points in one session
 MAX_SESSIONS = 200  # calibration sessions kept in memory (and loaded at start): the oldest unapplied go first
 
@@ -440,7 +441,21 @@ class BenchController:
             return tare
 
     def check_tare(self, allow_loaded: bool = False) -> None:
-        """What refuses a tare before any sample is averaged: a load hung on the simulator."""
+        """What refuses a tare before any sample is averaged: motors away from their zero, a load
+        hung on the simulator."""
+        actuator = self.pipeline.actuator
+        if actuator is not None:
+            # The zero is the springs' at the motors' zero (home): the estimator's reference. Taken
+            # elsewhere, the windings would be counted twice (measured: 18 N read with nothing hung).
+            angles = actuator.drive_state.position_rad
+            i = int(np.argmax(np.abs(angles)))
+            if actuator.busy or abs(float(angles[i])) > HOME_TOLERANCE_RAD:
+                cable = self.pipeline.estimator.mech.cable_names[i]
+                raise Conflict(
+                    f"the motors are away from home (cable {cable}'s at {angles[i]:.4g} rad"
+                    + (", moving" if actuator.busy else "")
+                    + "): send state_command home, and tare there (the zero is the springs' at the motors' zero)"
+                )
         if self.sim is not None and not allow_loaded:
             load = np.asarray(self.sim.hung_load(), float)
             if np.any(np.abs(load) > 1e-9):
