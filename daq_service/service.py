@@ -298,7 +298,7 @@ class Service:
                 if self.dispatch is not None and self.ros2_node is not None:  # the same commands, as ROS 2 topics
                     from daq_service.ros2.commands import Ros2Commands
 
-                    Ros2Commands(self.ros2_node, self.dispatch)
+                    Ros2Commands(self.ros2_node, self.dispatch, self.mechanism.frame_id, self.mechanism.cable_names)
             if self.gravity_source == "arm":
                 g = settings.gravity
                 assert g.arm_key is not None  # the settings refuse an arm without its key

@@ -49,6 +49,7 @@ from daq_service.actuation.drives import Drives, DriveState
 from daq_service.actuation.planner import Planner, parse_cp, parse_jp
 from drivers.base import DriverError
 from estimators.mechanism import Mechanism
+from estimators.statics import Model, solve_unloaded_balance
 
 if TYPE_CHECKING:
     from daq_service.reading import Reading
@@ -173,6 +174,10 @@ class Actuator:
         self._mid = np.full(mech.n_cables, (self.t_min + self.t_max) / 2)
         self._plan: np.ndarray | None = None  # N, the last solve's tensions (None: as measured)
         self._measured_tensions = mech.preload.copy()
+        # P and A at home (every motor at its zero): the mechanism's unloaded balance under its
+        # gravity, the estimator's reference; a move_cp after home starts from there.
+        p, S = solve_unloaded_balance(Model(mech))
+        self._home_cp = (p + S @ Model(mech).point_p, Rotation.from_matrix(S).as_quat())
         n = mech.n_cables
         # Owned by the loop's thread (read by others as whole references).
         self.state = State.DISABLED
@@ -507,7 +512,7 @@ class Actuator:
             self._plan = None  # the tensions are what the joints make them: measured from here
         if command == "home":
             self._trajectory = self._joint_path(np.zeros(self.mech.n_cables), "home")
-            self.mode, self.busy, self.setpoint_cp = "home", True, None
+            self.mode, self.busy, self.setpoint_cp = "home", True, self._home_cp
         elif command == "move_jp":
             self._trajectory = self._joint_path(arg, "move_jp")
             self.mode, self.busy, self.setpoint_cp = "move_jp", True, None

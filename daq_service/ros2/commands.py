@@ -2,8 +2,8 @@
 ``/miri/<device>`` (with ``--ros2`` and ``--accept-commands``), what a dVRK-style console publishes:
 
     /miri/<device>/state_command        crtk_msgs/msg/StringStamped   "enable" | "disable" | "home" | "pause" | "resume"
-    /miri/<device>/move_cp, servo_cp    geometry_msgs/msg/PoseStamped P in B (m), A's orientation (frame "B" or "")
-    /miri/<device>/move_jp, servo_jp    sensor_msgs/msg/JointState    position: the motors' angles (rad), in cable order
+    /miri/<device>/move_cp, servo_cp    geometry_msgs/msg/PoseStamped P in B (m), A's orientation (B's frame_id, or "")
+    /miri/<device>/move_jp, servo_jp    sensor_msgs/msg/JointState    the motors' angles (rad), by name or cable order
 
 Each message becomes the JSON command's body and goes to the same ``Dispatch`` (servo setpoints
 newest-wins), so that the checks, the refusals (an event on ``events``, and the JSON key) and the
@@ -28,11 +28,12 @@ TOPICS = {
     "move_jp": "sensor_msgs/msg/JointState",
     "servo_jp": "sensor_msgs/msg/JointState",
 }
-FRAMES = ("", "B")  # a pose's frame: B (the base), or unsaid
 
 
-def body_of(command: str, cdr: bytes) -> dict[str, Any]:
-    """A command's CDR message as its JSON body; a ValueError that names what is wrong."""
+def body_of(command: str, cdr: bytes, frame_id: str = "B", cables: tuple[str, ...] = ()) -> dict[str, Any]:
+    """A command's CDR message as its JSON body; a ValueError that names what is wrong. A pose is in
+    the base's frame (``frame_id``, the node's own headers', or unsaid); a JointState's ``name``
+    lists ``cables`` in any order (the angles are then put in cable order), or is empty."""
     type_name = TOPICS[command]
     try:
         msg = deserialize(cdr, type_name)
@@ -41,9 +42,20 @@ def body_of(command: str, cdr: bytes) -> dict[str, Any]:
     if command == "state_command":
         return {"command": msg.string}
     if command.endswith("_jp"):
-        return {"position": [float(x) for x in msg.position]}
-    if msg.header.frame_id not in FRAMES:
-        raise ValueError(f"a pose in frame {msg.header.frame_id!r}: give P in B (header.frame_id 'B')")
+        angles, names = [float(x) for x in msg.position], list(msg.name)
+        if not names:
+            return {"position": angles}
+        if sorted(names) != sorted(cables) or len(names) != len(angles):
+            raise ValueError(
+                f"joint names {names} with {len(angles)} positions: name each cable once ({', '.join(cables)}), "
+                "or leave name empty for cable order"
+            )
+        by_name = dict(zip(names, angles, strict=True))
+        return {"position": [by_name[c] for c in cables]}
+    if msg.header.frame_id not in ("", frame_id):
+        raise ValueError(
+            f"a pose in frame {msg.header.frame_id!r}: give P in the base's frame (header.frame_id {frame_id!r})"
+        )
     p, q = msg.pose.position, msg.pose.orientation
     return {"position": [p.x, p.y, p.z], "orientation": [q.x, q.y, q.z, q.w]}
 
@@ -51,15 +63,15 @@ def body_of(command: str, cdr: bytes) -> dict[str, Any]:
 class Ros2Commands:
     """The command topics' subscriptions of one ROS 2 node, feeding ``dispatch``."""
 
-    def __init__(self, node: Ros2Node, dispatch: Dispatch) -> None:
-        self.dispatch = dispatch
+    def __init__(self, node: Ros2Node, dispatch: Dispatch, frame_id: str, cables: tuple[str, ...]) -> None:
+        self.dispatch, self.frame_id, self.cables = dispatch, frame_id, cables
         for command, type_name in TOPICS.items():
             node.subscribe(command, type_name, self._handler(command))
 
     def _handler(self, command: str) -> Callable[[zenoh.Sample], None]:
         def on(sample: zenoh.Sample) -> None:
             raw = sample.payload.to_bytes()
-            self.dispatch.offer(command, lambda: body_of(command, raw), _source(sample))
+            self.dispatch.offer(command, lambda: body_of(command, raw, self.frame_id, self.cables), _source(sample))
 
         return on
 

@@ -30,12 +30,18 @@ def test_the_motors_card_enables_homes_moves_p_and_disables(procs, tmp_path):
         page.get_by_test_id("act-home").click()
         wait_until(lambda: text(page, "act-homed") == "homed", timeout=20)
         start = np.array(httpx.get(f"{base}/api/v1/sim/truth", timeout=5).json()["tip"])
-        page.get_by_test_id("move-x").fill("1")
+        page.get_by_test_id("move-x").fill("1,0")  # a decimal comma, as many keyboards write it
         page.get_by_test_id("move-go").click()
         wait_until(lambda: "move_cp to" in text(page, "act-status"), timeout=10)
-        wait_until(lambda: text(page, "act-goal") != NONE and text(page, "act-busy") == "idle", timeout=30)
-        goal = np.array([float(v) for v in text(page, "act-goal").split(",")]) * 1e-3
-        np.testing.assert_allclose(goal, start + np.array([1e-3, 0, 0]), atol=20e-6)  # from P as read after home
+        assert text(page, "act-goal") != NONE  # home's goal: P at the motors' zero
+
+        def shown_goal() -> np.ndarray:
+            return np.array([float(v) for v in text(page, "act-goal").split(",")]) * 1e-3
+
+        # The goal moves along the line to its end, 1 mm from home's (the simulator's P there).
+        wait_until(lambda: abs(shown_goal()[0] - start[0] - 1e-3) < 1e-6 and text(page, "act-busy") == "idle", 30)
+        goal = shown_goal()
+        np.testing.assert_allclose(goal, start + np.array([1e-3, 0, 0]), atol=1e-6)
         tip = np.array(httpx.get(f"{base}/api/v1/sim/truth", timeout=5).json()["tip"])
         assert np.linalg.norm(tip - goal) < 10e-6, (tip, goal)
         page.get_by_test_id("move-x").fill("30")  # far outside bench II's workspace

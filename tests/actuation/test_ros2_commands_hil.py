@@ -113,13 +113,13 @@ def test_a_ros2_console_enables_homes_and_moves_p_and_bad_messages_are_refused(p
         assert console.wait("state", n)["state"] == "ENABLED"
         n = console.send("state_command", command("home"))
         console.wait("homed", n)
-        # ROS 2's operating_state says it too: busy while homing, then homed and idle.
+        # ROS 2's operating_state says it too: homed and idle (busy during the move below).
         wait_until(lambda: console.states and console.states[-1] == ("ENABLED", True, False), 10)
-        assert ("ENABLED", False, True) in console.states
         start = np.array(httpx.get(f"http://127.0.0.1:{api}/api/v1/sim/truth", timeout=5).json()["tip"])
         goal = start + np.array([1e-3, 0.0, 0.0])
         n = console.send("move_cp", pose(goal))
         assert console.wait("reached", n)["command"] == "move_cp"
+        assert ("ENABLED", True, True) in console.states  # busy while it moved (0.4 s)
         tip = np.array(httpx.get(f"http://127.0.0.1:{api}/api/v1/sim/truth", timeout=5).json()["tip"])
         assert np.linalg.norm(tip - goal) < 10e-6, (tip, goal)
 
@@ -128,6 +128,19 @@ def test_a_ros2_console_enables_homes_and_moves_p_and_bad_messages_are_refused(p
         assert "frame 'world'" in refused["reason"] and refused["source"] == f"ros2 publisher {GID.hex()}", refused
         n = console.publish("move_jp", "sensor_msgs/msg/JointState", b"\x00\x01\x00\x00garbage")
         assert "not a CDR sensor_msgs/msg/JointState" in console.wait("refused", n)["reason"]
+        # Joints by name, in another order than the cables': put in cable order.
+        cables = httpx.get(f"http://127.0.0.1:{api}/api/v1/mechanism", timeout=5).json()["cables"]
+        angles = {c: 0.01 * (i + 1) for i, c in enumerate(cables)}
+        T = STORE.types
+        names = list(reversed(cables))
+        joints = T["sensor_msgs/msg/JointState"](
+            header=header(), name=names, position=np.array([angles[c] for c in names]),
+            velocity=np.array([], float), effort=np.array([], float),
+        )  # fmt: skip
+        n = console.send("move_jp", joints)
+        assert console.wait("reached", n)["command"] == "move_jp"
+        targets = httpx.get(f"http://127.0.0.1:{api}/api/v1/actuation", timeout=5).json()["setpoint_js"]["position"]
+        np.testing.assert_allclose(targets, [angles[c] for c in cables], atol=1e-12)
         n = console.send("state_command", command("disable"))
         console.wait("disabled", n)
     finally:
@@ -139,3 +152,31 @@ def _answers(url: str) -> bool:
         return httpx.get(url, timeout=5).status_code == 200
     except httpx.TransportError:
         return False
+
+
+def test_the_messages_decoded_as_the_json_commands():
+    from daq_service.ros2.commands import body_of
+
+    T = STORE.types
+    cdr = lambda m: bytes(STORE.serialize_cdr(m, m.__msgtype__))  # noqa: E731
+    assert body_of("state_command", cdr(command("home"))) == {"command": "home"}
+    assert body_of("move_cp", cdr(pose([0.001, 0.002, 0.015], frame="base_link")), "base_link") == {
+        "position": [0.001, 0.002, 0.015],
+        "orientation": [0.0, 0.0, 0.0, 1.0],
+    }
+    assert body_of("servo_cp", cdr(pose([0, 0, 0.01], frame="")))["position"] == [0, 0, 0.01]
+    with pytest.raises(ValueError, match=r"frame 'B'.*header\.frame_id 'base_link'"):
+        body_of("move_cp", cdr(pose([0, 0, 0.01])), "base_link")  # the node's frame is base_link here
+
+    def joints(names, position):
+        return cdr(T["sensor_msgs/msg/JointState"](
+            header=header(), name=names, position=np.array(position, float),
+            velocity=np.array([], float), effort=np.array([], float),
+        ))  # fmt: skip
+
+    assert body_of("servo_jp", joints([], [1, 2, 3]), cables=("a", "b", "c")) == {"position": [1, 2, 3]}
+    assert body_of("move_jp", joints(["c", "a", "b"], [3, 1, 2]), cables=("a", "b", "c")) == {"position": [1, 2, 3]}
+    with pytest.raises(ValueError, match="name each cable once"):
+        body_of("move_jp", joints(["a", "a", "b"], [1, 1, 2]), cables=("a", "b", "c"))
+    with pytest.raises(ValueError, match="not a CDR geometry_msgs/msg/PoseStamped"):
+        body_of("move_cp", b"\x00\x01\x00\x00nonsense")

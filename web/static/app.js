@@ -567,14 +567,19 @@ async function actuate(command, body, said) {
 for (const what of ["enable", "home", "pause", "resume", "disable"]) {
   $(`act-${what}`).onclick = () => actuate("state_command", { command: what }, `${what}: sent`);
 }
-$("move-go").onclick = () => {
-  const d = ["x", "y", "z"].map((a) => parseFloat($(`move-${a}`).value));
+$("move-go").onclick = async () => {
+  // A decimal comma is read as a point: "0,5" is half a millimetre, not nothing.
+  const d = ["x", "y", "z"].map((a) => Number($(`move-${a}`).value.trim().replace(",", ".")));
   if (!d.every(Number.isFinite)) return put($("act-status"), "give x, y and z in mm (0 for none)");
-  const s = act.status, r = live.last && live.last.reading;
-  const from = s && s.setpoint_cp ? s.setpoint_cp.position : r && r.valid ? r.position : null;
+  let s;
+  try { s = await call("GET", "/actuation"); } catch (e) { return put($("act-status"), `motors: ${e.message}`); }
+  if (s.is_busy) return put($("act-status"), "a move is under way: wait for it to end (or Pause)");
+  // From P's goal (A's orientation kept), else from P as read, A upright.
+  const r = live.last && live.last.reading;
+  const from = s.setpoint_cp ? s.setpoint_cp : r && r.valid ? { position: r.position, orientation: [0, 0, 0, 1] } : null;
   if (!from) return put($("act-status"), "P's position is not known yet: enable, home, and wait for a valid reading");
-  const goal = from.map((v, i) => v + d[i] * 1e-3);
-  actuate("move_cp", { position: goal, orientation: [0, 0, 0, 1] },
+  const goal = from.position.map((v, i) => v + d[i] * 1e-3);
+  actuate("move_cp", { position: goal, orientation: from.orientation },
     `move_cp to ${goal.map((v) => fmt(v * 1e3, 3)).join(", ")} mm: sent`);
 };
 
