@@ -201,7 +201,7 @@ class CanopenDriveSimulator:
         # busy host, then catching up): the shaft is where its last step left it, carried on at its
         # velocity to now, as the drive would have it.
         late = min(max(time.monotonic() - m.stepped_at, 0.0), MAX_INTERPOLATION_S) if m.enabled else 0.0
-        angles = m.angles + m.velocities * late
+        angles = np.clip(m.angles + m.velocities * late, m.angle_min, m.angle_max)
         counts = np.clip(np.rint(angles * (COUNTS_PER_REV / (2.0 * math.pi))), *INT32).astype(np.int64)
         velocity = np.clip(np.rint(m.velocities / self._rad_per_count), *INT32).astype(np.int64)
         torque = np.clip(np.rint(m.torques / self.rated_torque_nm * 1000.0), -32768, 32767).astype(np.int64)

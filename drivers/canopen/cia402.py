@@ -22,13 +22,15 @@ SYNC after it arrived):
 
 The state machine runs through RPDO1's controlword, not SDO: a controlword written over SDO would be
 overwritten by the next RPDO, which carries one too, so there is one path, and each step is seen in
-the next TPDOs' statusword. RPDOs are sent on each ``command`` call and on each step of ``enable``
-and ``disable``, not periodically: the controller's cycle is the source of targets, and a periodic
-sender (python-can's cyclic task, not aligned with SYNC) would only repeat a stale one; a drive
-keeps its last target when no RPDO comes, which in CSP is a hold. Call ``command`` once per SYNC
-period: with transmission type 1 a drive takes the last target that arrived before each SYNC, so
-faster calls only load the bus and slower ones make steps. While disabled, ``command`` sends
-nothing (a disabled drive ignores targets anyway).
+the next TPDOs' statusword. RPDOs are sent on each step of ``enable``
+and ``disable``, and, while enabled, once a SYNC: right after a SYNC's first TPDO1 the newest
+target ``command`` was given goes out (the same one again if none came since), and with
+transmission type 1 each drive takes it at the next SYNC. So ``command`` may be called at any
+rate (the control loop's, at the sample rate) and loads the bus with one RPDO a drive a SYNC, and
+the master knows which target each SYNC gave each drive: ``state`` carries a drive's angle on from
+its TPDO along the drive's interpolation toward it. A python-can cyclic task is not used: it is not
+aligned with SYNC. While disabled nothing is sent but the state machine's steps (a disabled drive
+ignores targets anyway).
 
 ``disable`` is "disable operation" (controlword 0x07, transition 5: operation enabled -> switched
 on): the drive stops following its target at the next SYNC and holds its shaft, its power stage
