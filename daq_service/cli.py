@@ -449,7 +449,9 @@ def parser() -> argparse.ArgumentParser:
     mc = crs.add_parser("move-cp", help="move_cp: P to X Y Z (m, B frame), A upright unless --orientation")
     mc.add_argument("position", type=finite, nargs=3, metavar="X")
     mc.add_argument("--orientation", type=finite, nargs=4, metavar="Q", help="A in B, x y z w")
-    mc.add_argument("--relative", action="store_true", help="X Y Z from P's setpoint now (else where P is)")
+    mc.add_argument(
+        "--relative", action="store_true", help="X Y Z from P's goal now (else where P is), A's orientation kept"
+    )
     mj = crs.add_parser("move-jp", help="move_jp: the motors to these angles (rad, in cable order)")
     mj.add_argument("position", type=finite, nargs="+", metavar="RAD")
     ci = crs.add_parser("circle", help="servo_cp on a circle in B's x-y plane, starting where P is")
@@ -1193,13 +1195,14 @@ def cmd_crtk(a: argparse.Namespace) -> int:
             return send(client, "move_jp", {"position": a.position}, a.timeout)
         if a.action == "circle":
             return circle(client, a.radius, a.hz, a.rate, a.duration)
-        position = a.position
-        if a.relative:
+        position, orientation = a.position, a.orientation or [0.0, 0.0, 0.0, 1.0]
+        if a.relative:  # from P's goal (else where P is), A's orientation kept unless given
             now = client.latest("setpoint_cp") or client.latest("measured_cp")
             if now is None:
                 raise CliError(f"crtk move-cp --relative: no setpoint_cp nor measured_cp from {a.device}: is it up?")
             position = [p + d for p, d in zip(now["position"], a.position, strict=True)]
-        body = {"position": position, "orientation": a.orientation or [0.0, 0.0, 0.0, 1.0]}
+            orientation = a.orientation or now.get("orientation", orientation)
+        body = {"position": position, "orientation": orientation}
         return send(client, "move_cp", body, a.timeout)
     finally:
         client.close()
