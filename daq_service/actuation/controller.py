@@ -49,7 +49,7 @@ from daq_service.actuation.drives import Drives, DriveState
 from daq_service.actuation.planner import Planner, parse_cp, parse_jp
 from drivers.base import DriverError
 from estimators.mechanism import Mechanism
-from estimators.statics import Model, solve_unloaded_balance
+from estimators.statics import solve_unloaded_balance
 
 if TYPE_CHECKING:
     from daq_service.reading import Reading
@@ -176,8 +176,9 @@ class Actuator:
         self._measured_tensions = mech.preload.copy()
         # P and A at home (every motor at its zero): the mechanism's unloaded balance under its
         # gravity, the estimator's reference; a move_cp after home starts from there.
-        p, S = solve_unloaded_balance(Model(mech))
-        self._home_cp = (p + S @ Model(mech).point_p, Rotation.from_matrix(S).as_quat())
+        model = self.planner.model
+        p, S = solve_unloaded_balance(model)
+        self._home_cp = (model.tip(p, S), Rotation.from_matrix(S).as_quat())
         n = mech.n_cables
         # Owned by the loop's thread (read by others as whole references).
         self.state = State.DISABLED
@@ -392,23 +393,25 @@ class Actuator:
         self._commands.append(("disable", None, source))  # first: the loop's _stop clears _stopping
         self._stopping = True  # the drives are off on purpose: not a fault of theirs
         commands_log.info("disable from %s", source)
-        try:
-            self.drives.disable()
-        except DriverError as exc:  # not confirmed: the loop's _stop tries again, and FAULTs saying so
-            log.error("motors: the drives did not confirm their disable: %s", exc)
+        self._disable_drives_now()
 
     def halt(self, reason: str) -> None:
         """Stop the motors now, from this thread, and FAULT with ``reason`` at the loop's next sample
         (the acquisition's own fault, or its end)."""
         self._commands.append(("fault", reason, "service"))
         self._stopping = True
-        try:
-            self.drives.disable()
-        except DriverError as exc:  # the loop's _stop tries again, and says it
-            log.error("motors: the drives did not confirm their disable: %s", exc)
+        self._disable_drives_now()
         if self.state is not State.FAULT:
             self.state, self.fault, self.busy = State.FAULT, reason, False  # said at once: no sample may come
         log.error("motors stopped: %s", reason)
+
+    def _disable_drives_now(self) -> None:
+        """The drives disabled from the caller's thread, a stop already queued: a disable they do not
+        confirm is said here, and the loop's _stop tries again and FAULTs saying so."""
+        try:
+            self.drives.disable()
+        except DriverError as exc:
+            log.error("motors: the drives did not confirm their disable: %s", exc)
 
     # --- The loop's step ---------------------------------------------------------------------------
 
@@ -533,19 +536,18 @@ class Actuator:
 
     def _take_servo(self, angles: np.ndarray, now: float, mode: str) -> None:
         """A servo setpoint taken at device time ``now``: the stream's rate from the one before it."""
-        dt = now - self._servo_t
-        last = self._servo
-        same = last is not None and self.mode == mode
-        if last is not None and same and 0.0 < dt <= SERVO_RATE_GAP_S:
-            self._servo_rate, self._servo_dt = (angles - last) / dt, dt
-            self._servo_base = last
-        elif same and dt == 0.0 and self._servo_dt > 0.0:  # another in the same cycle: from the last cycle's
+        dt, last = now - self._servo_t, self._servo
+        if (
+            last is None
+            or self.mode != mode
+            or not 0.0 <= dt <= SERVO_RATE_GAP_S
+            or (dt == 0.0 and self._servo_dt == 0.0)
+        ):
+            self._servo_rate, self._servo_dt, self._servo_base, self._servo_t = np.zeros_like(angles), 0.0, angles, now
+        elif dt > 0.0:  # a new cycle: the rate from the last cycle's setpoint
+            self._servo_rate, self._servo_dt, self._servo_base, self._servo_t = (angles - last) / dt, dt, last, now
+        else:  # another in the same cycle: still from the last cycle's
             self._servo_rate = (angles - self._servo_base) / self._servo_dt
-        else:
-            self._servo_rate, self._servo_dt = np.zeros_like(angles), 0.0
-            self._servo_base = angles
-        if dt != 0.0 or not same:
-            self._servo_t = now
         self._servo = angles
 
     def _joint_path(self, goal: np.ndarray, kind: str) -> _Trajectory:
@@ -576,10 +578,9 @@ class Actuator:
                     "watchdog",
                     reason=f"no {self.mode} setpoint for {self.safety.watchdog_s:g} s: holding at the newest",
                 )
-                # Held where the newest setpoint is (reached at the servo's speed, if the target lags),
-                # which is what setpoint_cp says.
+                # Held where the newest setpoint is (reached at the servo's speed, below, if the target
+                # lags), which is what setpoint_cp says.
                 self.mode, self._hold_goal, self._servo = "hold", self._servo, None
-                self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
             else:
                 # Between setpoints the stream is carried on at its rate, as far ahead as its setpoints
                 # come apart and SERVO_AHEAD_S at most, then held there until the next: setpoints that
@@ -588,7 +589,7 @@ class Actuator:
                 ahead = min(max(now - self._servo_t, 0.0), self._servo_dt, SERVO_AHEAD_S)
                 goal = np.clip(self._servo + self._servo_rate * ahead, self._lo, self._hi)
                 self.target = self.target + np.clip(goal - self.target, -step, step)
-        elif self.mode == "hold" and self._hold_goal is not None:
+        if self.mode == "hold" and self._hold_goal is not None:
             self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
             if np.array_equal(self.target, self._hold_goal):
                 self._hold_goal = None
