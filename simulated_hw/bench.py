@@ -255,8 +255,9 @@ class SimulatedBench:
                 self.dynamics.winding = self.motors.winding()
                 self.dynamics.winding_rate = self.motors.radius * self.motors.velocities / self.motors.gear
             stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self._dim])
-            motors = None if self.motors is None else self.motors.angles.copy()
-            self._truth = Truth(self.dynamics.tip.copy(), self.dynamics.tensions.copy(), motors, seq)
+            # No copies: the dynamics and the motors make new arrays at each step (never in place).
+            motors = None if self.motors is None else self.motors.angles
+            self._truth = Truth(self.dynamics.tip, self.dynamics.tensions, motors, seq)
         else:
             stretch = self.balance_at(t).spring_stretch
         if self.noise_m:

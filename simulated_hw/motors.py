@@ -103,11 +103,11 @@ class SimulatedMotors:
 
     def step(self, dt: float, tensions: np.ndarray) -> None:
         """Advance the shafts by dt (s) under their cables' tensions (N)."""
-        self.stepped_at = self._clock()
+        self.stepped_at = now = self._clock()
         with self._lock:
             if self._ramp is not None:  # along the interpolation, as far as the clock has come
                 start, goal, since, over = self._ramp
-                done = min(max((self._clock() - since) / over, 0.0), 1.0)
+                done = min(max((now - since) / over, 0.0), 1.0)
                 self._target = start + (goal - start) * done
                 if done == 1.0:
                     self._ramp = None
