@@ -74,10 +74,14 @@ class Client:
                 return value if isinstance(value, dict) else None
         return None
 
+    def heard(self) -> int:
+        """How many events have been heard: where to wait for an answer from."""
+        with self._cond:
+            return len(self._events)
+
     def put(self, command: str, body: dict[str, Any]) -> int:
         """Put a command; the number of events heard before it (to wait for its answer from)."""
-        with self._cond:
-            n = len(self._events)
+        n = self.heard()
         self.session.put(key(self.device, command), json.dumps(body))
         return n
 
@@ -148,8 +152,7 @@ def circle(client: Client, radius: float, hz: float, rate: float, duration: floa
     x, y, z = start["position"]
     centre = [x - radius, y, z]
     pub = client.session.declare_publisher(key(client.device, "servo_cp"))
-    with client._cond:
-        after = len(client._events)
+    after = client.heard()
     t0 = time.time()
     print(json.dumps({"t0": t0, "centre": centre, "radius": radius, "hz": hz}), flush=True)
     n, late = int(duration * rate), 0.0
