@@ -17,6 +17,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from ..conftest import free_port, wait_until, zenoh_session_to
 from ..ros2.test_rmw_zenoh_hil import dds
+from .test_crtk_hil import _get
 
 pytestmark = pytest.mark.hil
 DOMAIN, DEVICE = 9, "rosarm"
@@ -107,7 +108,7 @@ def test_a_ros2_console_enables_homes_and_moves_p_and_bad_messages_are_refused(p
         subscriptions = wait_until(lambda: [t for t in tokens() if "/MS/" in t] or None, 30)
         for topic in ("state_command", "move_cp", "servo_cp", "move_jp", "servo_jp"):
             assert any(f"%miri%{DEVICE}%{topic}/" in t for t in subscriptions), (topic, subscriptions)
-        wait_until(lambda: _answers(f"http://127.0.0.1:{api}/api/v1/actuation"), 30)
+        wait_until(lambda: _get(f"http://127.0.0.1:{api}/api/v1/actuation"), 30)
 
         n = console.send("state_command", command("enable"))
         assert console.wait("state", n)["state"] == "ENABLED"
@@ -145,13 +146,6 @@ def test_a_ros2_console_enables_homes_and_moves_p_and_bad_messages_are_refused(p
         console.wait("disabled", n)
     finally:
         session.close()
-
-
-def _answers(url: str) -> bool:
-    try:
-        return httpx.get(url, timeout=5).status_code == 200
-    except httpx.TransportError:
-        return False
 
 
 def test_the_messages_decoded_as_the_json_commands():
