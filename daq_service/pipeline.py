@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -226,7 +227,10 @@ class Pipeline:
             self._gravity_seen = gravity.gravity
         if (actuator := self.actuator) is not None:
             self._stage = "drives"
-            actuator.read_drives()
+            # The encoders at the moment the springs were sampled: the device's clock on the host's,
+            # else the sample's receipt.
+            at = sample.t_device_host if math.isfinite(sample.t_device_host) else sample.t_wall
+            actuator.read_drives(at)
             self.estimator.set_winding(actuator.winding())
         self._stage = "estimator"
         # Under an unknown orientation, for display only: it moves neither the warm start nor the windows.

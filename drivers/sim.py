@@ -54,6 +54,7 @@ class SimDriver(DriverBase):
     def open(self) -> None:
         # Reopened, the device goes on from where its clock is now, not from a burst of catch-up.
         self._t0 = time.monotonic() - self.bench.seq / self.bench.rate_hz
+        self.bench.clock_origin = self._t0  # its motors follow their paths in the host's time
 
     def close(self) -> None:
         self._t0 = None

@@ -115,6 +115,9 @@ class SimulatedBench:
         self.dynamics = Dynamics(mech, damping_n_s_per_m) if damping_n_s_per_m is not None else None
         # The motors of an actuated mechanism (the drives' side: simulated_hw.motors), stepped at each tick.
         self.motors = SimulatedMotors(mech.motors) if mech.motors is not None else None
+        # The host's monotonic time of tick 0, when a driver paces the bench in real time (SimDriver):
+        # each tick's motors then step at the time the tick stands for. None: at the host's now.
+        self.clock_origin: float | None = None
         if self.dynamics is not None:  # swapped whole after each step, so that a reader gets one sample's
             angles = None if self.motors is None else self.motors.angles.copy()
             self._truth = Truth(self.dynamics.tip.copy(), self.dynamics.tensions.copy(), angles, -1)
@@ -251,7 +254,8 @@ class SimulatedBench:
         seq, t = self.seq, self.seq / self.rate_hz
         if self.dynamics is not None:
             if self.motors is not None:  # the drives move first, under the tensions they last felt
-                self.motors.step(1.0 / self.rate_hz, self.dynamics.tensions)
+                at = None if self.clock_origin is None else self.clock_origin + t
+                self.motors.step(1.0 / self.rate_hz, self.dynamics.tensions, at)
                 self.dynamics.winding = self.motors.winding()
                 self.dynamics.winding_rate = self.motors.radius * self.motors.velocities / self.motors.gear
             stretch, _ = self.dynamics.step(1.0 / self.rate_hz, self.load_at(t)[: self._dim])

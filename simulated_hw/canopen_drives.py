@@ -26,10 +26,17 @@ PRE-OPERATIONAL, heartbeat every 0x1017 ms, restarted when a master writes it). 
 - Consumer heartbeat (0x1016) is not monitored: a non-zero entry is refused (0x06090030).
 - NMT reset node / communication: the node boots again (the library's slave only changes state).
 
-At each SYNC, in the network's thread: faults, then TPDOs (sampled now), then the latched RPDOs,
-then the motors: enabled when every drive is in operation enabled in CSP, disabled as soon as one
-leaves it; the targets of all drives given together (``SimulatedMotors.command`` takes the vector).
-The physics (``motors.step``) is stepped elsewhere, by the simulated bench: this only relays.
+At each SYNC, in the network's thread: faults, then the TPDOs are sampled, then the latched
+RPDOs, then the motors: enabled when every drive is in operation enabled in CSP, disabled as soon
+as one leaves it; the targets of all drives given together (``SimulatedMotors.command`` takes the
+vector). The physics (``motors.step``) is stepped elsewhere, by the simulated bench: this relays.
+
+A TPDO carries its drive as it was at the SYNC, and its frame the SYNC's time as its timestamp (as
+a CAN adapter stamps a frame): the motors' physics is stepped by the bench at the ticks' times,
+which on a busy host come after the SYNC that falls between them, so a SYNC's TPDOs go out at the
+first step past it, its angles interpolated between the steps on either side (a bench more than
+``MAX_TPDO_WAIT_S`` behind: at once, carried on at the last step's velocity). The statusword is
+the SYNC's.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
@@ -50,6 +58,7 @@ from typing import Any
 import can
 import canopen
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 from canopen.objectdictionary import ODVariable
 from canopen.pdo.base import PdoMap
 from canopen.sdo import SdoAbortedError
@@ -61,6 +70,7 @@ log = logging.getLogger(__name__)
 
 ERROR_FOLLOWING = 0x8611  # CiA 402: following error
 MAX_INTERPOLATION_S = 0.05  # a SYNC later than this after the last: its targets are taken within this
+MAX_TPDO_WAIT_S = 0.05  # a SYNC's TPDOs wait this long at most for the bench's physics to pass it
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 POWERED = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 FOLLOWING = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)  # where the motor holds a load itself
@@ -88,6 +98,27 @@ def transition(state: State, controlword: int, previous: int, fault_present: boo
     # enable operation: 4, 16, and 3 + 4 from ready to switch on
     enable_from = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.QUICK_STOP_ACTIVE)
     return State.OPERATION_ENABLED if state in enable_from else state
+
+
+class _StampedVirtualBus(VirtualBus):
+    """python-can's virtual bus keeping a sent frame's timestamp (a TPDO's: its SYNC's time), and
+    stamping the others (heartbeats, SDO, EMCY) with the time they are sent."""
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if not msg.timestamp:
+            msg.timestamp = time.time()
+        super().send(msg, timeout)
+
+
+@dataclass(frozen=True)
+class _SyncSample:
+    """One SYNC's TPDOs, until the motors' physics has passed its time."""
+
+    mono: float  # the host's monotonic clock at the SYNC
+    wall: float  # its unix clock: the TPDOs' timestamps
+    syncs: int  # the SYNC's count (a TPDO of transmission type n goes at every n-th)
+    statuswords: tuple[int, ...]
+    operational: tuple[bool, ...]
 
 
 @dataclass
@@ -140,19 +171,24 @@ class CanopenDriveSimulator:
         self._last_sync: float | None = None  # host monotonic time of the last SYNC
         self._period = 0.0  # s between the last two SYNCs: each SYNC's targets are interpolated over it
         self._rad_per_count = 2.0 * math.pi / COUNTS_PER_REV
-        self._sampled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._sampled: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]] | None = None
+        self._pending: deque[_SyncSample] = deque()  # SYNCs whose TPDOs wait for the physics to pass them
+        self._step_before: tuple[float, np.ndarray] = (motors.stepped_at, motors.angles.copy())
+        self._tpdo_lock = threading.Lock()  # the TPDOs go out from the bench's thread or the network's
         self._closed = False
         self.gateway: SocketcandGateway | None = None
         if socketcand:
             channel = f"canopen-sim-{id(self):x}"  # the gateway's side of it, private to this process
             self.gateway = SocketcandGateway(channel, port)
         self.channel = channel
-        self.network = canopen.Network(can.Bus(interface="virtual", channel=channel, receive_own_messages=False))
+        self._bus = _StampedVirtualBus(channel, receive_own_messages=False, preserve_timestamps=True)
+        self.network = canopen.Network(self._bus)
         self.network.NOTIFIER_CYCLE = 0.1
         self._drives = [self._create(k, node_id) for k, node_id in enumerate(self.node_ids)]
         self.network.subscribe(0x080, self._on_sync)
         self.network.subscribe(0x000, self._on_nmt)  # after the nodes' own NMT handlers
         self.network.connect()
+        motors.after_step = self._on_step
         for d in self._drives:
             self._boot(d)
         if self.gateway is not None:
@@ -194,24 +230,22 @@ class CanopenDriveSimulator:
 
     # -- the object dictionary's live entries ------------------------------------------------
 
-    def _sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position (counts), velocity (counts/s), torque (per thousand of rated) of every motor, now."""
+    def _sample(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position (counts) at ``angles``, velocity (counts/s) and torque (per thousand of rated) of
+        every motor at its last step."""
         m = self.motors
-        # A drive's servo runs in real time; the bench's steps may come late (the loop behind on a
-        # busy host, then catching up): the shaft is where its last step left it, carried on at its
-        # velocity to now, as the drive would have it.
-        late = min(max(time.monotonic() - m.stepped_at, 0.0), MAX_INTERPOLATION_S) if m.enabled else 0.0
-        angles = np.clip(m.angles + m.velocities * late, m.angle_min, m.angle_max)
+        angles = np.clip(angles, m.angle_min, m.angle_max)
         counts = np.clip(np.rint(angles * (COUNTS_PER_REV / (2.0 * math.pi))), *INT32).astype(np.int64)
         velocity = np.clip(np.rint(m.velocities / self._rad_per_count), *INT32).astype(np.int64)
         torque = np.clip(np.rint(m.torques / self.rated_torque_nm * 1000.0), -32768, 32767).astype(np.int64)
         return counts, velocity, torque
 
     def _read(self, d: _Drive, index: int, subindex: int, od: ODVariable) -> int | None:
+        sampled = self._sampled
         if index == 0x6041:
-            return d.statusword(bool(self.motors.torque_limited[d.k]))
+            return sampled[3][d.k] if sampled else d.statusword(bool(self.motors.torque_limited[d.k]))
         if index in (0x6064, 0x606C, 0x6077):
-            counts, velocity, torque = self._sampled or self._sample()
+            counts, velocity, torque = sampled[:3] if sampled else self._sample(self.motors.angles)
             return int({0x6064: counts, 0x606C: velocity, 0x6077: torque}[index][d.k])
         values = {0x6040: d.controlword, 0x6060: d.mode, 0x6061: d.mode, 0x607A: d.target, 0x603F: d.error_code}
         if index in values:
@@ -278,27 +312,59 @@ class CanopenDriveSimulator:
             if limited[d.k] and d.state in FOLLOWING:
                 d.state, d.error_code = State.FAULT, ERROR_FOLLOWING
                 d.node.emcy.send(ERROR_FOLLOWING, 0x01)
-        self._sampled = self._sample()
-        try:
-            for d in self._drives:
-                if self._operational(d):
-                    self._send_tpdos(d)
-        finally:
-            self._sampled = None
+        sample = _SyncSample(
+            now,
+            time.time(),
+            self.syncs,
+            tuple(d.statusword(bool(limited[d.k])) for d in self._drives),
+            tuple(self._operational(d) for d in self._drives),
+        )
+        with self._tpdo_lock:
+            self._pending.append(sample)
+            m = self.motors
+            # The bench stopped, or is far behind: those SYNCs' TPDOs at once.
+            while self._pending and self._pending[0].mono < now - MAX_TPDO_WAIT_S:
+                late = self._pending.popleft()
+                ahead = min(max(late.mono - m.stepped_at, 0.0), MAX_INTERPOLATION_S)
+                self._send_tpdos(late, m.angles + m.velocities * ahead)
         for d in self._drives:
             if d.pending:
                 pending, d.pending = d.pending, {}
                 self._store(d, pending)
         self._relay()
 
-    def _send_tpdos(self, d: _Drive) -> None:
-        for pdo_map in d.node.tpdo.values():
-            kind = pdo_map.trans_type
-            if not pdo_map.enabled or kind is None or not 1 <= kind <= 240 or self.syncs % kind:
-                continue
-            for var in pdo_map.map:
-                var.set_data(d.node.get_data(var.index, var.subindex))
-            pdo_map.transmit()
+    def _on_step(self) -> None:
+        """After each of the motors' steps (the bench's thread): the TPDOs of the SYNCs it passed."""
+        m = self.motors
+        t1, a1 = m.stepped_at, m.angles
+        with self._tpdo_lock:
+            t0, a0 = self._step_before
+            while self._pending and self._pending[0].mono <= t1:
+                sync = self._pending.popleft()
+                w = min(max((sync.mono - t0) / (t1 - t0), 0.0), 1.0) if t1 > t0 else 1.0
+                self._send_tpdos(sync, a0 + (a1 - a0) * w)
+            self._step_before = (t1, a1)
+
+    def _send_tpdos(self, sync: _SyncSample, angles: np.ndarray) -> None:
+        """One SYNC's TPDOs, the motors at ``angles`` (the lock held)."""
+        self._sampled = (*self._sample(angles), sync.statuswords)
+        try:
+            for d in self._drives:
+                if not sync.operational[d.k]:
+                    continue
+                for pdo_map in d.node.tpdo.values():
+                    kind = pdo_map.trans_type
+                    if not pdo_map.enabled or kind is None or not 1 <= kind <= 240 or sync.syncs % kind:
+                        continue
+                    for var in pdo_map.map:
+                        var.set_data(d.node.get_data(var.index, var.subindex))
+                    message = can.Message(arbitration_id=pdo_map.cob_id, data=bytes(pdo_map.data), is_extended_id=False)
+                    message.timestamp = sync.wall
+                    self._bus.send(message)
+        except can.CanError as e:
+            log.warning("TPDOs of SYNC %d not sent: %s", sync.syncs, e)
+        finally:
+            self._sampled = None
 
     def _relay(self) -> None:
         """The drives' state to the motors: all following in CSP, or all held."""
@@ -328,6 +394,7 @@ class CanopenDriveSimulator:
         if self._closed:
             return
         self._closed = True
+        self.motors.after_step = None
         for d in self._drives:
             d.node.nmt.stop_heartbeat()
         self.network.disconnect()
@@ -345,10 +412,11 @@ class CanopenDriveSimulator:
 class SocketcandGateway:
     """socketcand on 127.0.0.1 with one channel (``can0``) in raw mode, one client at a time (a new
     one replaces the old): the client's ``< send ID LEN B0 B1 ... >`` go onto the virtual bus
-    ``virtual_channel``, and that bus's frames to the client as ``< frame ID SECS.USECS DATA >``,
-    stamped with the gateway's clock when it takes them (as socketcand stamps its SocketCAN receive
-    time). Two threads: one reads the client, one forwards the bus, each waking at least every 0.1 s
-    to see a stop. Frames before the client is in raw mode go nowhere, as on a real gateway; those in
+    ``virtual_channel``, and that bus's frames to the client as ``< frame ID SECS.USECS DATA >``.
+    Two threads: one reads the client, one forwards the bus, each waking at least every 0.1 s
+    to see a stop. Each frame is stamped with the time it was on the bus (the virtual bus's send
+    time), as socketcand stamps a frame with its SocketCAN receive time, not the time it got round
+    to forwarding it. Frames before the client is in raw mode go nowhere, as on a real gateway; those in
     the 50 ms after it are held until then, so that python-can reads its '< ok >' alone."""
 
     def __init__(self, virtual_channel: str, port: int = 0, channel: str = "can0") -> None:
@@ -445,11 +513,10 @@ class SocketcandGateway:
                 continue
             if (wait := self._raw_from - time.monotonic()) > 0:
                 time.sleep(wait)  # held, not dropped: the master's first SDO request may be on its way
-            secs = f"{time.time():.6f}"
             text = "".join(
-                f"< frame {m.arbitration_id:08X} {secs} {m.data.hex().upper()} >"
+                f"< frame {m.arbitration_id:08X} {m.timestamp:.6f} {m.data.hex().upper()} >"
                 if m.is_extended_id
-                else f"< frame {m.arbitration_id:03X} {secs} {m.data.hex().upper()} >"
+                else f"< frame {m.arbitration_id:03X} {m.timestamp:.6f} {m.data.hex().upper()} >"
                 for m in batch
                 if not (m.is_error_frame or m.is_remote_frame)
             )

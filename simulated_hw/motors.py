@@ -9,10 +9,17 @@ times r / G: beyond the motor's limit it cannot wind in further and is driven ba
 its top speed) until the torque is within the limit again, and the drive says so (``torque_limited``).
 A disabled drive holds its shaft where it is (the brake of a servo motor), so the bench stays as
 it was; only an enabled drive follows its target. The encoders count ``COUNTS_PER_REV`` a turn.
+
+Time: a target given with ``over_s`` (a CSP drive's interpolation between SYNCs) is a path in the
+clock's time, and each step is taken at the time it stands for (``step``'s ``at``: the bench's
+tick as the host's clock has it), not at the moment the host gets round to computing it. A bench
+stepped late, in a burst, then moves as it would have in real time, and its shafts at a tick are
+where a drive's encoder, sampled at that tick's time, says they are.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -23,6 +30,7 @@ import numpy as np
 from estimators.mechanism import Motor
 
 COUNTS_PER_REV = 4 * 4096  # a 4096-line quadrature encoder
+PATH_KEPT_S = 0.25  # the targets' path is kept this far back (a bench stepped that late still follows it)
 BANDWIDTH_HZ = 200.0  # each drive's position loop (assumed: a small servo drive's, well above the 1 Hz circles)
 
 
@@ -51,10 +59,11 @@ class SimulatedMotors:
         self.torque_limited = np.zeros(n, dtype=bool)
         self._target = np.zeros(n)
         self._last_target = np.zeros(n)  # the target at the previous step: its rate is fed forward
-        # (from rad, to rad, clock s at its start, s long): a target reached along a line over a period
-        self._ramp: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        # The targets' path in the clock's time: (s, rad) knots, straight between them, held after the last.
+        self._path: list[tuple[float, np.ndarray]] = []
         self._clock = clock
-        self.stepped_at = clock()  # the clock at the last step
+        self.stepped_at = clock()  # the time the last step stood for
+        self.after_step: Callable[[], None] | None = None  # told after each step (the CANopen drives' TPDOs)
         self._enabled = False
         self._lock = threading.Lock()
 
@@ -71,7 +80,7 @@ class SimulatedMotors:
         with self._lock:
             self._target = self.angles.copy()
             self._last_target = self.angles.copy()
-            self._ramp = None
+            self._path = []
             self._enabled = True
 
     def disable(self) -> None:
@@ -82,7 +91,8 @@ class SimulatedMotors:
     def command(self, target_rad: np.ndarray, over_s: float = 0.0) -> None:
         """Each drive's target angle (rad), taken at the next step, or reached along a straight line
         over the next ``over_s`` of the clock (a CSP drive's interpolation between the targets of
-        two SYNCs, CiA 402's 0x60C2: the bus's time, which is the host's); ignored while disabled."""
+        two SYNCs, CiA 402's 0x60C2: the bus's time, which is the host's), from where the path is at
+        the clock now; ignored while disabled."""
         target = np.asarray(target_rad, dtype=float)
         if target.shape != self.angles.shape or not np.all(np.isfinite(target)):
             raise ValueError(f"a motor target of shape {target.shape}: give {self.n} finite angles (rad)")
@@ -90,9 +100,13 @@ class SimulatedMotors:
             if self._enabled:
                 goal = np.clip(target, self.angle_min, self.angle_max)
                 if over_s > 0.0:
-                    self._ramp = (self._target.copy(), goal, self._clock(), over_s)
+                    now = self._clock()
+                    here = self._along(now)
+                    # What is still ahead is replaced; what is behind is kept a while, for a step that comes late.
+                    kept = [k for k in self._path if now - PATH_KEPT_S < k[0] < now]
+                    self._path = [*kept, (now, here), (now + over_s, goal)]
                 else:
-                    self._target, self._ramp = goal, None
+                    self._target, self._path = goal, []
 
     def winding(self) -> np.ndarray:
         """The cable each motor has paid out from its zero (m): r theta / G."""
@@ -101,22 +115,37 @@ class SimulatedMotors:
     def encoder_counts(self) -> np.ndarray:
         return np.rint(self.angles * (COUNTS_PER_REV / (2.0 * math.pi))).astype(np.int64)
 
-    def step(self, dt: float, tensions: np.ndarray) -> None:
-        """Advance the shafts by dt (s) under their cables' tensions (N)."""
-        self.stepped_at = now = self._clock()
+    def _along(self, t: float) -> np.ndarray:
+        """The targets' path at time t (the lock held): the target itself when there is none."""
+        path = self._path
+        if not path:
+            return self._target
+        k = bisect.bisect_right(path, t, key=lambda knot: knot[0])
+        if k == 0:
+            return path[0][1]
+        if k == len(path):
+            return path[-1][1]
+        (t0, a0), (t1, a1) = path[k - 1], path[k]
+        return a0 + (a1 - a0) * ((t - t0) / (t1 - t0))
+
+    def step(self, dt: float, tensions: np.ndarray, at: float | None = None) -> None:
+        """Advance the shafts by dt (s) under their cables' tensions (N), to the time ``at`` (the
+        clock's; None: the clock now)."""
+        self.stepped_at = now = self._clock() if at is None else at
         with self._lock:
-            if self._ramp is not None:  # along the interpolation, as far as the clock has come
-                start, goal, since, over = self._ramp
-                done = min(max((now - since) / over, 0.0), 1.0)
-                self._target = start + (goal - start) * done
-                if done == 1.0:
-                    self._ramp = None
+            if self._path:  # along the interpolation, where it is at the time this step stands for
+                self._target = self._along(now)
             enabled, target = self._enabled, self._target
         self.torques = np.asarray(tensions, float) * self.radius / self.gear
         self.torque_limited = self.torques > self.torque_max
         if not enabled:
             self.velocities = np.zeros(self.n)
-            return
+        else:
+            self._follow(dt, target)
+        if self.after_step is not None:
+            self.after_step()
+
+    def _follow(self, dt: float, target: np.ndarray) -> None:
         # The target's rate fed forward, plus the position loop, no faster than the motor can go;
         # the loop's part of a step never overshoots the target.
         feed = (target - self._last_target) / dt

@@ -415,9 +415,10 @@ class Actuator:
 
     # --- The loop's step ---------------------------------------------------------------------------
 
-    def read_drives(self) -> None:
-        """The drives' state for this sample (before the estimate: its winding)."""
-        self.drive_state = self.drives.state()
+    def read_drives(self, at: float | None = None) -> None:
+        """The drives' state for this sample (before the estimate: its winding), at the time ``at``
+        its springs were sampled (the host's unix clock; None: now)."""
+        self.drive_state = self.drives.state(at)
 
     def step(self, reading: Reading) -> None:
         """One control cycle at one sample, on the loop's thread."""

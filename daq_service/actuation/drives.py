@@ -55,8 +55,10 @@ class Drives(Protocol):
     def command(self, position_rad: np.ndarray) -> None:
         """The next target angle of each drive (rad)."""
 
-    def state(self) -> DriveState:
-        """The drives' present state."""
+    def state(self, at: float | None = None) -> DriveState:
+        """The drives' state, their angles at the time ``at`` (the host's unix clock: the time a
+        reading's springs were sampled, so that its winding and its stretch are of one moment;
+        None: now)."""
 
     def close(self) -> None:
         """Disable, and let go of the transport."""
@@ -85,7 +87,9 @@ class SimulatedDrives:
     def command(self, position_rad: np.ndarray) -> None:
         self._m.command(position_rad)
 
-    def state(self) -> DriveState:
+    def state(self, at: float | None = None) -> DriveState:
+        """The motors as the bench's last tick left them: in this process the bench ticks for the
+        sample being read, so they are at that sample's time whatever ``at`` says."""
         m = self._m
         limited = [i for i, x in enumerate(m.torque_limited) if x]
         return DriveState(

@@ -26,9 +26,9 @@ the next TPDOs' statusword. RPDOs are sent on each step of ``enable``
 and ``disable``, and, while enabled, once a SYNC: right after a SYNC's first TPDO1 the newest
 target ``command`` was given goes out (the same one again if none came since), and with
 transmission type 1 each drive takes it at the next SYNC. So ``command`` may be called at any
-rate (the control loop's, at the sample rate) and loads the bus with one RPDO a drive a SYNC, and
-the master knows which target each SYNC gave each drive: ``state`` carries a drive's angle on from
-its TPDO along the drive's interpolation toward it. A python-can cyclic task is not used: it is not
+rate (the control loop's, at the sample rate) and loads the bus with one RPDO a drive a SYNC.
+``state(at)`` gives each drive's angle at the time a reading's springs were sampled, from the
+TPDOs' bus timestamps and velocities (see ``state``). A python-can cyclic task is not used: it is not
 aligned with SYNC. While disabled nothing is sent but the state machine's steps (a disabled drive
 ignores targets anyway).
 
@@ -103,6 +103,9 @@ RPDO1 = struct.Struct("<Hi")  # controlword, target position: the layout written
 TPDO1 = struct.Struct("<Hi")  # statusword, position actual value
 TPDO2 = struct.Struct("<ih")  # velocity actual value, torque actual value
 INT32 = (-(2**31), 2**31 - 1)
+HISTORY = 32  # TPDOs kept a drive (160 ms at a 5 ms SYNC): a reading as late as that is paired with its own
+CARRY_MAX_S = 0.05  # a TPDO's angle is carried on at its velocity this far at most
+STAMP_AHEAD_S = 0.001  # a frame's timestamp this far ahead of the host's clock is still taken as one of it
 
 
 class State(enum.Enum):
@@ -163,6 +166,30 @@ class CanopenDriveError(DriverError):
     """The bus or a drive: a one-line message naming which, and what to do about it."""
 
     code = "canopen_drive_error"
+
+
+def angles_at(
+    at: float, stamps: np.ndarray, angles: np.ndarray, velocities: np.ndarray, latest_velocity: np.ndarray
+) -> np.ndarray:
+    """Each drive's angle at time ``at`` from its TPDOs (rows: drives; columns: the history, NaN
+    stamps where empty): the last one at or before ``at`` (else the earliest), carried on at its
+    velocity (the drive's latest where its TPDO2 was not matched) for at most ``CARRY_MAX_S``."""
+    if stamps.shape[1] == 1:
+        t, angle, v = stamps[:, 0], angles[:, 0], velocities[:, 0]
+        v = np.where(np.isnan(v), latest_velocity, v)
+        return angle + v * np.clip(np.nan_to_num(at - t), -CARRY_MAX_S, CARRY_MAX_S)
+    rows = np.arange(stamps.shape[0])
+    known = np.where(np.isnan(stamps), -np.inf, stamps)
+    before = np.where(known <= at, known, -np.inf)
+    j = np.argmax(before, axis=1)
+    none_before = np.isinf(before[rows, j])
+    if none_before.any():
+        earliest = np.argmin(np.where(np.isnan(stamps), np.inf, stamps), axis=1)
+        j = np.where(none_before, earliest, j)
+    t, angle, v = stamps[rows, j], angles[rows, j], velocities[rows, j]
+    v = np.where(np.isnan(v), latest_velocity, v)
+    dt = np.clip(np.nan_to_num(at - t), -CARRY_MAX_S, CARRY_MAX_S)
+    return angle + v * dt
 
 
 def describe_bus(config: Mapping[str, Any]) -> str:
@@ -269,9 +296,12 @@ class CanopenDrives:
         now = time.monotonic()
         self._tpdo_at = np.full(n, now)  # a silence is counted from the start
         self._cycle = 0  # the newest SYNC cycle seen (the highest TPDO1 count)
-        self._last_sent: np.ndarray | None = None  # counts: the targets sent last (taken at the next SYNC)
-        self._taken: dict[int, np.ndarray | None] = {}  # SYNC cycle -> the targets the drives took at it
-        self._ramp = np.zeros(n, dtype=np.int64)  # counts: each drive's target at its last SYNC less the one before
+        # Each drive's last HISTORY TPDOs: when they were on the bus (the host's unix clock), the
+        # position (counts) and the velocity (rad/s, NaN until its TPDO2 is matched), by TPDO1 count.
+        self._hist_t = np.full((n, HISTORY), np.nan)
+        self._hist_pos = np.zeros((n, HISTORY))
+        self._hist_vel = np.full((n, HISTORY), np.nan)
+        self._rows = np.arange(n)
         self._next: np.ndarray | None = None  # counts: the newest target given, sent at the next cycle
         self._heartbeat_at = np.full(n, now)
         self._nmt = [0] * n
@@ -419,6 +449,15 @@ class CanopenDrives:
 
     # -- the network's thread ----------------------------------------------------------------
 
+    @staticmethod
+    def _on_bus_at(pdo_map: PdoMap) -> float:
+        """When a frame was on the bus, on the host's unix clock: its timestamp (SocketCAN's receive
+        time, an adapter's, a socketcand gateway's) when it is one of the host's clock (from the
+        last second, not ahead of now), else the time it is taken here."""
+        now = time.time()
+        stamp = pdo_map.timestamp
+        return stamp if stamp and now - 1.0 <= stamp <= now + STAMP_AHEAD_S else now
+
     def _on_tpdo1(self, k: int, pdo_map: PdoMap) -> None:
         statusword, position = TPDO1.unpack_from(pdo_map.data)
         now = time.monotonic()
@@ -427,14 +466,12 @@ class CanopenDrives:
             self._tpdo1_count[k] += 1
             self._tpdo_at[k] = now
             cycle = int(self._tpdo1_count[k])
+            slot = cycle % HISTORY
+            self._hist_t[k, slot], self._hist_pos[k, slot] = self._on_bus_at(pdo_map), position
+            self._hist_vel[k, slot] = math.nan
             new_cycle = cycle > self._cycle
-            if new_cycle:  # this SYNC's first TPDO1: the drives took the targets sent since the last
+            if new_cycle:  # this SYNC's first TPDO1
                 self._cycle = cycle
-                self._taken[cycle] = self._last_sent
-                self._taken.pop(cycle - 4, None)
-            # The drive goes from the target of the SYNC before toward this SYNC's, over a period.
-            taken, before = self._taken.get(cycle), self._taken.get(cycle - 1)
-            self._ramp[k] = taken[k] - before[k] if taken is not None and before is not None else 0
             self._received.notify_all()
         if new_cycle:
             self._send_next()
@@ -444,6 +481,10 @@ class CanopenDrives:
         with self._lock:
             self._velocity[k], self._torque[k] = velocity, torque
             self._tpdo2_count[k] += 1
+            # Sampled at the same SYNC as the drive's newest TPDO1 when it was on the bus within half a period of it.
+            slot = int(self._tpdo1_count[k]) % HISTORY
+            if abs(self._on_bus_at(pdo_map) - self._hist_t[k, slot]) < self._sync_period / 2:
+                self._hist_vel[k, slot] = velocity * self._velocity_unit
             self._received.notify_all()
 
     def _on_heartbeat(self, k: int, nmt_state: int) -> None:
@@ -551,15 +592,27 @@ class CanopenDrives:
             except CanopenDriveError as e:  # said by the silence that follows (state's link faults)
                 log.warning("%s", e)
 
-    def state(self) -> DriveState:
-        """The last TPDOs in SI (the angle carried on to now along the drive's interpolation), and a fault
-        naming each node in fault, silent, or not OPERATIONAL."""
+    def state(self, at: float | None = None) -> DriveState:
+        """The drives in SI, their angles at the time ``at`` (the host's unix clock; None: now), and
+        a fault naming each node in fault, silent, or not OPERATIONAL.
+
+        A TPDO is a drive sampled at a SYNC; a spring sensor's sample is taken at a time of its own.
+        Each drive's angle at ``at`` is the TPDO on the bus last before it (of the last ``HISTORY``),
+        carried on at that TPDO's velocity for the time between them (at most ``CARRY_MAX_S``), so
+        that the winding and the springs' stretch a reading puts together are of one moment: a
+        drive at 30 rad/s moves 30 mrad (150 um of cable on a 5 mm drum) in a millisecond."""
         now = time.monotonic()
+        at = time.time() if at is None else at
         with self._lock:
             statuswords = self._statusword.tolist()
-            position, velocity, torque = self._position.copy(), self._velocity.copy(), self._torque.copy()
-            age = now - self._tpdo_at
-            ramp = self._ramp.copy()
+            velocity, torque = self._velocity.copy(), self._torque.copy()
+            newest = self._tpdo1_count % HISTORY
+            t_newest = self._hist_t[self._rows, newest]
+            if bool(np.all(at >= t_newest)):  # the usual: the reading is newer than the drives' last TPDOs
+                stamps, positions = t_newest[:, None], self._hist_pos[self._rows, newest][:, None]
+                velocities = self._hist_vel[self._rows, newest][:, None]
+            else:  # a reading from before them (the loop behind): the drives' TPDOs of its time
+                stamps, positions, velocities = self._hist_t.copy(), self._hist_pos.copy(), self._hist_vel.copy()
             emcy = list(self._emcy)
         faults = self._link_faults(now)
         failing = {f.split(":", 1)[0] for f in faults}
@@ -567,14 +620,8 @@ class CanopenDrives:
             if sw & SW_FAULT and f"node {self._ids[k]}" not in failing:
                 faults.append(f"node {self._ids[k]}: in fault ({_fault_reason(emcy[k], sw)})")
         enabled = not faults and all(drive_state(sw) is State.OPERATION_ENABLED for sw in statuswords)
-        # A TPDO is the drive sampled at a SYNC, up to a period (and the transport) ago. In CSP the
-        # drive then goes on from the target it had toward the one that SYNC gave it, along a line
-        # over the period (its interpolation, 0x60C2): the angle now is the TPDO's carried on along
-        # that line, which this master knows, having sent both (a caller at the sample rate, between
-        # SYNCs, gets where the shaft is, not a staircase of where it was).
-        ahead = np.clip(age / self._sync_period, 0.0, 1.0) if enabled else 0.0
         return DriveState(
-            (position + ramp * ahead) * self._rad_per_count,
+            angles_at(at, stamps, positions * self._rad_per_count, velocities, velocity * self._velocity_unit),
             velocity * self._velocity_unit,
             torque * (self._rated_nm / 1000.0),
             enabled,
@@ -607,8 +654,6 @@ class CanopenDrives:
             for k, pdo_map in enumerate(self._rpdo):
                 pdo_map.data[:] = RPDO1.pack(controlwords[k], int(counts[k]))
                 pdo_map.transmit()
-            with self._lock:
-                self._last_sent = np.array(counts, dtype=np.int64)
         except (can.CanError, OSError) as e:
             raise CanopenDriveError(f"{self._where}: sending RPDOs failed ({_one_line(e)}): check the bus") from None
 

@@ -291,8 +291,8 @@ class SlippingEncoder(SimulatedDrives):
 
     slipped = False
 
-    def state(self) -> DriveState:
-        s = super().state()
+    def state(self, at: float | None = None) -> DriveState:
+        s = super().state(at)
         if not self.slipped:
             return s
         position = s.position_rad.copy()

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.canopen.cia402 import CanopenDriveError, CanopenDrives, State
+from drivers.canopen.cia402 import CARRY_MAX_S, CanopenDriveError, CanopenDrives, State, angles_at
 from estimators import load_mechanism
 from simulated_hw.canopen_drives import CanopenDriveSimulator
 from simulated_hw.motors import COUNTS_PER_REV, SimulatedMotors
@@ -231,3 +231,48 @@ def test_a_bad_bus_or_node_gives_a_one_line_error():
             assert "\n" not in str(e.value)
         with pytest.raises(ValueError, match="node ids"):
             CanopenDrives({"interface": "virtual", "channel": "x"}, [3, 3, 7])
+
+
+def test_angles_at_takes_the_tpdo_before_the_time_and_carries_it_on_at_its_velocity():
+    """A known-answer vector: two drives, three TPDOs each (stamps s, angles rad, velocities rad/s)."""
+    stamps = np.array([[10.000, 10.005, 10.010], [10.001, 10.006, np.nan]])
+    angles = np.array([[1.0, 1.1, 1.2], [-2.0, -2.05, 0.0]])
+    velocities = np.array([[20.0, 20.0, 20.0], [-10.0, np.nan, np.nan]])
+    latest = np.array([21.0, -11.0])
+    # Between the second and the third of drive 0, and after drive 1's newest (its velocity unmatched: the latest)
+    between = angles_at(10.007, stamps, angles, velocities, latest)
+    np.testing.assert_allclose(between, [1.1 + 20 * 0.002, -2.05 - 11 * 0.001])
+    # Before every TPDO of drive 0: its earliest, carried back
+    np.testing.assert_allclose(angles_at(9.999, stamps, angles, velocities, latest)[0], 1.0 - 20 * 0.001)
+    # Far after: carried on CARRY_MAX_S at most
+    far = angles_at(20.0, stamps, angles, velocities, latest)
+    np.testing.assert_allclose(far, [1.2 + 20 * CARRY_MAX_S, -2.05 - 11 * CARRY_MAX_S])
+
+
+def test_a_moving_drive_reads_where_it_was_at_the_time_asked(rig):
+    """The drive at 2 rad/s (10 mm/s of cable on bench II's drums): asked for the time of each step
+    of the motors (a spring sample's time), the master's angle, from TPDOs stamped with their SYNC's
+    time and carried on at their velocity, is the simulator's angle at that step within a few counts,
+    where the TPDO as it stands (the angle of up to a period before) is off by tens of counts."""
+    rig.drives.enable()
+    start = rig.motors.angles.copy()
+    errors, stale = [], []
+    last = time.monotonic()
+    t_end = last + 1.0
+    while (now := time.monotonic()) < t_end:
+        rig.drives.command(start + 2.0 * (now - (t_end - 1.0)))
+        rig.motors.step(min(now - last, 0.005), rig.tensions)
+        last = now
+        at = time.time() - (time.monotonic() - rig.motors.stepped_at)  # the step's time on the unix clock
+        if now > t_end - 0.6:  # moving at a steady speed by then
+            errors.append(np.abs(rig.drives.state(at).position_rad - rig.motors.angles).max())
+            with rig.drives._lock:
+                stale.append(np.abs(rig.drives._position * COUNT - rig.motors.angles).max())
+        time.sleep(0.001)
+    errors_counts, stale_counts = np.array(errors) / COUNT, np.array(stale) / COUNT
+    print(
+        f"\nmoving at 2 rad/s: the angle at the time asked {np.median(errors_counts):.1f} counts off (median), "
+        f"{np.percentile(errors_counts, 95):.1f} (95 %); the newest TPDO as it stands {np.median(stale_counts):.1f}"
+    )
+    assert len(errors) > 100
+    assert np.median(errors_counts) < 3 and np.median(stale_counts) > 10
