@@ -231,7 +231,7 @@ class Pipeline:
             # else the sample's receipt.
             at = sample.t_device_host if math.isfinite(sample.t_device_host) else sample.t_wall
             actuator.read_drives(at)
-            self.estimator.set_winding(actuator.winding())
+            self.estimator.set_winding(actuator.winding(), actuator.winding_sigma())
         self._stage = "estimator"
         # Under an unknown orientation, for display only: it moves neither the warm start nor the windows.
         estimate = self.estimator.update(elongation, usable=not (sample.status.unusable or gravity.reason))

@@ -162,6 +162,7 @@ class Estimator:
         self._closed_form = self.ref.closed_form
         # Cable paid out by each motor since the reference (m; the actuated mode): see set_winding.
         self._winding = np.zeros(mech.n_cables)
+        self._winding_sigma: np.ndarray | None = None  # m, the winding's uncertainty beyond the declared noise
         self._p, self._S = self.p0.copy(), self.S0.copy()
         self._row = np.empty(K.ROW)
         self._all_ok = np.ones(1, dtype=bool)
@@ -234,7 +235,7 @@ class Estimator:
         """Estimate from ``ref`` on (on the loop's thread, between two samples); the gravity now stays."""
         self.ref, self._args, self._vectors, self._closed_form = ref, ref.args, ref.vectors, ref.closed_form
         self.set_gravity(self._gravity)
-        self.set_winding(self._winding)
+        self.set_winding(self._winding, self._winding_sigma)
         self.reset()
         self.consistency.reset()
 
@@ -246,14 +247,23 @@ class Estimator:
             g[2] = 0.0
         np.multiply(g, self.ref.mass_kg, out=self._vectors[GRAVITY_ROW])
 
-    def set_winding(self, winding_m: np.ndarray) -> None:
+    def set_winding(self, winding_m: np.ndarray, sigma_m: np.ndarray | None = None) -> None:
         """The cable each motor has paid out since the reference (m, one per cable; the actuated
         mode, where a cable's length is its motor's winding plus its spring's stretch): the next
         samples' lengths are l_0 + winding + dT / k_eq. The reference is the balance with every
-        motor at its zero; n numbers written."""
+        motor at its zero; n numbers written. ``sigma_m``: how well the winding is known now beyond
+        what the declared noise has (m, 1 sigma; drives read between their samples), added to each
+        cable length's uncertainty for the next samples (the chi-square, the validity, sigma_force)."""
         w = self._winding
         w[:] = winding_m
-        np.add(self.ref.l0, w, out=self._args[3][3])
+        springs = self._args[3]
+        np.add(self.ref.l0, w, out=springs[3])
+        if sigma_m is not None or self._winding_sigma is not None:
+            self._winding_sigma = None if sigma_m is None else np.asarray(sigma_m, dtype=float).copy()
+            if sigma_m is None:
+                springs[4] = self.noise_m
+            else:  # the kernel scales the noise by k_spring / k_eq into length: the winding's is length already
+                springs[4] = np.sqrt(self.noise_m**2 + (self._winding_sigma * springs[1] / springs[0]) ** 2)
 
     def reset(self) -> None:
         """Forget the warm start (after a gap in the stream)."""

@@ -35,12 +35,13 @@ A TPDO carries its drive as it was at the SYNC, and its frame the SYNC's time as
 a CAN adapter stamps a frame): the motors' physics is stepped by the bench at the ticks' times,
 which on a busy host come after the SYNC that falls between them, so a SYNC's TPDOs go out at the
 first step past it, its angles interpolated between the steps on either side (a bench more than
-``MAX_TPDO_WAIT_S`` behind: at once, carried on at the last step's velocity). The statusword is
-the SYNC's.
+``MAX_TPDO_WAIT_S`` behind, or not stepping at all: at once, carried on at the last step's
+velocity). The statusword is the SYNC's.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import logging
 import math
@@ -70,7 +71,8 @@ log = logging.getLogger(__name__)
 
 ERROR_FOLLOWING = 0x8611  # CiA 402: following error
 MAX_INTERPOLATION_S = 0.05  # a SYNC later than this after the last: its targets are taken within this
-MAX_TPDO_WAIT_S = 0.05  # a SYNC's TPDOs wait this long at most for the bench's physics to pass it
+MAX_TPDO_WAIT_S = 0.15  # a SYNC's TPDOs wait this long at most for the bench's physics to pass it ...
+BENCH_IDLE_S = 0.02  # ... and not at all when the bench has not stepped the motors for this long
 ABORT_VALUE_RANGE = 0x06090030  # SDO abort: value range of parameter exceeded
 POWERED = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 FOLLOWING = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)  # where the motor holds a load itself
@@ -105,7 +107,8 @@ class _StampedVirtualBus(VirtualBus):
     stamping the others (heartbeats, SDO, EMCY) with the time they are sent."""
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if not msg.timestamp:
+        if not msg.timestamp:  # a copy: a cyclic task (the heartbeat's) sends the same message again
+            msg = copy.copy(msg)
             msg.timestamp = time.time()
         super().send(msg, timeout)
 
@@ -121,6 +124,32 @@ class _SyncSample:
     operational: tuple[bool, ...]
 
 
+@dataclass(frozen=True)
+class _Tpdo:
+    """One synchronous TPDO as mapped: its COB-ID, every how many SYNCs, and its entries (index,
+    subindex, byte offset, packing) when all are whole bytes (else None: packed by the library)."""
+
+    pdo_map: PdoMap
+    cob_id: int
+    every: int
+    size: int
+    entries: tuple[tuple[int, int, int, struct.Struct], ...] | None
+
+    @classmethod
+    def of(cls, pdo_map: PdoMap) -> _Tpdo:
+        entries: list[tuple[int, int, int, struct.Struct]] | None = []
+        for var in pdo_map.map:
+            kind, offset = var.od.data_type, var.offset
+            st = None if kind is None else var.od.STRUCT_TYPES.get(kind)
+            if entries is None or st is None or offset is None or offset % 8 or var.length != 8 * st.size:
+                entries = None
+                continue
+            entries.append((var.index, var.subindex, offset // 8, st))
+        size = sum(var.length for var in pdo_map.map) // 8
+        assert pdo_map.cob_id is not None and pdo_map.trans_type is not None  # read from the dictionary
+        return cls(pdo_map, pdo_map.cob_id, pdo_map.trans_type, size, None if entries is None else tuple(entries))
+
+
 @dataclass
 class _Drive:
     """One node's CiA 402 side; touched only in the network's thread."""
@@ -134,6 +163,7 @@ class _Drive:
     error_code: int = 0
     pending: dict[tuple[int, int], bytes] = field(default_factory=dict)  # RPDO data for the next SYNC
     pdo_changed: bool = False
+    tpdos: tuple[_Tpdo, ...] = ()  # the synchronous TPDOs as the dictionary maps them now
 
     def statusword(self, limited: bool) -> int:
         sw = self.state.value[1] | 0x0200  # remote: the controlword is obeyed
@@ -144,6 +174,25 @@ class _Drive:
         if limited:
             sw |= 0x0800  # internal limit active
         return sw
+
+
+def _packed(d: _Drive, tpdo: _Tpdo, sampled: dict[int, int]) -> bytes:
+    """A TPDO's data: the sampled entries as sampled, the others from the node's dictionary."""
+    if tpdo.entries is None:  # entries not of whole bytes: the library packs them
+        for var in tpdo.pdo_map.map:
+            if var.index in sampled:
+                var.raw = sampled[var.index]
+            else:
+                var.set_data(d.node.get_data(var.index, var.subindex))
+        return bytes(tpdo.pdo_map.data)
+    data = bytearray(tpdo.size)
+    for index, subindex, offset, st in tpdo.entries:
+        if index in sampled:
+            st.pack_into(data, offset, sampled[index])
+        else:
+            raw = d.node.get_data(index, subindex)
+            data[offset : offset + len(raw)] = raw
+    return bytes(data)
 
 
 class CanopenDriveSimulator:
@@ -171,7 +220,7 @@ class CanopenDriveSimulator:
         self._last_sync: float | None = None  # host monotonic time of the last SYNC
         self._period = 0.0  # s between the last two SYNCs: each SYNC's targets are interpolated over it
         self._rad_per_count = 2.0 * math.pi / COUNTS_PER_REV
-        self._sampled: tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, ...]] | None = None
+        self._stepped_host = -math.inf  # the host's monotonic clock when the bench last stepped the motors
         self._pending: deque[_SyncSample] = deque()  # SYNCs whose TPDOs wait for the physics to pass them
         self._step_before: tuple[float, np.ndarray] = (motors.stepped_at, motors.angles.copy())
         self._tpdo_lock = threading.Lock()  # the TPDOs go out from the bench's thread or the network's
@@ -227,6 +276,11 @@ class CanopenDriveSimulator:
         d.pdo_changed = False
         d.node.rpdo.read()  # from the node's own dictionary (the data a master wrote, else the EDS's)
         d.node.tpdo.read()
+        d.tpdos = tuple(
+            _Tpdo.of(m)
+            for m in d.node.tpdo.values()
+            if m.enabled and m.trans_type is not None and 1 <= m.trans_type <= 240
+        )
 
     # -- the object dictionary's live entries ------------------------------------------------
 
@@ -241,11 +295,10 @@ class CanopenDriveSimulator:
         return counts, velocity, torque
 
     def _read(self, d: _Drive, index: int, subindex: int, od: ODVariable) -> int | None:
-        sampled = self._sampled
         if index == 0x6041:
-            return sampled[3][d.k] if sampled else d.statusword(bool(self.motors.torque_limited[d.k]))
+            return d.statusword(bool(self.motors.torque_limited[d.k]))
         if index in (0x6064, 0x606C, 0x6077):
-            counts, velocity, torque = sampled[:3] if sampled else self._sample(self.motors.angles)
+            counts, velocity, torque = self._sample(self.motors.angles)
             return int({0x6064: counts, 0x606C: velocity, 0x6077: torque}[index][d.k])
         values = {0x6040: d.controlword, 0x6060: d.mode, 0x6061: d.mode, 0x607A: d.target, 0x603F: d.error_code}
         if index in values:
@@ -322,10 +375,12 @@ class CanopenDriveSimulator:
         with self._tpdo_lock:
             self._pending.append(sample)
             m = self.motors
-            # The bench stopped, or is far behind: those SYNCs' TPDOs at once.
-            while self._pending and self._pending[0].mono < now - MAX_TPDO_WAIT_S:
+            # The bench not stepping (not started, or stopped), or far behind: those SYNCs' TPDOs at
+            # once, the shafts carried on from their last step (a disabled drive's are held).
+            idle = now - self._stepped_host > BENCH_IDLE_S
+            while self._pending and (idle or self._pending[0].mono < now - MAX_TPDO_WAIT_S):
                 late = self._pending.popleft()
-                ahead = min(max(late.mono - m.stepped_at, 0.0), MAX_INTERPOLATION_S)
+                ahead = min(max(late.mono - m.stepped_at, 0.0), MAX_INTERPOLATION_S) if m.enabled else 0.0
                 self._send_tpdos(late, m.angles + m.velocities * ahead)
         for d in self._drives:
             if d.pending:
@@ -338,6 +393,7 @@ class CanopenDriveSimulator:
         m = self.motors
         t1, a1 = m.stepped_at, m.angles
         with self._tpdo_lock:
+            self._stepped_host = time.monotonic()
             t0, a0 = self._step_before
             while self._pending and self._pending[0].mono <= t1:
                 sync = self._pending.popleft()
@@ -347,24 +403,26 @@ class CanopenDriveSimulator:
 
     def _send_tpdos(self, sync: _SyncSample, angles: np.ndarray) -> None:
         """One SYNC's TPDOs, the motors at ``angles`` (the lock held)."""
-        self._sampled = (*self._sample(angles), sync.statuswords)
+        counts, velocity, torque = self._sample(angles)
         try:
             for d in self._drives:
                 if not sync.operational[d.k]:
                     continue
-                for pdo_map in d.node.tpdo.values():
-                    kind = pdo_map.trans_type
-                    if not pdo_map.enabled or kind is None or not 1 <= kind <= 240 or sync.syncs % kind:
+                sampled = {
+                    0x6041: sync.statuswords[d.k],
+                    0x6064: int(counts[d.k]),
+                    0x606C: int(velocity[d.k]),
+                    0x6077: int(torque[d.k]),
+                }
+                for tpdo in d.tpdos:
+                    if sync.syncs % tpdo.every:
                         continue
-                    for var in pdo_map.map:
-                        var.set_data(d.node.get_data(var.index, var.subindex))
-                    message = can.Message(arbitration_id=pdo_map.cob_id, data=bytes(pdo_map.data), is_extended_id=False)
-                    message.timestamp = sync.wall
-                    self._bus.send(message)
+                    data = _packed(d, tpdo, sampled)
+                    self._bus.send(
+                        can.Message(timestamp=sync.wall, arbitration_id=tpdo.cob_id, data=data, is_extended_id=False)
+                    )
         except can.CanError as e:
             log.warning("TPDOs of SYNC %d not sent: %s", sync.syncs, e)
-        finally:
-            self._sampled = None
 
     def _relay(self) -> None:
         """The drives' state to the motors: all following in CSP, or all held."""
@@ -394,7 +452,8 @@ class CanopenDriveSimulator:
         if self._closed:
             return
         self._closed = True
-        self.motors.after_step = None
+        if self.motors.after_step == self._on_step:
+            self.motors.after_step = None
         for d in self._drives:
             d.node.nmt.stop_heartbeat()
         self.network.disconnect()

@@ -131,7 +131,7 @@ class SimulatedMotors:
     def step(self, dt: float, tensions: np.ndarray, at: float | None = None) -> None:
         """Advance the shafts by dt (s) under their cables' tensions (N), to the time ``at`` (the
         clock's; None: the clock now)."""
-        self.stepped_at = now = self._clock() if at is None else at
+        now = self._clock() if at is None else at
         with self._lock:
             if self._path:  # along the interpolation, where it is at the time this step stands for
                 self._target = self._along(now)
@@ -142,6 +142,7 @@ class SimulatedMotors:
             self.velocities = np.zeros(self.n)
         else:
             self._follow(dt, target)
+        self.stepped_at = now  # after the shafts: a reader of both never pairs a new time with old angles
         if self.after_step is not None:
             self.after_step()
 

@@ -59,6 +59,7 @@ commands_log = logging.getLogger("daq_service.actuation.commands")  # every comm
 SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 1000th, is logged
 REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
+MAX_BEHIND_S = 0.5  # the following error's allowance for a loop behind the bench: this much at most
 SERVO_AHEAD_S = 0.003  # a servo stream is carried on at its rate this long past its newest setpoint ...
 SERVO_STEP_MAX_RAD = 3.0  # the servo step limit's most (15 mm of cable on bench II's drums)
 SERVO_RATE_GAP_S = 0.02  # ... its rate taken from two setpoints at most this far apart (else none)
@@ -213,12 +214,19 @@ class Actuator:
         self._stopping = False  # a disable or halt is queued (set by any thread, cleared by the loop's)
         self._disable_seq = -1  # the cycle before the newest disable came
         self._hold_goal: np.ndarray | None = None  # after the watchdog: the newest setpoint, reached then held
+        self._sample_at = math.nan  # the host's unix time this sample's springs (and drives) were read for
+        self._target_rate = np.zeros(n)  # rad/s, the targets' between the last two cycles
 
     # --- What the loop and every consumer read -------------------------------------------------
 
     def winding(self) -> np.ndarray:
         """Cable each motor has paid out from its zero (m), from the encoders: r theta / G."""
         return self._r * self.drive_state.position_rad / self._gear
+
+    def winding_sigma(self) -> np.ndarray | None:
+        """How well ``winding`` is known beyond the encoders' count (m, 1 sigma; None: to the count)."""
+        sigma = self.drive_state.position_sigma_rad
+        return None if sigma is None else self._r * sigma / self._gear
 
     def status(self) -> dict[str, Any]:
         """Everything REST shows, JSON-safe: the streams' messages (``setpoints``, ``motors_message``) as lists."""
@@ -419,6 +427,7 @@ class Actuator:
         """The drives' state for this sample (before the estimate: its winding), at the time ``at``
         its springs were sampled (the host's unix clock; None: now)."""
         self.drive_state = self.drives.state(at)
+        self._sample_at = time.time() if at is None else at
 
     def step(self, reading: Reading) -> None:
         """One control cycle at one sample, on the loop's thread."""
@@ -438,7 +447,7 @@ class Actuator:
         if self.state is State.ENABLED:
             self._follow(reading, now_device)
         elif self.state is State.PAUSED:
-            self.drives.command(self.target)
+            self.drives.command(self.target, self._sample_at)
 
     def _check(self, reading: Reading) -> None:
         if self._stopping:  # a disable or a halt is queued: it says why the drives are off
@@ -462,12 +471,17 @@ class Actuator:
         if high.size:
             i = int(high[0])
             return self._fault(f"cable {names[i]} at {e.tensions[i]:.3g} N, above its maximum {self.t_max:g} N")
+        # The drives are read at the sample's time; the targets since then (the loop behind the
+        # bench by that much) cannot have reached them yet: each moved on at its rate.
+        behind_s = min(max(time.time() - self._sample_at, 0.0), MAX_BEHIND_S) if math.isfinite(self._sample_at) else 0.0
+        allowed = s.following_error_rad + np.abs(self._target_rate) * behind_s
         lag = np.abs(ds.position_rad - self.target)
-        if float(lag.max()) > s.following_error_rad:
-            i = int(np.argmax(lag))
+        if np.any(lag > allowed):
+            i = int(np.argmax(lag - allowed))
             return self._fault(
                 f"motor of cable {names[i]} {lag[i]:.3g} rad from its target (following error beyond "
-                f"{s.following_error_rad:g} rad)"
+                f"{s.following_error_rad:g} rad"
+                + (f", {allowed[i]:.3g} rad with the loop {behind_s * 1e3:.0f} ms behind)" if behind_s > 0.01 else ")")
             )
         if e.chi2 > self._chi2_limit:  # NaN (no redundancy, or no estimate) never faults here
             self._disagree += 1
@@ -559,7 +573,7 @@ class Actuator:
         return _Trajectory(np.linspace(0.0, duration, MOVE_KNOTS), start + s[:, None] * (goal - start), None, kind)
 
     def _follow(self, reading: Reading, now: float) -> None:
-        traj = self._trajectory
+        traj, before = self._trajectory, self.target
         # At most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to.
         step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
         if traj is not None:
@@ -594,8 +608,10 @@ class Actuator:
             self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
             if np.array_equal(self.target, self._hold_goal):
                 self._hold_goal = None
+        if self._last_t is not None and now > self._last_t:
+            self._target_rate = (self.target - before) / (now - self._last_t)
         self._last_t = now
-        self.drives.command(self.target)
+        self.drives.command(self.target, self._sample_at)
 
     def _settle(self, reading: Reading, traj: _Trajectory, now: float) -> None:
         s = self.safety

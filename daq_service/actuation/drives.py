@@ -26,6 +26,9 @@ class DriveState:
     torque_nm: np.ndarray
     enabled: bool  # every drive in operation (following its target)
     fault: str = ""  # why a drive is in fault; "" when none is
+    # rad, 1 sigma: how well the angles are known at the time asked, beyond their count (drives read
+    # between their samples: CANopen's TPDOs); None: to their count
+    position_sigma_rad: np.ndarray | None = None
 
 
 def winding_resolution_m(mech: Mechanism, counts_per_rev: int) -> np.ndarray:
@@ -52,8 +55,9 @@ class Drives(Protocol):
     def disable(self) -> None:
         """Every drive stops following its target and holds its shaft, at once."""
 
-    def command(self, position_rad: np.ndarray) -> None:
-        """The next target angle of each drive (rad)."""
+    def command(self, position_rad: np.ndarray, at: float | None = None) -> None:
+        """The next target angle of each drive (rad), for the time ``at`` (the host's unix clock:
+        the reading it was made from; None: now)."""
 
     def state(self, at: float | None = None) -> DriveState:
         """The drives' state, their angles at the time ``at`` (the host's unix clock: the time a
@@ -84,7 +88,7 @@ class SimulatedDrives:
     def disable(self) -> None:
         self._m.disable()
 
-    def command(self, position_rad: np.ndarray) -> None:
+    def command(self, position_rad: np.ndarray, at: float | None = None) -> None:
         self._m.command(position_rad)
 
     def state(self, at: float | None = None) -> DriveState:

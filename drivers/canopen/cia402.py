@@ -80,6 +80,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from daq_service.actuation.drives import DriveState
 from drivers.base import DriverError
+from drivers.clock import HostTimeMap
 from simulated_hw.motors import COUNTS_PER_REV
 
 EDS_PATH = Path(__file__).with_name("cia402.eds")  # package data (pyproject: drivers = ["canopen/*.eds"])
@@ -103,9 +104,11 @@ RPDO1 = struct.Struct("<Hi")  # controlword, target position: the layout written
 TPDO1 = struct.Struct("<Hi")  # statusword, position actual value
 TPDO2 = struct.Struct("<ih")  # velocity actual value, torque actual value
 INT32 = (-(2**31), 2**31 - 1)
-HISTORY = 32  # TPDOs kept a drive (160 ms at a 5 ms SYNC): a reading as late as that is paired with its own
+HISTORY = 64  # TPDOs kept a drive (320 ms at a 5 ms SYNC): a reading as late as that is paired with its own
 CARRY_MAX_S = 0.05  # a TPDO's angle is carried on at its velocity this far at most
-STAMP_AHEAD_S = 0.001  # a frame's timestamp this far ahead of the host's clock is still taken as one of it
+TARGET_RATE_GAP_S = 0.02  # two targets further apart than this: no rate between them (a new stream)
+STAMP_SIGMA_S = 1e-4  # a TPDO's timestamp against the springs' sample time (1 sigma)
+SAME_CLOCK_S = 0.005  # frames' timestamps whose least delay is within this are of the host's clock
 
 
 class State(enum.Enum):
@@ -170,14 +173,13 @@ class CanopenDriveError(DriverError):
 
 def angles_at(
     at: float, stamps: np.ndarray, angles: np.ndarray, velocities: np.ndarray, latest_velocity: np.ndarray
-) -> np.ndarray:
-    """Each drive's angle at time ``at`` from its TPDOs (rows: drives; columns: the history, NaN
-    stamps where empty): the last one at or before ``at`` (else the earliest), carried on at its
-    velocity (the drive's latest where its TPDO2 was not matched) for at most ``CARRY_MAX_S``."""
-    if stamps.shape[1] == 1:
-        t, angle, v = stamps[:, 0], angles[:, 0], velocities[:, 0]
-        v = np.where(np.isnan(v), latest_velocity, v)
-        return angle + v * np.clip(np.nan_to_num(at - t), -CARRY_MAX_S, CARRY_MAX_S)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each drive's angle at time ``at`` from its TPDOs, and its uncertainty (1 sigma, the angle's
+    unit). Rows: drives; columns: the history by TPDO count (column c - 1 holds the TPDO before
+    column c's, cyclically), NaN stamps where empty. The last TPDO at or before ``at`` (else the
+    earliest) is carried on at its velocity (the drive's latest where its TPDO2 was not matched) for
+    at most ``CARRY_MAX_S``; how far off that can be is how much the velocity changed from the TPDO
+    before, over the time carried, plus the velocity over ``STAMP_SIGMA_S`` (the timestamps')."""
     rows = np.arange(stamps.shape[0])
     known = np.where(np.isnan(stamps), -np.inf, stamps)
     before = np.where(known <= at, known, -np.inf)
@@ -188,8 +190,10 @@ def angles_at(
         j = np.where(none_before, earliest, j)
     t, angle, v = stamps[rows, j], angles[rows, j], velocities[rows, j]
     v = np.where(np.isnan(v), latest_velocity, v)
+    v_before = velocities[rows, j - 1]  # the TPDO before (cyclically: column -1 is the last)
+    change = np.where(np.isnan(v_before), np.abs(v), np.abs(v - v_before))
     dt = np.clip(np.nan_to_num(at - t), -CARRY_MAX_S, CARRY_MAX_S)
-    return angle + v * dt
+    return angle + v * dt, change * np.abs(dt) + np.abs(v) * STAMP_SIGMA_S
 
 
 def describe_bus(config: Mapping[str, Any]) -> str:
@@ -301,8 +305,9 @@ class CanopenDrives:
         self._hist_t = np.full((n, HISTORY), np.nan)
         self._hist_pos = np.zeros((n, HISTORY))
         self._hist_vel = np.full((n, HISTORY), np.nan)
-        self._rows = np.arange(n)
-        self._next: np.ndarray | None = None  # counts: the newest target given, sent at the next cycle
+        self._bus_clock = HostTimeMap()  # the frames' timestamps against their receipt
+        # The newest target given (rad), the time it is for (the host's unix clock), and the stream's rate (rad/s).
+        self._next: tuple[np.ndarray, float, np.ndarray] | None = None
         self._heartbeat_at = np.full(n, now)
         self._nmt = [0] * n
         self._emcy: list[EmcyError | None] = [None] * n
@@ -449,14 +454,22 @@ class CanopenDrives:
 
     # -- the network's thread ----------------------------------------------------------------
 
-    @staticmethod
-    def _on_bus_at(pdo_map: PdoMap) -> float:
-        """When a frame was on the bus, on the host's unix clock: its timestamp (SocketCAN's receive
-        time, an adapter's, a socketcand gateway's) when it is one of the host's clock (from the
-        last second, not ahead of now), else the time it is taken here."""
+    def _on_bus_at(self, pdo_map: PdoMap) -> float:
+        """When a frame was on the bus, on the host's unix clock (the lock held): its timestamp
+        (SocketCAN's receive time, an adapter's, a socketcand gateway's). Frames' least delays
+        (receipt less stamp, ``drivers.clock.HostTimeMap``) tell whether the stamps are of the
+        host's clock: within ``SAME_CLOCK_S`` of it they are taken as they are (a map would add the
+        least delay to each); a clock further off (a remote gateway's, an adapter's own) is mapped
+        onto the host's. No usable stamp, or no map yet for a clock that is off: the receipt."""
         now = time.time()
         stamp = pdo_map.timestamp
-        return stamp if stamp and now - 1.0 <= stamp <= now + STAMP_AHEAD_S else now
+        if not stamp:
+            return now
+        self._bus_clock.add(stamp, now)
+        offset = self._bus_clock.offset_s
+        if math.isfinite(offset) and abs(offset) > SAME_CLOCK_S:
+            return self._bus_clock.to_host(stamp)
+        return stamp if now - 1.0 <= stamp <= now + SAME_CLOCK_S else now
 
     def _on_tpdo1(self, k: int, pdo_map: PdoMap) -> None:
         statusword, position = TPDO1.unpack_from(pdo_map.data)
@@ -469,12 +482,13 @@ class CanopenDrives:
             slot = cycle % HISTORY
             self._hist_t[k, slot], self._hist_pos[k, slot] = self._on_bus_at(pdo_map), position
             self._hist_vel[k, slot] = math.nan
+            sync_at = self._hist_t[k, slot]
             new_cycle = cycle > self._cycle
             if new_cycle:  # this SYNC's first TPDO1
                 self._cycle = cycle
             self._received.notify_all()
         if new_cycle:
-            self._send_next()
+            self._send_next(sync_at)
 
     def _on_tpdo2(self, k: int, pdo_map: PdoMap) -> None:
         velocity, torque = TPDO2.unpack_from(pdo_map.data)
@@ -569,26 +583,41 @@ class CanopenDrives:
                     )
                 self._await_tpdos(2, deadline)
 
-    def command(self, position_rad: np.ndarray) -> None:
-        """Each drive's next target angle (rad): the newest given is sent once a SYNC, in each drive's
-        RPDO1 right after that SYNC's first TPDO1, and taken at the SYNC after (a caller at the
-        sample rate loads the bus no more than one at the SYNC's); nothing while not enabled."""
+    def command(self, position_rad: np.ndarray, at: float | None = None) -> None:
+        """Each drive's next target angle (rad): sent once a SYNC, in each drive's RPDO1 right after
+        that SYNC's first TPDO1, and taken at the SYNC after (a caller at the sample rate loads the
+        bus no more than one at the SYNC's); nothing while not enabled.
+
+        A drive in CSP takes one target a SYNC and moves to it along a line over the period, so the
+        targets must be the path at the SYNCs' instants. The caller's come at its own rate, out of
+        step with SYNC, each for the time ``at`` (the host's unix clock: the reading it was made
+        from; None: now): the newest is carried on at the stream's rate (from the one before it,
+        when they are at most ``TARGET_RATE_GAP_S`` apart) to the SYNC that will take it. Sent as they
+        came, a SYNC would take two of them and the next three, and the drive's speed would jump
+        by a half from period to period."""
         target = np.asarray(position_rad, dtype=float)
         if target.shape != (self.n,) or not np.all(np.isfinite(target)):
             raise ValueError(f"a drive target of shape {target.shape}: give {self.n} finite angles (rad)")
         self._check_open()
-        counts = np.clip(np.rint(target / self._rad_per_count), *INT32).astype(np.int64)
+        now = time.time() if at is None or math.isnan(at) else at
         with self._tx_lock:
             if self._enabled:
-                self._next = counts
+                last = self._next
+                rate = (target - last[0]) / (now - last[1]) if last and 0 < now - last[1] <= TARGET_RATE_GAP_S else None
+                self._next = (target.copy(), now, np.zeros(self.n) if rate is None else rate)
 
-    def _send_next(self) -> None:
-        """The newest target, once a SYNC (from the network's thread, at the SYNC's first TPDO1)."""
+    def _send_next(self, sync_at: float) -> None:
+        """The newest target carried on to the SYNC after the one on the bus at ``sync_at`` (the
+        host's unix clock), once a SYNC (from the network's thread, at the SYNC's first TPDO1)."""
         with self._tx_lock:
             if not self._enabled or self._next is None or self._closed:
                 return
+            target, given_at, rate = self._next
+            taken_at = sync_at + self._sync_period
+            ahead = min(max(taken_at - given_at, 0.0), 2.0 * self._sync_period)
+            counts = np.clip(np.rint((target + rate * ahead) / self._rad_per_count), *INT32).astype(np.int64)
             try:
-                self._send(self._controlword, self._next)
+                self._send(self._controlword, counts)
             except CanopenDriveError as e:  # said by the silence that follows (state's link faults)
                 log.warning("%s", e)
 
@@ -602,30 +631,36 @@ class CanopenDrives:
         that the winding and the springs' stretch a reading puts together are of one moment: a
         drive at 30 rad/s moves 30 mrad (150 um of cable on a 5 mm drum) in a millisecond."""
         now = time.monotonic()
-        at = time.time() if at is None else at
+        at = time.time() if at is None or math.isnan(at) else at
         with self._lock:
-            statuswords = self._statusword.tolist()
+            statuswords = self._statusword.copy()
+            heard, tpdo_at, nmt = self._heartbeat_at.copy(), self._tpdo_at.copy(), np.array(self._nmt)
             velocity, torque = self._velocity.copy(), self._torque.copy()
-            newest = self._tpdo1_count % HISTORY
-            t_newest = self._hist_t[self._rows, newest]
-            if bool(np.all(at >= t_newest)):  # the usual: the reading is newer than the drives' last TPDOs
-                stamps, positions = t_newest[:, None], self._hist_pos[self._rows, newest][:, None]
-                velocities = self._hist_vel[self._rows, newest][:, None]
-            else:  # a reading from before them (the loop behind): the drives' TPDOs of its time
-                stamps, positions, velocities = self._hist_t.copy(), self._hist_pos.copy(), self._hist_vel.copy()
+            stamps, positions, velocities = self._hist_t.copy(), self._hist_pos.copy(), self._hist_vel.copy()
             emcy = list(self._emcy)
-        faults = self._link_faults(now)
-        failing = {f.split(":", 1)[0] for f in faults}
-        for k, sw in enumerate(statuswords):
-            if sw & SW_FAULT and f"node {self._ids[k]}" not in failing:
-                faults.append(f"node {self._ids[k]}: in fault ({_fault_reason(emcy[k], sw)})")
-        enabled = not faults and all(drive_state(sw) is State.OPERATION_ENABLED for sw in statuswords)
+        timeout = self._timeout
+        faults: list[str] = []
+        # Each sample asks: the words are made only when something is wrong.
+        if np.any(
+            (now - heard > timeout) | (nmt != NMT_OPERATIONAL) | (now - tpdo_at > timeout) | (statuswords & SW_FAULT)
+        ):
+            faults = self._link_faults(now)
+            failing = {f.split(":", 1)[0] for f in faults}
+            for k, sw in enumerate(statuswords.tolist()):
+                if sw & SW_FAULT and f"node {self._ids[k]}" not in failing:
+                    faults.append(f"node {self._ids[k]}: in fault ({_fault_reason(emcy[k], sw)})")
+        mask, value = State.OPERATION_ENABLED.value
+        enabled = not faults and bool(np.all(statuswords & mask == value))
+        angles, sigma = angles_at(
+            at, stamps, positions * self._rad_per_count, velocities, velocity * self._velocity_unit
+        )
         return DriveState(
-            angles_at(at, stamps, positions * self._rad_per_count, velocities, velocity * self._velocity_unit),
+            angles,
             velocity * self._velocity_unit,
             torque * (self._rated_nm / 1000.0),
             enabled,
             "; ".join(faults),
+            sigma,
         )
 
     def close(self) -> None:

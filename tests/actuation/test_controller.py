@@ -225,7 +225,7 @@ def test_a_cable_beyond_its_tension_range_stops_the_motors_and_faults():
 class JammedMotor(SimulatedDrives):
     """The simulator's drives with cable 0's motor jammed: it never moves from where it is."""
 
-    def command(self, position_rad: np.ndarray) -> None:
+    def command(self, position_rad: np.ndarray, at: float | None = None) -> None:
         position = np.array(position_rad, float)
         position[0] = self._m.angles[0]
         super().command(position)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.canopen.cia402 import CARRY_MAX_S, CanopenDriveError, CanopenDrives, State, angles_at
+from drivers.canopen.cia402 import CARRY_MAX_S, STAMP_SIGMA_S, CanopenDriveError, CanopenDrives, State, angles_at
 from estimators import load_mechanism
 from simulated_hw.canopen_drives import CanopenDriveSimulator
 from simulated_hw.motors import COUNTS_PER_REV, SimulatedMotors
@@ -234,18 +234,22 @@ def test_a_bad_bus_or_node_gives_a_one_line_error():
 
 
 def test_angles_at_takes_the_tpdo_before_the_time_and_carries_it_on_at_its_velocity():
-    """A known-answer vector: two drives, three TPDOs each (stamps s, angles rad, velocities rad/s)."""
+    """A known-answer vector: two drives, three TPDOs each (stamps s, angles rad, velocities rad/s),
+    and the uncertainty: the velocity's change from the TPDO before over the time carried, plus the
+    velocity over the timestamps' 0.1 ms."""
     stamps = np.array([[10.000, 10.005, 10.010], [10.001, 10.006, np.nan]])
     angles = np.array([[1.0, 1.1, 1.2], [-2.0, -2.05, 0.0]])
-    velocities = np.array([[20.0, 20.0, 20.0], [-10.0, np.nan, np.nan]])
+    velocities = np.array([[20.0, 25.0, 20.0], [-10.0, np.nan, np.nan]])
     latest = np.array([21.0, -11.0])
-    # Between the second and the third of drive 0, and after drive 1's newest (its velocity unmatched: the latest)
-    between = angles_at(10.007, stamps, angles, velocities, latest)
-    np.testing.assert_allclose(between, [1.1 + 20 * 0.002, -2.05 - 11 * 0.001])
-    # Before every TPDO of drive 0: its earliest, carried back
-    np.testing.assert_allclose(angles_at(9.999, stamps, angles, velocities, latest)[0], 1.0 - 20 * 0.001)
+    # Between the second and the third of drive 0; after drive 1's newest (its velocity unmatched: the latest)
+    angle, sigma = angles_at(10.007, stamps, angles, velocities, latest)
+    np.testing.assert_allclose(angle, [1.1 + 25 * 0.002, -2.05 - 11 * 0.001])
+    np.testing.assert_allclose(sigma, [5 * 0.002 + 25 * STAMP_SIGMA_S, 1 * 0.001 + 11 * STAMP_SIGMA_S])
+    # Before every TPDO of drive 0: its earliest, carried back (the one "before" it: the last, cyclically)
+    angle, sigma = angles_at(9.999, stamps, angles, velocities, latest)
+    np.testing.assert_allclose([angle[0], sigma[0]], [1.0 - 20 * 0.001, 0 * 0.001 + 20 * STAMP_SIGMA_S])
     # Far after: carried on CARRY_MAX_S at most
-    far = angles_at(20.0, stamps, angles, velocities, latest)
+    far, _ = angles_at(20.0, stamps, angles, velocities, latest)
     np.testing.assert_allclose(far, [1.2 + 20 * CARRY_MAX_S, -2.05 - 11 * CARRY_MAX_S])
 
 
