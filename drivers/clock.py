@@ -12,7 +12,9 @@ restart (a reset, a firmware update, a power cycle), which sends both counters b
   from a wrap or a gap however far the counters had run;
 - ``t_device`` that is continuous: wraps unwrapped, and after a restart the new epoch placed after
   the old one by the host time that passed between them;
-- ``t_device_host``: device time on the host's unix clock, from an online fit of offset and drift.
+- ``t_device_host``: device time on the host's unix clock, from an online fit of offset and drift
+  (or as the driver gave it: a device whose clock is the host's, as the simulator paced by it, says
+  so in its raw sample's ``t_device_host``, and that is kept).
   The fit uses the lower envelope of (host receipt - device time): receipt is always late by the
   transport's delay, and the least-delayed samples of each second show the clocks' true relation
   (the approach of NTP's and PTP's minimum filters). It is refitted once a second over the last
@@ -153,7 +155,7 @@ class DeviceClock:
             t_device,
             raw.values,
             raw.status if status == raw.status else Status.of(status),
-            self.host.to_host(t_device),
+            raw.t_device_host if math.isfinite(raw.t_device_host) else self.host.to_host(t_device),
             raw.gravity,
         )
 

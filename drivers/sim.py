@@ -50,10 +50,12 @@ class SimDriver(DriverBase):
             orientations=orientation_schedule(orientations, orientation_hold_s),
         )
         self._t0: float | None = None
+        self._t0_wall = 0.0
 
     def open(self) -> None:
         # Reopened, the device goes on from where its clock is now, not from a burst of catch-up.
         self._t0 = time.monotonic() - self.bench.seq / self.bench.rate_hz
+        self._t0_wall = self._t0 + (time.time() - time.monotonic())  # its clock is the host's: tick 0 on the unix clock
         self.bench.clock_origin = self._t0  # its motors follow their paths in the host's time
 
     def close(self) -> None:
@@ -80,6 +82,7 @@ class SimDriver(DriverBase):
             frame.t_device_us * 1e-6,
             values,
             Status.of(frame.status),
+            self._t0_wall + frame.seq / self.bench.rate_hz,  # the tick's time, which its physics stands for
             gravity=self.bench.gravity_at(frame.seq / self.bench.rate_hz),  # the truth: the bench's pose at the tick
         )
 

@@ -32,6 +32,7 @@ sensed: each cable at its preload, the estimator's reference), and only then is 
 from __future__ import annotations
 
 import enum
+import itertools
 import logging
 import math
 import threading
@@ -60,6 +61,7 @@ SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 100
 REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
 MAX_BEHIND_S = 0.5  # the following error's allowance for a loop behind the bench: this much at most
+GIVEN_KEPT = 1000  # the targets given, kept for that allowance (1 s at 1 kHz)
 SERVO_AHEAD_S = 0.003  # a servo stream is carried on at its rate this long past its newest setpoint ...
 SERVO_STEP_MAX_RAD = 3.0  # the servo step limit's most (15 mm of cable on bench II's drums)
 SERVO_RATE_GAP_S = 0.02  # ... its rate taken from two setpoints at most this far apart (else none)
@@ -100,7 +102,7 @@ class Safety:
     servo_step_rad: float | None = None
     servo_speed: float = 0.5  # servo targets are followed no faster than this fraction of each motor's top speed
     move_speed_m_s: float = 5e-3  # a move_cp's P, at its fastest
-    move_joint_speed: float = 0.25  # a move_jp's (and home's) fastest, as a fraction of each motor's top speed
+    move_joint_speed: float = 0.25  # a move's (and home's) fastest motor, as a fraction of each motor's top speed
     settle_m: float = 2e-6  # a move is done once P is this near its goal ...
     settle_rad: float = 2e-3  # ... and each motor this near its target (move_jp, home)
     settle_s: float = 1.0  # a move not settled this long after its trajectory ends: done anyway, with an event
@@ -215,7 +217,11 @@ class Actuator:
         self._disable_seq = -1  # the cycle before the newest disable came
         self._hold_goal: np.ndarray | None = None  # after the watchdog: the newest setpoint, reached then held
         self._sample_at = math.nan  # the host's unix time this sample's springs (and drives) were read for
-        self._target_rate = np.zeros(n)  # rad/s, the targets' between the last two cycles
+        self._given: deque[tuple[float, np.ndarray]] = deque(maxlen=GIVEN_KEPT)  # (sample time, target) sent
+        # Set when the loop has taken every servo setpoint queued (cleared by each one queued): a
+        # stream faster than the loop is solved no faster than the loop takes it (Dispatch waits).
+        self.servo_taken = threading.Event()
+        self.servo_taken.set()
 
     # --- What the loop and every consumer read -------------------------------------------------
 
@@ -305,6 +311,8 @@ class Actuator:
                         f"travel [{self._lo[i]:g}, {self._hi[i]:g}] rad"
                     )
                 self._check_step(command, angles)
+                if command == "servo_jp":
+                    self.servo_taken.clear()
                 self._commands.append((command, angles, source))
                 return
             position, rotation, quat = parse_cp(payload)
@@ -320,6 +328,7 @@ class Actuator:
                 raise Refused(f"servo_cp to {_mm(position)}: {sol.reason}")
             self._check_step(command, sol.angles)
             self._plan = sol.tensions
+            self.servo_taken.clear()
             self._commands.append((command, (sol.angles, position, quat), source))
             return
         self._commands.append((command, self._plan_cp(position, rotation, load, plan), source))
@@ -366,6 +375,10 @@ class Actuator:
         # tensions' redistribution when the last setpoint was not this model's, as after home)
         # fades out along the same profile.
         angles += (1.0 - s)[:, None] * (self.target - angles[0])
+        # No motor faster than a move_jp's: a short move of P that redistributes the tensions (the
+        # springs' stretch is cable too) takes as long as the motors need.
+        travel = np.sum(np.abs(np.diff(angles, axis=0)), axis=0)
+        duration = max(duration, float(np.max(travel / (self.safety.move_joint_speed * self._speed))) * 1.875)
         times = np.linspace(0.0, duration, MOVE_KNOTS)
         return _Trajectory(times, angles, (position, goal_q), "move_cp", points, turns.as_quat())
 
@@ -444,6 +457,7 @@ class Actuator:
             self._check(reading)
         while self._commands:
             self._apply(*self._commands.popleft(), now_device)
+        self.servo_taken.set()
         if self.state is State.ENABLED:
             self._follow(reading, now_device)
         elif self.state is State.PAUSED:
@@ -471,17 +485,13 @@ class Actuator:
         if high.size:
             i = int(high[0])
             return self._fault(f"cable {names[i]} at {e.tensions[i]:.3g} N, above its maximum {self.t_max:g} N")
-        # The drives are read at the sample's time; the targets since then (the loop behind the
-        # bench by that much) cannot have reached them yet: each moved on at its rate.
-        behind_s = min(max(time.time() - self._sample_at, 0.0), MAX_BEHIND_S) if math.isfinite(self._sample_at) else 0.0
-        allowed = s.following_error_rad + np.abs(self._target_rate) * behind_s
         lag = np.abs(ds.position_rad - self.target)
-        if np.any(lag > allowed):
+        if np.any(lag > s.following_error_rad) and np.any(lag > (allowed := self._following_allowance())):
             i = int(np.argmax(lag - allowed))
             return self._fault(
                 f"motor of cable {names[i]} {lag[i]:.3g} rad from its target (following error beyond "
-                f"{s.following_error_rad:g} rad"
-                + (f", {allowed[i]:.3g} rad with the loop {behind_s * 1e3:.0f} ms behind)" if behind_s > 0.01 else ")")
+                f"{s.following_error_rad:g} rad, {allowed[i]:.3g} rad with the targets given since the "
+                "drives could have taken them)"
             )
         if e.chi2 > self._chi2_limit:  # NaN (no redundancy, or no estimate) never faults here
             self._disagree += 1
@@ -492,6 +502,17 @@ class Actuator:
                 )
         else:
             self._disagree = 0
+
+    def _following_allowance(self) -> np.ndarray:
+        """The following error each motor may have now (rad): the stated one, plus how far its
+        target has moved since the drives could have taken it. The drives are read at the sample's
+        time, and a target reaches a shaft ``drives.latency_s`` after it is given: the targets given
+        for the samples after (sample time - latency - how far the loop is behind the bench) have not
+        reached it yet, and on a loop that runs behind (a busy host) that is more than a sample."""
+        behind = min(max(time.time() - self._sample_at, 0.0), MAX_BEHIND_S) if math.isfinite(self._sample_at) else 0.0
+        since = self._sample_at - behind - self.drives.latency_s
+        recent = [t for _, t in itertools.takewhile(lambda g: g[0] >= since, reversed(self._given))] or [self.target]
+        return self.safety.following_error_rad + np.max(np.abs(np.array(recent) - self.target), axis=0)
 
     def _apply(self, command: str, arg: Any, source: str, now: float) -> None:
         if command == "disable":
@@ -573,7 +594,7 @@ class Actuator:
         return _Trajectory(np.linspace(0.0, duration, MOVE_KNOTS), start + s[:, None] * (goal - start), None, kind)
 
     def _follow(self, reading: Reading, now: float) -> None:
-        traj, before = self._trajectory, self.target
+        traj = self._trajectory
         # At most servo_speed of each motor's top speed: a late setpoint is caught up, not jumped to.
         step = self.safety.servo_speed * self._speed * (now - self._last_t if self._last_t is not None else 0.0)
         if traj is not None:
@@ -608,9 +629,8 @@ class Actuator:
             self.target = self.target + np.clip(self._hold_goal - self.target, -step, step)
             if np.array_equal(self.target, self._hold_goal):
                 self._hold_goal = None
-        if self._last_t is not None and now > self._last_t:
-            self._target_rate = (self.target - before) / (now - self._last_t)
         self._last_t = now
+        self._given.append((self._sample_at, self.target))
         self.drives.command(self.target, self._sample_at)
 
     def _settle(self, reading: Reading, traj: _Trajectory, now: float) -> None:

@@ -7,9 +7,10 @@
     servo_jp        the same, followed at once
 
 Servo setpoints are the newest wins: each key's newest body is taken by a thread of its own as soon
-as the one before it is solved, and one that a newer one overtook before it was taken is dropped
-(counted in ``superseded``): a console streaming faster than goals can be solved gets no growing
-lag. The other commands are taken in order, as they come.
+as the one before it is solved and taken by the loop, and one that a newer one overtook before it
+was taken is dropped (counted in ``superseded``): a console streaming faster than goals can be
+solved, or than the loop's rate, gets no growing lag and costs one solve a control cycle. The
+other commands are taken in order, as they come.
 
 Taken only when the service runs with ``--accept-commands`` (``[actuation] accept_commands``):
 commands move hardware. A refused command publishes an event on ``miri/<device>/events`` with
@@ -32,6 +33,7 @@ from daq_service.actuation.controller import COMMANDS, Actuator, Refused
 from daq_service.sinks.zenoh_sink import key
 
 log = logging.getLogger(__name__)
+SERVO_TAKEN_WAIT_S = 0.05  # the servo thread waits this long at most for the loop to take its setpoint
 
 
 class Dispatch:
@@ -70,6 +72,8 @@ class Dispatch:
                 item = self._newest.pop(command, None)
                 if item is not None:
                     self._take(command, *item)
+                    # No sooner than the loop takes it: one solve a control cycle, not one a setpoint.
+                    self.actuator.servo_taken.wait(SERVO_TAKEN_WAIT_S)
 
     def _take(self, command: str, decode: Callable[[], Any], source: str) -> None:
         try:

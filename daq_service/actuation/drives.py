@@ -49,6 +49,11 @@ class Drives(Protocol):
         """What the drives are and where, for people (REST's status)."""
         ...
 
+    @property
+    def latency_s(self) -> float:
+        """How long after ``command`` a target reaches the shafts, beyond the drives' own following (s)."""
+        ...
+
     def enable(self) -> None:
         """Bring every drive to operation enabled, its target where its shaft is."""
 
@@ -81,6 +86,10 @@ class SimulatedDrives:
     @property
     def label(self) -> str:
         return "the simulator's motors, called in this process"
+
+    @property
+    def latency_s(self) -> float:
+        return 0.0  # taken at the bench's next step
 
     def enable(self) -> None:
         self._m.enable()

@@ -17,6 +17,8 @@ from estimators.actuation import distribute, motor_angles, pose_for_tip
 from estimators.mechanism import Mechanism
 from estimators.statics import Model, to3
 
+PLAN_MARGIN = 0.05  # of the tension range: goals keep every cable this far inside it
+
 
 @dataclass(frozen=True, slots=True)
 class Solution:
@@ -37,7 +39,11 @@ class Planner:
                 "cable and an [actuation] table (for example the packaged mm2_bench_ii_motors)"
             )
         self.mech = mech
-        self.t_min, self.t_max = mech.tension_range_n
+        self.t_min, self.t_max = mech.tension_range_n  # outside it: a fault
+        # Goals are planned inside it by a margin: the tensions a goal needs are reached through the
+        # drives' following and latency, and a plan at the limit would fault on the way.
+        margin = PLAN_MARGIN * (self.t_max - self.t_min)
+        self.plan_min, self.plan_max = self.t_min + margin, self.t_max - margin
         self.gravity = mech.gravity if gravity is None else np.asarray(gravity, float)
         self.model = Model(mech)  # built once: a servo stream solves a goal a setpoint
         self.model.weight = mech.mass_kg * to3(self.gravity)
@@ -50,10 +56,11 @@ class Planner:
         prefer: np.ndarray | None = None,
     ) -> Solution:
         """P at ``position`` (m, B frame), A turned by ``rotation`` (3x3, A to B), under ``force`` at
-        P, the tensions nearest ``prefer`` (N; the middle of the range if None)."""
+        P, the tensions nearest ``prefer`` (N; the middle of the range if None), each within the
+        range less its margin (``plan_min``, ``plan_max``)."""
         mech = self.mech
         p = pose_for_tip(mech, position, rotation)
-        d = distribute(mech, p, rotation, self.t_min, self.t_max, force=force, prefer=prefer, model=self.model)
+        d = distribute(mech, p, rotation, self.plan_min, self.plan_max, force=force, prefer=prefer, model=self.model)
         if d.tensions is None:
             return Solution(None, None, d.reason)
         angles, why = motor_angles(mech, d.lengths, d.tensions, self.model)

@@ -80,7 +80,6 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from daq_service.actuation.drives import DriveState
 from drivers.base import DriverError
-from drivers.clock import HostTimeMap
 from simulated_hw.motors import COUNTS_PER_REV
 
 EDS_PATH = Path(__file__).with_name("cia402.eds")  # package data (pyproject: drivers = ["canopen/*.eds"])
@@ -108,7 +107,7 @@ HISTORY = 64  # TPDOs kept a drive (320 ms at a 5 ms SYNC): a reading as late as
 CARRY_MAX_S = 0.05  # a TPDO's angle is carried on at its velocity this far at most
 TARGET_RATE_GAP_S = 0.02  # two targets further apart than this: no rate between them (a new stream)
 STAMP_SIGMA_S = 1e-4  # a TPDO's timestamp against the springs' sample time (1 sigma)
-SAME_CLOCK_S = 0.005  # frames' timestamps whose least delay is within this are of the host's clock
+SAME_CLOCK_S = 0.001  # a frame's timestamp this far ahead of the host's clock is still taken as one of it
 
 
 class State(enum.Enum):
@@ -305,7 +304,6 @@ class CanopenDrives:
         self._hist_t = np.full((n, HISTORY), np.nan)
         self._hist_pos = np.zeros((n, HISTORY))
         self._hist_vel = np.full((n, HISTORY), np.nan)
-        self._bus_clock = HostTimeMap()  # the frames' timestamps against their receipt
         # The newest target given (rad), the time it is for (the host's unix clock), and the stream's rate (rad/s).
         self._next: tuple[np.ndarray, float, np.ndarray] | None = None
         self._heartbeat_at = np.full(n, now)
@@ -454,22 +452,18 @@ class CanopenDrives:
 
     # -- the network's thread ----------------------------------------------------------------
 
-    def _on_bus_at(self, pdo_map: PdoMap) -> float:
-        """When a frame was on the bus, on the host's unix clock (the lock held): its timestamp
-        (SocketCAN's receive time, an adapter's, a socketcand gateway's). Frames' least delays
-        (receipt less stamp, ``drivers.clock.HostTimeMap``) tell whether the stamps are of the
-        host's clock: within ``SAME_CLOCK_S`` of it they are taken as they are (a map would add the
-        least delay to each); a clock further off (a remote gateway's, an adapter's own) is mapped
-        onto the host's. No usable stamp, or no map yet for a clock that is off: the receipt."""
+    @staticmethod
+    def _on_bus_at(pdo_map: PdoMap) -> float:
+        """When a frame was on the bus, on the host's unix clock: its timestamp (SocketCAN's receive
+        time, an adapter's, a socketcand gateway's) when it is one of the host's clock (from the
+        last second, not ahead of now), else the time it is taken here. A gateway or adapter on a
+        clock of its own must be synchronised with the host's (NTP, PTP): its stamps are taken as
+        they are. They are not mapped by their least delays (``drivers.clock``): a frame's delay
+        varies with the bus's load and the host's, and a second of late frames would read as an
+        offset of the clocks."""
         now = time.time()
         stamp = pdo_map.timestamp
-        if not stamp:
-            return now
-        self._bus_clock.add(stamp, now)
-        offset = self._bus_clock.offset_s
-        if math.isfinite(offset) and abs(offset) > SAME_CLOCK_S:
-            return self._bus_clock.to_host(stamp)
-        return stamp if now - 1.0 <= stamp <= now + SAME_CLOCK_S else now
+        return stamp if stamp and now - 1.0 <= stamp <= now + SAME_CLOCK_S else now
 
     def _on_tpdo1(self, k: int, pdo_map: PdoMap) -> None:
         statusword, position = TPDO1.unpack_from(pdo_map.data)
@@ -526,6 +520,13 @@ class CanopenDrives:
         return f"CiA 402 drives in CSP, nodes {', '.join(map(str, self._ids))} on {self._where}, SYNC every " + (
             f"{self._sync_period * 1e3:g} ms"
         )
+
+    @property
+    def latency_s(self) -> float:
+        """Four periods at most: a target waits for the next SYNC's TPDOs to be sent, is taken at
+        the SYNC after (or, when those TPDOs were late on the bus, at the one after that), and is
+        reached along a line over the period after it."""
+        return 4.0 * self._sync_period
 
     @property
     def node_ids(self) -> tuple[int, ...]:
@@ -630,9 +631,9 @@ class CanopenDrives:
         carried on at that TPDO's velocity for the time between them (at most ``CARRY_MAX_S``), so
         that the winding and the springs' stretch a reading puts together are of one moment: a
         drive at 30 rad/s moves 30 mrad (150 um of cable on a 5 mm drum) in a millisecond."""
-        now = time.monotonic()
         at = time.time() if at is None or math.isnan(at) else at
         with self._lock:
+            now = time.monotonic()
             statuswords = self._statusword.copy()
             heard, tpdo_at, nmt = self._heartbeat_at.copy(), self._tpdo_at.copy(), np.array(self._nmt)
             velocity, torque = self._velocity.copy(), self._torque.copy()
