@@ -60,7 +60,7 @@ commands_log = logging.getLogger("daq_service.actuation.commands")  # every comm
 SERVO_LOG_EVERY = 1000  # a stream of servo setpoints: its first, then every 1000th, is logged
 REFUSAL_EVERY_S = 1.0  # refused servo setpoints: an event (and a log line) at most this often, with the count
 
-MAX_BEHIND_S = 0.5  # the following error's allowance for a loop behind the bench: this much at most
+WINDING_TRUSTED_M = 2e-6  # windings known worse than this (1 sigma) neither count toward nor clear a disagreement run
 GIVEN_KEPT = 1000  # the targets given, kept for that allowance (1 s at 1 kHz)
 SERVO_AHEAD_S = 0.003  # a servo stream is carried on at its rate this long past its newest setpoint ...
 SERVO_STEP_MAX_RAD = 3.0  # the servo step limit's most (15 mm of cable on bench II's drums)
@@ -154,8 +154,10 @@ class Actuator:
         drives: Drives,
         safety: Safety | None = None,
         on_event: Callable[[dict[str, Any]], None] | None = None,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.planner = Planner(mech)  # refuses a mechanism without motors
+        self._clock = clock  # the host's unix clock, which the samples' times are on (a test may give the bench's)
         self.mech, self.drives = mech, drives
         assert mech.motors is not None
         self.safety = safety or Safety()
@@ -440,7 +442,7 @@ class Actuator:
         """The drives' state for this sample (before the estimate: its winding), at the time ``at``
         its springs were sampled (the host's unix clock; None: now)."""
         self.drive_state = self.drives.state(at)
-        self._sample_at = time.time() if at is None else at
+        self._sample_at = self._clock() if at is None else at
 
     def step(self, reading: Reading) -> None:
         """One control cycle at one sample, on the loop's thread."""
@@ -500,17 +502,28 @@ class Actuator:
                     f"encoders and springs disagree: the cables' lengths (winding plus stretch) fit no pose of A, "
                     f"chi2 {e.chi2:.3g} above {self._chi2_limit:.3g} for {self._disagree} samples"
                 )
-        else:
-            self._disagree = 0
+        elif not self._windings_uncertain():
+            self._disagree = (
+                0  # a sample whose windings are uncertain (drives moving fast between their samples) clears nothing
+            )
+
+    def _windings_uncertain(self) -> bool:
+        """The windings known worse than ``WINDING_TRUSTED_M`` now (drives read between their samples)."""
+        sigma = self.winding_sigma()
+        return sigma is not None and float(np.max(sigma)) > WINDING_TRUSTED_M
 
     def _following_allowance(self) -> np.ndarray:
         """The following error each motor may have now (rad): the stated one, plus how far its
         target has moved since the drives could have taken it. The drives are read at the sample's
         time, and a target reaches a shaft ``drives.latency_s`` after it is given: the targets given
         for the samples after (sample time - latency - how far the loop is behind the bench) have not
-        reached it yet, and on a loop that runs behind (a busy host) that is more than a sample."""
-        behind = min(max(time.time() - self._sample_at, 0.0), MAX_BEHIND_S) if math.isfinite(self._sample_at) else 0.0
-        since = self._sample_at - behind - self.drives.latency_s
+        reached it yet, and on a loop that runs behind (a busy host) that is more than a sample.
+        The loop's lag counts only for drives with a latency (on a bus: in this process the bench
+        steps with the sample it is read for), and no more than twice that latency: a loop further
+        behind faults rather than loosening the limit."""
+        latency = self.drives.latency_s
+        behind = self._clock() - self._sample_at if latency > 0 and math.isfinite(self._sample_at) else 0.0
+        since = self._sample_at - min(max(behind, 0.0), 2.0 * latency) - latency
         recent = [t for _, t in itertools.takewhile(lambda g: g[0] >= since, reversed(self._given))] or [self.target]
         return self.safety.following_error_rad + np.max(np.abs(np.array(recent) - self.target), axis=0)
 

@@ -178,7 +178,8 @@ def angles_at(
     column c's, cyclically), NaN stamps where empty. The last TPDO at or before ``at`` (else the
     earliest) is carried on at its velocity (the drive's latest where its TPDO2 was not matched) for
     at most ``CARRY_MAX_S``; how far off that can be is how much the velocity changed from the TPDO
-    before, over the time carried, plus the velocity over ``STAMP_SIGMA_S`` (the timestamps')."""
+    before (its own, else the mean between the two), over the time carried, plus the velocity over
+    ``STAMP_SIGMA_S`` (the timestamps')."""
     rows = np.arange(stamps.shape[0])
     known = np.where(np.isnan(stamps), -np.inf, stamps)
     before = np.where(known <= at, known, -np.inf)
@@ -189,8 +190,12 @@ def angles_at(
         j = np.where(none_before, earliest, j)
     t, angle, v = stamps[rows, j], angles[rows, j], velocities[rows, j]
     v = np.where(np.isnan(v), latest_velocity, v)
-    v_before = velocities[rows, j - 1]  # the TPDO before (cyclically: column -1 is the last)
-    change = np.where(np.isnan(v_before), np.abs(v), np.abs(v - v_before))
+    # The TPDO before (cyclically: column -1 is the last); its velocity unmatched, the mean between the two.
+    v_before = velocities[rows, j - 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (angle - angles[rows, j - 1]) / (t - stamps[rows, j - 1])
+    v_before = np.where(np.isnan(v_before), mean, v_before)
+    change = np.where(np.isfinite(v_before), np.abs(v - v_before), np.abs(v))
     dt = np.clip(np.nan_to_num(at - t), -CARRY_MAX_S, CARRY_MAX_S)
     return angle + v * dt, change * np.abs(dt) + np.abs(v) * STAMP_SIGMA_S
 

@@ -26,14 +26,23 @@ MECH = load_mechanism("mm2_bench_ii_motors")
 class Rig:
     """The bench, its pipeline and the controller; ``run(n)`` steps n samples (1 ms of device time each)."""
 
-    def __init__(self, safety: Safety | None = None, drives=None) -> None:
+    def __init__(self, safety: Safety | None = None, drives=None, behind_s: float = 0.0) -> None:
         self.driver = SimDriver(MECH, schedule="none", noise_m=1e-6)
         self.bench = self.driver.bench
         resolution = np.hypot(1e-7, winding_resolution_m(MECH, COUNTS_PER_REV))
         self.pipeline = Pipeline(self.driver, Estimator(MECH, resolution_m=resolution))
         self.events: list[dict] = []
         self.drives = drives(self.bench.motors) if drives else SimulatedDrives(self.bench.motors)
-        self.act = Actuator(MECH, self.drives, safety, on_event=self.events.append)
+        # The samples' times and the controller's clock are the bench's (1 ms a sample), however fast
+        # this runs; the loop processing each sample behind_s after it was taken.
+        self.t0 = time.time()
+        self.act = Actuator(
+            MECH,
+            self.drives,
+            safety,
+            on_event=self.events.append,
+            clock=lambda: self.t0 + self.bench.seq / 1000 + behind_s,
+        )
         self.pipeline.actuator = self.act
         self.truth: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # after each sample
 
@@ -43,7 +52,14 @@ class Rig:
             frame = self.bench.tick()
             values = frame.counts * scale.scale + scale.offset
             self.pipeline.process(
-                Sample(frame.seq, time.monotonic(), time.time(), frame.t_device_us * 1e-6, values, Status(0))
+                Sample(
+                    frame.seq,
+                    time.monotonic(),
+                    self.t0 + frame.seq / 1000,
+                    frame.t_device_us * 1e-6,
+                    values,
+                    Status(0),
+                )
             )
             self.truth.append(self.bench.truth())
             if until is not None and until():
@@ -105,6 +121,12 @@ def test_move_cp_settles_at_its_goal_with_every_cable_in_range():
     print(f"move_cp 1 mm: {len(rig.truth)} samples to settle, error {error * 1e6:.3f} um, tensions {span}")
     assert error < 10e-6
     assert tensions.min() >= MECH.tension_range_n[0] and tensions.max() <= MECH.tension_range_n[1]
+    # Planned inside the range by its margin, and no motor faster than a move_jp's (the tensions'
+    # redistribution after home moves the motors far more than P's 1 mm).
+    assert rig.act._plan is not None and rig.act._plan.min() >= rig.act.planner.plan_min - 1e-9
+    speeds = np.abs(np.diff([t[2] for t in rig.truth], axis=0)).max(axis=0) * 1000.0  # rad/s, 1 ms a sample
+    top = np.array([m.speed_max_rad_s for m in MECH.motors])
+    assert np.all(speeds <= 1.05 * rig.act.safety.move_joint_speed * top), speeds
     # The path is the straight line: no point of P's path strays from it by more than a few um.
     path = np.array([t[0] for t in rig.truth]) - start
     off_line = np.linalg.norm(path - np.outer(path @ [1, 0, 0], [1, 0, 0]), axis=1)
@@ -240,6 +262,69 @@ def test_a_motor_that_cannot_follow_faults():
     assert not rig.bench.motors.enabled
 
 
+class LateJammedMotor(JammedMotor):
+    """The same, on drives that take a target 20 ms after it is given (a CANopen bus's latency)."""
+
+    @property
+    def latency_s(self) -> float:
+        return 0.02
+
+
+@pytest.mark.parametrize("behind", [0.0, 0.3], ids=["loop on time", "loop 0.3 s behind"])
+@pytest.mark.parametrize("drives", [JammedMotor, LateJammedMotor], ids=["in-process", "20 ms latency"])
+def test_a_motor_that_stalls_while_its_target_moves_faults_within_its_latency(drives, behind):
+    """A servo_jp ramp at 10 rad/s on cable 0's motor, which is jammed: the following error's
+    allowance (what the target moved in the drives' latency, and in the loop's lag behind the
+    bench, twice the latency at most) delays the fault by that, no more: at 1 rad + 10 rad/s x
+    (latency + lag) from its target, within a few samples. A loop far behind does not loosen it."""
+    rig = Rig(drives=drives, behind_s=behind)
+    rig.ready()
+    start = rig.act.cycles
+    for k in range(1, 400):
+        rig.command("servo_jp", {"position": [10.0 * k / 1000] + [0.0] * 7})
+        rig.run(1)
+        if rig.act.state is State.FAULT:
+            break
+    assert rig.act.state is State.FAULT and "following error beyond 1 rad" in rig.act.fault, rig.act.fault
+    latency = rig.drives.latency_s
+    took = rig.act.cycles - start  # samples, 1 ms each
+    print(f"\na motor stalled under a 10 rad/s ramp, drives' latency {latency * 1e3:.0f} ms, "
+          f"the loop {behind:g} s behind: FAULT after {took} samples")  # fmt: skip
+    assert took <= (1.0 / 10.0 + latency + min(behind, 2 * latency)) * 1000 + 10
+
+
+class DelayedDrives(SimulatedDrives):
+    """The simulator's drives taking each target 20 samples (20 ms) after it is given, as on a bus."""
+
+    latency_s = 0.02
+
+    def __init__(self, motors) -> None:
+        super().__init__(motors)
+        self._queue: list[np.ndarray] = []
+
+    def command(self, position_rad: np.ndarray, at: float | None = None) -> None:
+        self._queue.append(np.array(position_rad, float))
+        if len(self._queue) > 20:
+            super().command(self._queue.pop(0))
+
+
+def test_drives_that_take_their_targets_late_do_not_fault_on_following_while_they_keep_up():
+    """Cable 0's motor wound in 1.2 rad and back at 30 rad/s (servo_jp) on drives 20 ms late: it
+    trails its target by 0.6 rad, over a stated following error of 0.3 rad, as any drive on a bus
+    would; the allowance for what the target moved in that latency keeps it from faulting (without
+    it: FAULT)."""
+    rig = Rig(safety=Safety(following_error_rad=0.3), drives=DelayedDrives)
+    rig.ready()
+    trail = []
+    for k in range(1, 200):
+        angle = -0.03 * min(k, max(80 - k, 0))  # rad: 40 ms in at 30 rad/s, 40 ms out, then held
+        rig.command("servo_jp", {"position": [angle] + [0.0] * 7})
+        rig.run(1)
+        trail.append(float(np.max(np.abs(rig.act.target - rig.bench.motors.angles))))
+    assert rig.act.state is State.ENABLED, rig.act.fault
+    assert max(trail) > 0.5  # the drives did trail by more than the stated following error
+
+
 def test_a_servo_setpoint_that_jumps_is_refused():
     """Further than the servo follows in the watchdog's time (half of 60 rad/s for 0.1 s: 3 rad)."""
     rig = Rig()
@@ -308,3 +393,40 @@ def test_encoders_and_springs_that_disagree_fault():
     rig.drives.slipped = True
     rig.run(200, until=lambda: rig.act.state is State.FAULT)
     assert rig.act.state is State.FAULT and "encoders and springs disagree" in rig.act.fault, rig.act.fault
+
+
+def test_a_servo_stream_faster_than_the_loop_is_solved_once_a_cycle():
+    """Setpoints offered as fast as this thread can, while the loop steps every 5 ms: Dispatch
+    solves the newest once the loop has taken the one before, so the setpoints taken are about the
+    cycles run, and the rest are superseded unsolved."""
+    from daq_service.actuation.crtk import Dispatch
+
+    rig = Rig()
+    rig.ready()
+    dispatch = Dispatch(rig.act)
+    start_p, taken_before, cycles_before = rig.bench.truth()[0], rig.act._servos, rig.act.cycles
+    done = threading.Event()
+
+    def loop() -> None:
+        for _ in range(40):
+            rig.run(1)
+            time.sleep(0.005)
+        done.set()
+
+    stepper = threading.Thread(target=loop)
+    stepper.start()
+    offered = 0
+    try:
+        while not done.is_set():
+            p = start_p + np.array([1e-6 * (offered % 50), 0.0, 0.0])
+            dispatch.offer("servo_cp", lambda p=p: {"position": p.tolist()}, "test")
+            offered += 1
+            time.sleep(0.0002)
+    finally:
+        stepper.join()
+        dispatch.close()
+    taken, cycles = rig.act._servos - taken_before, rig.act.cycles - cycles_before
+    print(f"\n{offered} servo setpoints offered over {cycles} cycles: {taken} solved and taken, "
+          f"{dispatch.superseded} superseded")  # fmt: skip
+    assert offered > 4 * cycles and rig.act.state is State.ENABLED
+    assert 0 < taken <= cycles + 2 and dispatch.superseded >= offered - taken - 2

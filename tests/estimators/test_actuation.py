@@ -118,3 +118,30 @@ def test_a_motor_beyond_its_travel_or_torque_is_refused():
     assert theta is None and "would hold 0.5 N m, beyond its 0.3 N m" in why
     with pytest.raises(ValueError, match="has no motors"):
         motor_angles(load_mechanism("mm2_bench_ii"), motors.l_nominal, motors.preload)
+
+
+def test_a_windings_uncertainty_widens_the_lengths_chi_square_by_its_own_share():
+    """A cable 50 um longer than its winding says (an encoder read between its samples while the
+    motor turns): told nothing, the lengths' chi-square sees 50 um against the springs' 1 um noise;
+    told the winding is uncertain by 50 um on that cable, the kernel's noise row takes exactly that
+    share (through k_eq / k_spring, since the winding is length already) and the chi-square falls to
+    what the declared noise explains; told None again, the row is the declared noise."""
+    from estimators.estimator import Estimator
+    from estimators.mechanism import load_mechanism
+
+    mech = load_mechanism("mm2_bench_ii_motors")
+    est = Estimator(mech, sensor_noise_m=1e-6)
+    declared = est._args[3][4].copy()
+    off = np.zeros(mech.n_cables)
+    off[3] = 50e-6
+    est.set_winding(-off)  # the length the estimator builds is 50 um short of the bench's on cable 3
+    blind = est.update(np.zeros(mech.n_cables))
+    sigma = np.full(mech.n_cables, 1e-9)
+    sigma[3] = 50e-6
+    est.set_winding(-off, sigma)
+    springs = est._args[3]
+    np.testing.assert_allclose(springs[4], np.sqrt(declared**2 + (sigma * springs[1] / springs[0]) ** 2))
+    told = est.update(np.zeros(mech.n_cables))
+    assert blind.chi2 > 100 and told.chi2 < 0.1 * blind.chi2, (blind.chi2, told.chi2)
+    est.set_winding(-off)
+    np.testing.assert_array_equal(est._args[3][4], declared)
