@@ -280,3 +280,32 @@ def test_a_moving_drive_reads_where_it_was_at_the_time_asked(rig):
     )
     assert len(errors) > 100
     assert np.median(errors_counts) < 3 and np.median(stale_counts) > 10
+
+
+def test_a_reading_older_than_the_newest_tpdos_is_paired_with_the_tpdos_of_its_time(rig):
+    """The loop behind (a busy host): a reading from 100-160 ms ago, asked for after newer TPDOs came.
+    The drive ramped at 2 rad/s then stopped; its newest TPDOs are at rest, and carried back they
+    would say it was already there (hundreds of counts off). The TPDOs of the reading's time say
+    where it was, within a few counts."""
+    rig.drives.enable()
+    start = rig.motors.angles.copy()
+    truths: list[tuple[float, np.ndarray]] = []  # (the step's time on the unix clock, the angles)
+    last = t0 = time.monotonic()
+    while (now := time.monotonic()) < t0 + 0.6:
+        ramp = min(now - t0, 0.5)  # 2 rad/s for 0.5 s, then held 0.1 s
+        rig.drives.command(start + 2.0 * ramp)
+        rig.motors.step(min(now - last, 0.005), rig.tensions)
+        last = now
+        truths.append((time.time() - (time.monotonic() - rig.motors.stepped_at), rig.motors.angles.copy()))
+        time.sleep(0.001)
+    asked_at = time.time()
+    old = [(at, a) for at, a in truths if asked_at - 0.16 < at < truths[0][0] + 0.5]  # the ramp's last 60 ms or so
+    assert len(old) > 20, len(old)
+    errors = np.array([np.abs(rig.drives.state(at).position_rad - a).max() for at, a in old]) / COUNT
+    newest = rig.drives.state(asked_at).position_rad
+    moved = np.abs(newest - old[0][1]).max() / COUNT  # how far the drive went after the oldest asked
+    print(
+        f"\nreadings 100-160 ms old: {np.median(errors):.1f} counts off (median), {errors.max():.1f} at most; "
+        f"the newest TPDO is {moved:.0f} counts on"
+    )
+    assert moved > 100 and np.median(errors) < 3 and errors.max() < 20
