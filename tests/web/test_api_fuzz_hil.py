@@ -137,7 +137,7 @@ def _excluded(case) -> list:
     PUT /api/v1/gravity, a quaternion that is not of unit length, a gravity under 0.1 or over 20
     m/s^2 (tests/gravity/test_gravity_cli_hil.py checks those answers); POST /api/v1/sim/load, a
     load the simulated bench has no balance under at its present gravity (a cable would go slack:
-    found here at 75 N down after the fuzzing had turned the gravity; simulated_hw/test_physics.py
+    found here at 75 N down, the gravity presumably turned by an earlier case; simulated_hw/test_physics.py
     checks NoBalance) or 2 numbers on a spatial mechanism (tests/web/test_bench_api_hil.py)."""
     if (case.method, case.path) in (("PUT", "/api/v1/gravity"), ("POST", "/api/v1/sim/load")):
         return [positive_data_acceptance]
