@@ -502,10 +502,10 @@ class Actuator:
                     f"encoders and springs disagree: the cables' lengths (winding plus stretch) fit no pose of A, "
                     f"chi2 {e.chi2:.3g} above {self._chi2_limit:.3g} for {self._disagree} samples"
                 )
-        elif not self._windings_uncertain():
-            self._disagree = (
-                0  # a sample whose windings are uncertain (drives moving fast between their samples) clears nothing
-            )
+        elif (
+            not self._windings_uncertain()
+        ):  # uncertain windings (drives turning fast between their samples) clear nothing
+            self._disagree = 0
 
     def _windings_uncertain(self) -> bool:
         """The windings known worse than ``WINDING_TRUSTED_M`` now (drives read between their samples)."""

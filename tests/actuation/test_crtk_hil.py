@@ -2,20 +2,18 @@
 mm2_bench_ii_motors --accept-commands`` in its own process, CRTK commands put on its zenoh keys from
 this one, the simulator's truth read over REST (``/api/v1/sim/truth``, each with its sample's seq).
 
-The ``console`` fixture is written for any ``--drives``; it runs the simulator's drives called in
-the service's process (``sim``, 1 kHz). With them served as CiA 402 nodes behind a socketcand
-gateway (``sim-socketcand``, at 500 Hz: the bench's physics, eight simulated nodes, the gateway and
-the master share one Python interpreter with the loop, which at 1 kHz falls behind the bench on
-this 2-core machine), the move passed 6 of 7 runs here and the circle none of 4 (a following error
-or an encoder/spring disagreement part way round): not yet a test that could be held, and the
-README says so. The drives on socketcand are tested below for what does hold: enable, home, a
-refusal and disable."""
+The ``console`` runs the simulator's drives called in the service's process (``--drives sim``).
+With them served as CiA 402 nodes behind a socketcand gateway (``sim-socketcand --rate 500``: the
+bench's physics, eight simulated nodes, the gateway and the master share one Python interpreter
+with the loop, which at 1 kHz falls behind the bench on this 2-core machine), the move passed 6 of
+7 runs here and the circle none of 4 (a following error or an encoder/spring disagreement part way
+round): not yet a test that could be held, and the README says so. The drives on socketcand are
+tested below for what does hold: enable, home, a refusal and disable."""
 
 from __future__ import annotations
 
 import itertools
 import json
-import math
 import subprocess
 import threading
 import time
@@ -43,9 +41,6 @@ class Console:
     session: object
     url: str
     endpoint: str
-    drives: str  # --drives
-    rate_hz: float  # the bench's
-    sync_period_s: float  # the CANopen drives' (0: called in-process)
     http: httpx.Client = field(default_factory=lambda: httpx.Client(timeout=5))
     events: list[dict] = field(default_factory=list)
     state: dict = field(default_factory=dict)
@@ -118,26 +113,20 @@ class Console:
         return event
 
 
-@pytest.fixture(scope="module", params=["sim"])
-def console(request, tmp_path_factory) -> Iterator[Console]:
+@pytest.fixture(scope="module")
+def console(tmp_path_factory) -> Iterator[Console]:
     from ..conftest import Processes
 
-    drives = request.param
     procs = Processes()
     port, api = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    data = tmp_path_factory.mktemp("crtk")
-    rate, sync = (1000.0, 0.0) if drives == "sim" else (500.0, 0.005)
-    config = data / "drives.toml"  # the simulated drives' heartbeats: see the socketcand test below
-    config.write_text("[actuation]\nheartbeat_timeout_s = 0.5\n")
     svc = procs.start(
         "run", "--sim", "--mechanism", "mm2_bench_ii_motors", "--accept-commands", "--schedule", "none",
-        "--drives", drives, "--rate", str(rate), "--config", str(config),
         "--zenoh-listen", ep, "--api-port", str(api), "--token", TOKEN, "--device-id", DEVICE, "--quiet",
-        "--data-dir", str(data),
+        "--data-dir", str(tmp_path_factory.mktemp("crtk")),
     )  # fmt: skip
     session = zenoh_session_to(ep, svc)
-    c = Console(session, f"http://127.0.0.1:{api}", ep, drives, rate, sync)
+    c = Console(session, f"http://127.0.0.1:{api}", ep)
     try:
         c.listen()
         wait_until(lambda: c.state.get("state") == "DISABLED" and c.cf, 60)
@@ -150,8 +139,6 @@ def console(request, tmp_path_factory) -> Iterator[Console]:
                 return False
 
         wait_until(answers, 60)
-        if c.sync_period_s:  # the loop behind its bench at start, then catching up: until it keeps pace
-            wait_until(lambda: keeps_pace(c), 60)
         c.state_command("enable")
         c.wait_event("state", 0)
         c.state_command("home")
@@ -160,14 +147,6 @@ def console(request, tmp_path_factory) -> Iterator[Console]:
     finally:
         session.close()
         procs.close()
-
-
-def keeps_pace(c: Console) -> bool:
-    """The bench's samples over half a second are its rate's, within 2 %: the loop is not catching up."""
-    t0, s0 = time.monotonic(), c.truth()["seq"]
-    time.sleep(0.5)
-    t1, s1 = time.monotonic(), c.truth()["seq"]
-    return abs((s1 - s0) - c.rate_hz * (t1 - t0)) < 0.02 * c.rate_hz * (t1 - t0)
 
 
 def test_move_cp_1_mm_settles_within_10_um_with_every_cable_above_its_minimum(console):
@@ -195,7 +174,9 @@ def test_move_cp_1_mm_settles_within_10_um_with_every_cable_above_its_minimum(co
           f"lowest tension {min(measured):.2f} N measured ({len(measured)} samples), {min(tensions):.2f} N true "
           f"({len(tensions)} reads of the truth during the move)")  # fmt: skip
     assert error < 10e-6
-    assert len(measured) > 0.3 * c.rate_hz and min(measured) >= T_MIN and tensions and min(tensions) >= T_MIN
+    # The springs' reading heard at (nearly) every sample of the move, every one above the minimum.
+    assert len(measured) >= 0.9 * (reached["seq"] - started) and min(measured) >= T_MIN
+    assert tensions and min(tensions) >= T_MIN
     assert "fault" not in c.kinds() and "refused" not in c.kinds()
 
 
@@ -270,9 +251,14 @@ def test_servo_cp_tracks_a_1_mm_circle_and_the_force_reads_through_it(console, p
     assert follow < 0.5e-3 and e2e < 0.5e-3
     # The force during the circle: unloaded before the load was hung, the load once it settled.
     assert hung_at is not None
-    before = np.array([f for t, f, v in cf.values() if v and t0 + 1.0 < t < hung_at - 0.05])
-    after = np.array([f for t, f, v in cf.values() if v and hung_at + 0.5 < t < hung_at + 1.5])  # a whole turn
-    assert len(before) > 0.4 * c.rate_hz and len(after) > 0.4 * c.rate_hz, (len(before), len(after))
+    heard_before = [(f, v) for t, f, v in cf.values() if t0 + 1.0 < t < hung_at - 0.05]
+    heard_after = [(f, v) for t, f, v in cf.values() if hung_at + 0.5 < t < hung_at + 1.5]  # a whole turn
+    before = np.array([f for f, v in heard_before if v])
+    after = np.array([f for f, v in heard_after if v])
+    # Each window's readings nearly all valid, and enough of them for a mean (the windows are of
+    # the console's time: how many samples they hold is this machine's, not asserted).
+    assert len(before) >= max(0.9 * len(heard_before), 100), (len(before), len(heard_before))
+    assert len(after) >= max(0.9 * len(heard_after), 100), (len(after), len(heard_after))
     sigma = before.std(0)  # each sample's noise, as read
     mean_before, mean_after = before.mean(0), after.mean(0)
     print(f"unloaded while circling: mean {np.round(mean_before * 1e3, 2)} mN, 1 sigma {np.round(sigma * 1e3, 2)} mN; "
@@ -303,12 +289,7 @@ def test_a_goal_outside_the_workspace_is_refused_and_nothing_moves(console):
 
 
 def test_disable_stops_the_motors_within_one_control_cycle(console):
-    """In-process, the drives stop at the next sample. On CANopen the drive takes its "disable
-    operation" at the SYNC after the RPDO that carries it, and its TPDOs say so at the SYNC after
-    that: two SYNC periods, the drives' own cycle (the issue's "one control cycle" is the sample's
-    in-process, the SYNC's on the bus)."""
     c = console
-    cycle = 1 if not c.sync_period_s else 1 + math.ceil(2 * c.sync_period_s * c.rate_hz)  # samples
     n = len(c.events)
     c.listen_to_motors()  # until the session closes
     c.put("move_jp", {"position": [2.0] * 8})
@@ -316,13 +297,13 @@ def test_disable_stops_the_motors_within_one_control_cycle(console):
     time.sleep(0.1)  # moving
     c.state_command("disable")
     disabled = c.wait_event("disabled", n)
-    wait_until(lambda: max(c.motor_velocity) > disabled["seq"] + cycle + 5, 10)
+    wait_until(lambda: max(c.motor_velocity) > disabled["seq"] + 5, 10)
     with c.lock:
         v = dict(c.motor_velocity)
     came = disabled["came_after_seq"]  # the last cycle before the disable came
     moving = [s for s in v if s <= came and np.abs(v[s]).max() > 0.1]
     assert moving, "the motors were not moving before the disable"
-    after = [s for s in v if s > came + cycle and np.abs(v[s]).max() != 0.0]
+    after = [s for s in v if s > came + 1 and np.abs(v[s]).max() != 0.0]  # one control cycle
     assert not after, f"moving at samples {after[:5]}: the disable came after sample {came}"
     assert c.state.get("state") == "DISABLED"
 
